@@ -1,0 +1,448 @@
+"""The instrument: a frozen, validated description of a light-field microscope.
+
+A :class:`Microscope` holds the parameters a microscopist reads off the
+components (objective, tube lens, microlens array, camera) and derives every
+quantity the rest of lfmloc needs (aperture angle, lenslet pitch at the
+specimen, pixels per lenslet, angular sampling, depth of field, ...).
+
+Units are in the names: ``_um`` micrometres, ``_mm`` millimetres, ``_rad``
+radians, ``_deg`` degrees, ``_px`` sensor pixels. Magnifications and indices
+are dimensionless.
+
+The built-in preset ``song2020`` is the instrument of Song et al. 2020
+(supplement, section B)::
+
+    >>> from lfmloc.optics import Microscope
+    >>> scope = Microscope.preset("song2020")
+    >>> round(scope.pixels_per_lenslet, 2)
+    19.23
+    >>> round(scope.lenslet_pitch_specimen_um, 2)
+    5.0
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import warnings
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .errors import OpticsError
+
+__all__ = [
+    "Microscope",
+    "PRESETS",
+    "levoy_depth_of_field_um",
+    "sparrow_limit_um",
+    "FNumberMismatchWarning",
+]
+
+PRESETS = ("song2020",)
+
+#: Lenslet shapes the wave-optics model accepts.
+LENSLET_SHAPES = ("square",)
+
+
+class FNumberMismatchWarning(UserWarning):
+    """The lenslets' f-number does not match the objective's image-side f-number."""
+
+
+def sparrow_limit_um(wavelength_um: float, na: float, magnification: float) -> float:
+    """Sparrow resolution limit at the native image plane, ``0.47 lambda M / NA`` (um).
+
+    Supplement eq. (20). Multiply by ``1 / magnification`` for the specimen side.
+    """
+    return 0.47 * wavelength_um * magnification / na
+
+
+def levoy_depth_of_field_um(
+    n_angular: float, wavelength_um: float, na: float, index: float
+) -> float:
+    """Depth of field of a light-field microscope, ``(2 + N^2) lambda n / (2 NA^2)`` (um).
+
+    Levoy et al. 2006, as used in the supplement (section C.5) with
+    ``N`` the number of resolvable angular samples per lenslet. The supplement
+    evaluates it with ``index = 1`` (87.64 um for the paper's optics at
+    0.65 um); the physical value for a water-immersion objective uses
+    ``index = 1.33``.
+    """
+    return (2.0 + n_angular**2) * wavelength_um * index / (2.0 * na**2)
+
+
+# (name, unit text, lower bound exclusive, upper bound inclusive)
+_POSITIVE_FIELDS = {
+    "magnification": (0.0, 1000.0),
+    "numerical_aperture": (0.0, 1.7),
+    "medium_index": (0.999, 2.0),
+    "wavelength_um": (0.2, 10.0),
+    "tube_focal_length_mm": (0.0, 10000.0),
+    "lenslet_pitch_um": (0.0, 10000.0),
+    "lenslet_focal_length_um": (0.0, 100000.0),
+    "pixel_size_um": (0.0, 1000.0),
+    "relay_magnification": (0.0, 100.0),
+}
+
+
+@dataclass(frozen=True)
+class Microscope:
+    """A light-field microscope: objective, tube lens, microlens array, camera.
+
+    Parameters
+    ----------
+    magnification : float
+        Objective magnification with its design tube lens (25 for the paper).
+    numerical_aperture : float
+        Objective NA; must be below ``medium_index``.
+    medium_index : float
+        Refractive index of the immersion medium and specimen (1.33 water).
+    wavelength_um : float
+        Emission wavelength in vacuum, micrometres (0.52 for GCaMP/GFP).
+    tube_focal_length_mm : float
+        Tube-lens focal length, millimetres (180).
+    lenslet_pitch_um : float
+        Microlens pitch at the native image plane, micrometres (125).
+    lenslet_focal_length_um : float
+        Microlens focal length, micrometres (1250, i.e. f/10).
+    lenslet_shape : str
+        ``"square"`` (100 % fill factor, the paper's array). Circular lenslets
+        are not modelled yet.
+    pixel_size_um : float
+        Camera pixel pitch, micrometres (6.5).
+    sensor_shape_px : tuple of int
+        Camera (rows, cols) in pixels ((2048, 2048)).
+    relay_magnification : float
+        Magnification of the relay between the lenslets' back focal plane and
+        the camera (1 when the camera sits at that plane).
+
+    Raises
+    ------
+    OpticsError
+        For impossible optics (NA not below the medium index), non-positive
+        lengths, a wavelength that looks like nanometres, an unknown lenslet
+        shape or a sensor shape that is not two positive integers.
+    """
+
+    magnification: float = 25.0
+    numerical_aperture: float = 1.0
+    medium_index: float = 1.33
+    wavelength_um: float = 0.52
+    tube_focal_length_mm: float = 180.0
+    lenslet_pitch_um: float = 125.0
+    lenslet_focal_length_um: float = 1250.0
+    lenslet_shape: str = "square"
+    pixel_size_um: float = 6.5
+    sensor_shape_px: tuple[int, int] = field(default=(2048, 2048))
+    relay_magnification: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in _POSITIVE_FIELDS.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise OpticsError(f"{name} must be a number, got {value!r}")
+            value = float(value)
+            if not math.isfinite(value):
+                raise OpticsError(f"{name} must be finite, got {value}")
+            object.__setattr__(self, name, value)
+            if name == "wavelength_um" and value > hi:
+                raise OpticsError(
+                    f"wavelength_um = {value:g} looks like nanometres; give the wavelength "
+                    f"in micrometres (accepted range {lo:g} to {hi:g}, e.g. 0.52)"
+                )
+            if not (lo < value <= hi):
+                raise OpticsError(
+                    f"{name} = {value:g} is out of range; it must be in ({lo:g}, {hi:g}]"
+                )
+        if self.numerical_aperture >= self.medium_index:
+            raise OpticsError(
+                f"numerical_aperture = {self.numerical_aperture:g} is not below "
+                f"medium_index = {self.medium_index:g}; NA must be < n (0 < NA < n)"
+            )
+        if self.lenslet_shape not in LENSLET_SHAPES:
+            raise OpticsError(
+                f"lenslet_shape = {self.lenslet_shape!r} is not modelled; accepted: "
+                + ", ".join(repr(s) for s in LENSLET_SHAPES)
+            )
+        shape = self.sensor_shape_px
+        try:
+            shape = tuple(int(s) for s in shape)
+            ok = len(shape) == 2 and all(
+                s > 0 and float(s) == float(t) for s, t in zip(shape, self.sensor_shape_px, strict=True)
+            )
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise OpticsError(
+                f"sensor_shape_px = {self.sensor_shape_px!r} must be two positive integers "
+                "(rows, cols)"
+            )
+        object.__setattr__(self, "sensor_shape_px", shape)
+        if self.pixels_per_lenslet < 3:
+            raise OpticsError(
+                f"only {self.pixels_per_lenslet:.2f} pixels per lenslet "
+                "(lenslet_pitch_um * relay_magnification / pixel_size_um); at least 3 are needed"
+            )
+
+    # ------------------------------------------------------------------ presets, I/O
+    @classmethod
+    def preset(cls, name: str = "song2020") -> Microscope:
+        """Return a built-in instrument by name (``"song2020"``)."""
+        if name not in PRESETS:
+            raise OpticsError(f"unknown preset {name!r}; available: {', '.join(PRESETS)}")
+        text = resources.files("lfmloc").joinpath("presets", f"{name}.toml").read_text()
+        return cls.from_toml_string(text, source=f"preset {name}")
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], source: str = "input") -> Microscope:
+        """Build from a mapping with exactly the field names as keys."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise OpticsError(
+                f"{source}: unknown key(s) {', '.join(unknown)}; accepted keys: {', '.join(names)}"
+            )
+        missing = [n for n in names if n not in values]
+        if missing:
+            raise OpticsError(f"{source}: missing key(s) {', '.join(missing)}")
+        kwargs = dict(values)
+        if isinstance(kwargs["sensor_shape_px"], list):
+            kwargs["sensor_shape_px"] = tuple(kwargs["sensor_shape_px"])
+        return cls(**kwargs)
+
+    @classmethod
+    def from_toml_string(cls, text: str, source: str = "TOML") -> Microscope:
+        """Parse the TOML written by :meth:`to_toml` (a ``[microscope]`` table)."""
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise OpticsError(f"{source}: not valid TOML ({exc})") from None
+        if set(data) != {"microscope"} or not isinstance(data["microscope"], dict):
+            raise OpticsError(f"{source}: expected a single [microscope] table")
+        return cls.from_dict(data["microscope"], source=source)
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> Microscope:
+        """Read a microscope description from a TOML file."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise OpticsError(f"optics file {path} does not exist") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise OpticsError(f"cannot read optics file {path}: {exc}") from None
+        return cls.from_toml_string(text, source=str(path))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The parameters as a plain dict (the TOML keys)."""
+        d = dataclasses.asdict(self)
+        d["sensor_shape_px"] = list(self.sensor_shape_px)
+        return d
+
+    def to_toml(self) -> str:
+        """Serialise as TOML text; :meth:`from_toml_string` reads it back exactly."""
+        lines = ["[microscope]"]
+        for key, value in self.to_dict().items():
+            if isinstance(value, str):
+                lines.append(f'{key} = "{value}"')
+            elif isinstance(value, list):
+                lines.append(f"{key} = [{', '.join(str(int(v)) for v in value)}]")
+            else:
+                lines.append(f"{key} = {float(value)!r}")
+        return "\n".join(lines) + "\n"
+
+    def replace(self, **changes: Any) -> Microscope:
+        """A copy with some parameters changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    # ------------------------------------------------------------------ derived numbers
+    @property
+    def objective_focal_length_mm(self) -> float:
+        """Objective focal length ``f_tl / M`` (7.2 mm for the paper)."""
+        return self.tube_focal_length_mm / self.magnification
+
+    @property
+    def aperture_half_angle_rad(self) -> float:
+        """Half-angle of the collected cone in the medium, ``asin(NA / n)``."""
+        return math.asin(self.numerical_aperture / self.medium_index)
+
+    @property
+    def image_side_na(self) -> float:
+        """NA of the cone converging on the native image plane, ``NA / M``."""
+        return self.numerical_aperture / self.magnification
+
+    @property
+    def collection_efficiency(self) -> float:
+        """Fraction of an isotropic emitter's photons inside the objective's cone.
+
+        ``(1 - cos alpha) / 2``; the wave-optics patterns of :mod:`lfmloc.psf`
+        sum to this number for a source whose light falls on the sensor.
+        """
+        return (1.0 - math.cos(self.aperture_half_angle_rad)) / 2.0
+
+    @property
+    def lenslet_pitch_specimen_um(self) -> float:
+        """Lenslet pitch referred to the specimen, ``d / M`` (5 um)."""
+        return self.lenslet_pitch_um / self.magnification
+
+    @property
+    def total_magnification(self) -> float:
+        """Specimen-to-camera magnification (objective times relay)."""
+        return self.magnification * self.relay_magnification
+
+    @property
+    def pixel_size_specimen_um(self) -> float:
+        """Camera pixel referred to the specimen (um)."""
+        return self.pixel_size_um / self.total_magnification
+
+    @property
+    def pixels_per_lenslet(self) -> float:
+        """Camera pixels per lenslet pitch, ``d * relay / pixel`` (19.23; not an integer)."""
+        return self.lenslet_pitch_um * self.relay_magnification / self.pixel_size_um
+
+    @property
+    def rectified_pixels_per_lenslet(self) -> int:
+        """The odd integer nearest :attr:`pixels_per_lenslet` (19), used after rectification."""
+        n = self.pixels_per_lenslet
+        lo = int(math.floor(n))
+        lo = lo if lo % 2 == 1 else lo - 1
+        return lo if n - lo <= lo + 2 - n else lo + 2
+
+    def sparrow_limit_um(self, wavelength_um: float | None = None) -> float:
+        """Sparrow limit at the native image plane (um); 7.64 um at 0.65 um."""
+        wl = self.wavelength_um if wavelength_um is None else wavelength_um
+        return sparrow_limit_um(wl, self.numerical_aperture, self.magnification)
+
+    def angular_samples_per_lenslet(self, wavelength_um: float | None = None) -> float:
+        """Resolvable angular samples across a lenslet, ``d / R_sparrow`` (16.37 at 0.65 um)."""
+        return self.lenslet_pitch_um / self.sparrow_limit_um(wavelength_um)
+
+    def depth_of_field_um(
+        self, wavelength_um: float | None = None, index: float | None = None
+    ) -> float:
+        """Depth of field ``(2 + N^2) lambda n / (2 NA^2)`` (um).
+
+        ``index`` defaults to the medium index; the supplement uses 1.
+        """
+        wl = self.wavelength_um if wavelength_um is None else wavelength_um
+        n = self.medium_index if index is None else index
+        return levoy_depth_of_field_um(
+            self.angular_samples_per_lenslet(wl), wl, self.numerical_aperture, n
+        )
+
+    @property
+    def sensor_size_um(self) -> tuple[float, float]:
+        """Camera (height, width) in micrometres."""
+        r, c = self.sensor_shape_px
+        return (r * self.pixel_size_um, c * self.pixel_size_um)
+
+    @property
+    def field_of_view_um(self) -> tuple[float, float]:
+        """Field of view at the specimen, (height, width) in um (532.48 for the paper)."""
+        h, w = self.sensor_size_um
+        return (h / self.total_magnification, w / self.total_magnification)
+
+    @property
+    def lenslets_across(self) -> tuple[int, int]:
+        """Whole lenslets across the sensor, (rows, cols) (106 x 106)."""
+        h, w = self.sensor_size_um
+        p = self.lenslet_pitch_um * self.relay_magnification
+        return (int(math.floor(h / p + 1e-9)), int(math.floor(w / p + 1e-9)))
+
+    @property
+    def angular_range_rad(self) -> float:
+        """Angular range recorded behind one lenslet, ``2 atan(d / (2 f_ML))`` (0.0999 rad).
+
+        The supplement quotes the paraxial ``d / f_ML = 0.1 rad = 5.73 deg``.
+        """
+        return 2.0 * math.atan(self.lenslet_pitch_um / (2.0 * self.lenslet_focal_length_um))
+
+    @property
+    def angular_step_rad(self) -> float:
+        """Image-side ray angle per camera pixel behind a lenslet, ``pixel / (relay f_ML)``.
+
+        The supplement's ``0.1 / 19.2 rad = 0.2984 deg`` (it prints 0.2986).
+        """
+        return self.pixel_size_um / (self.relay_magnification * self.lenslet_focal_length_um)
+
+    @property
+    def lenslet_f_number(self) -> float:
+        """Microlens f-number ``f_ML / d`` (10)."""
+        return self.lenslet_focal_length_um / self.lenslet_pitch_um
+
+    @property
+    def objective_image_f_number(self) -> float:
+        """Image-side f-number of the objective, ``M / (2 NA)`` (12.5)."""
+        return 1.0 / (2.0 * self.image_side_na)
+
+    @property
+    def micro_image_fill(self) -> float:
+        """Diameter of the pupil's image behind a lenslet over the lenslet pitch.
+
+        ``lenslet_f_number / objective_image_f_number``; 1 when the
+        f-numbers match (micro-images tile the sensor), above 1 when
+        neighbouring micro-images overlap (0.8 for the paper).
+        """
+        return self.lenslet_f_number / self.objective_image_f_number
+
+    def check_f_number(self, low: float = 0.75, high: float = 1.05) -> bool:
+        """Warn (:class:`FNumberMismatchWarning`) when the f-numbers do not match.
+
+        Returns True when :attr:`micro_image_fill` lies in ``[low, high]``.
+        Above ``high`` neighbouring micro-images overlap (angular aliasing);
+        below ``low`` most of each micro-image is dark and pixels are wasted.
+        """
+        fill = self.micro_image_fill
+        if fill > high:
+            warnings.warn(
+                f"lenslet f-number f/{self.lenslet_f_number:.3g} is slower than the objective's "
+                f"image-side f/{self.objective_image_f_number:.3g}: micro-images overlap "
+                f"(fill {fill:.2f}); use lenslets of f-number <= "
+                f"{self.objective_image_f_number:.3g}",
+                FNumberMismatchWarning,
+                stacklevel=2,
+            )
+            return False
+        if fill < low:
+            warnings.warn(
+                f"lenslet f-number f/{self.lenslet_f_number:.3g} is much faster than the "
+                f"objective's image-side f/{self.objective_image_f_number:.3g}: each "
+                f"micro-image fills only {fill:.0%} of its lenslet",
+                FNumberMismatchWarning,
+                stacklevel=2,
+            )
+            return False
+        return True
+
+    def derived_table(self, wavelength_um: float | None = None) -> list[tuple[str, str, str]]:
+        """(quantity, value, unit) rows of the derived numbers, for printing."""
+        wl = self.wavelength_um if wavelength_um is None else wavelength_um
+        fov = self.field_of_view_um
+        sensor = self.sensor_size_um
+        nl = self.lenslets_across
+        rows = [
+            ("wavelength", f"{wl:.4g}", "um"),
+            ("objective focal length", f"{self.objective_focal_length_mm:.4g}", "mm"),
+            ("aperture half-angle", f"{math.degrees(self.aperture_half_angle_rad):.2f}", "deg"),
+            ("image-side NA", f"{self.image_side_na:.4g}", ""),
+            ("collection efficiency (1 - cos a) / 2", f"{self.collection_efficiency:.4f}", ""),
+            ("lenslet pitch at specimen", f"{self.lenslet_pitch_specimen_um:.4g}", "um"),
+            ("pixel at specimen", f"{self.pixel_size_specimen_um:.4g}", "um"),
+            ("pixels per lenslet", f"{self.pixels_per_lenslet:.4f}", "px"),
+            ("rectified pixels per lenslet", f"{self.rectified_pixels_per_lenslet}", "px"),
+            ("Sparrow limit (image side)", f"{self.sparrow_limit_um(wl):.3f}", "um"),
+            ("angular samples per lenslet", f"{self.angular_samples_per_lenslet(wl):.2f}", ""),
+            ("depth of field (n = 1, as the paper)", f"{self.depth_of_field_um(wl, 1.0):.2f}", "um"),
+            ("depth of field (n = medium)", f"{self.depth_of_field_um(wl):.2f}", "um"),
+            ("sensor size", f"{sensor[0] / 1000:.3f} x {sensor[1] / 1000:.3f}", "mm"),
+            ("field of view at specimen", f"{fov[0]:.2f} x {fov[1]:.2f}", "um"),
+            ("lenslets across sensor", f"{nl[0]} x {nl[1]}", ""),
+            ("angular range per lenslet", f"{self.angular_range_rad:.4f}", "rad"),
+            ("angular step per pixel", f"{math.degrees(self.angular_step_rad):.4f}", "deg"),
+            ("lenslet f-number", f"{self.lenslet_f_number:.3g}", ""),
+            ("objective image-side f-number", f"{self.objective_image_f_number:.3g}", ""),
+            ("micro-image fill", f"{self.micro_image_fill:.2f}", ""),
+        ]
+        return rows

@@ -1,0 +1,794 @@
+"""Wave-optics light-field point-spread function (Broxton et al. 2013; Song et al. 2020, suppl. A).
+
+The chain, for a point source at ``(x, y, z)`` in the specimen:
+
+1. Debye field at the native object plane (``z`` is the source's distance
+   from that plane, ``z > 0`` deeper)::
+
+       U(r, z) = C * int_0^alpha sqrt(cos t) J0(k0 n r sin t)
+                       exp(-i k0 n z (1 - cos t)) sin t dt
+
+   (the same integral as ``J0(v sin t / sin a) exp(-i u sin^2(t/2) /
+   (2 sin^2(a/2)))`` with ``v = k0 NA r`` and ``u = 4 k0 n z sin^2(a/2)``),
+   with ``C = sqrt(pi) n / lambda0`` so that the power through the plane is the
+   objective's collection efficiency ``(1 - cos a) / 2`` of a unit-power
+   isotropic emitter. One radial profile per depth, from a fixed
+   Gauss-Legendre rule; the Bessel matrix is shared by all depths.
+2. Native image plane: ``U_i(X) = U(|X / M - s|, z) / M`` (``s`` the source's
+   lateral position; the 1 / M keeps the power). Positions are given in the
+   image frame (see :mod:`lfmloc`), so the optical inversion is not undone.
+3. Square lenslets (100 % fill) at pitch ``d``: ``exp(-i k0 |X - c|^2 / (2 f_ML))``
+   with the vacuum wavenumber (the array is in air).
+4. Fresnel propagation over ``f_ML`` by FFT with the transfer function
+   ``exp(-i pi lambda0 f_ML (fx^2 + fy^2))``, on a grid that samples each
+   lenslet with an odd number of points (``pixels_per_lenslet x oversampling``),
+   Nyquist for the field times the lenslet phase, padded by whole lenslets.
+5. Intensity integrated over each pixel: pattern values are the expected
+   number of photons on each pixel per photon the source emits.
+
+Patterns live on a *lenslet-aligned* grid: ``pixels_per_lenslet`` (odd) pixels
+per lenslet, the centre pixel of every micro-image on its lenslet's centre
+(what an ideal rectification gives). Arrays are indexed ``[row, col]`` = (y, x).
+
+Lenslet-frame coordinates: ``(x, y)`` in um at the specimen, measured from the
+centre of lenslet (0, 0) along the lenslet grid's columns and rows; lenslet
+``(k, l)`` has its centre at ``(x, y) = (l p, k p)`` with ``p = d / M``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.fft
+from scipy.interpolate import CubicSpline
+from scipy.special import j0, roots_legendre
+
+from .errors import InputError
+from .optics import Microscope
+
+__all__ = [
+    "Sampling",
+    "choose_sampling",
+    "gauss_legendre_order",
+    "debye_profile",
+    "footprint_radius_lenslets",
+    "point_pattern",
+    "PatternStack",
+    "pattern_stack",
+    "lattice_offsets_um",
+    "ball_weights",
+    "render_weights",
+    "ball_pattern",
+    "cache_dir",
+]
+
+_CACHE_VERSION = 1
+
+
+# ----------------------------------------------------------------------------- sampling
+@dataclass(frozen=True)
+class Sampling:
+    """How the wave-optics model is discretised.
+
+    Parameters
+    ----------
+    pixels_per_lenslet : int
+        Pixels per lenslet on the lenslet-aligned output grid (odd).
+    oversampling : int
+        Simulation samples per output pixel along each axis (odd for an
+        on-centre sample; even values are allowed for convergence checks).
+    theta_order : int
+        Order of the Gauss-Legendre rule over the aperture angle.
+    radial_step_um : float
+        Spacing of the radial Debye profile at the specimen (um); the profile
+        is interpolated with a cubic spline.
+    margin_lenslets : int
+        Lenslets kept around the geometric footprint (diffraction, spill of
+        light into neighbouring micro-images).
+    pad_lenslets : int
+        Lenslets of padding around the cropped area for the FFT propagation.
+    """
+
+    pixels_per_lenslet: int
+    oversampling: int
+    theta_order: int
+    radial_step_um: float = 0.025
+    margin_lenslets: int = 1
+    pad_lenslets: int = 1
+
+    def __post_init__(self) -> None:
+        if self.pixels_per_lenslet < 3 or self.pixels_per_lenslet % 2 == 0:
+            raise InputError(
+                f"pixels_per_lenslet = {self.pixels_per_lenslet} must be an odd integer >= 3"
+            )
+        if self.oversampling < 1:
+            raise InputError(f"oversampling = {self.oversampling} must be >= 1")
+        if self.theta_order < 8:
+            raise InputError(f"theta_order = {self.theta_order} must be >= 8")
+        if not self.radial_step_um > 0:
+            raise InputError(f"radial_step_um = {self.radial_step_um} must be > 0")
+        if self.margin_lenslets < 0 or self.pad_lenslets < 0:
+            raise InputError("margin_lenslets and pad_lenslets must be >= 0")
+
+    @property
+    def samples_per_lenslet(self) -> int:
+        """Simulation samples across one lenslet."""
+        return self.pixels_per_lenslet * self.oversampling
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _max_field_frequency(optics: Microscope) -> float:
+    """Highest spatial frequency (cycles/um, image side) of the field behind a lenslet."""
+    wl = optics.wavelength_um
+    f_field = optics.image_side_na / wl
+    f_lens = (optics.lenslet_pitch_um / 2.0) / (wl * optics.lenslet_focal_length_um)
+    return f_field + f_lens
+
+
+def gauss_legendre_order(optics: Microscope, max_depth_um: float, max_radius_um: float) -> int:
+    """Gauss-Legendre order that resolves the Debye integrand up to ``|z|``, ``r``.
+
+    The integrand's phase runs through ``k0 n |z| (1 - cos a)`` radians and the
+    Bessel factor through ``k0 NA r``; the rule takes about 0.6 nodes per
+    radian of the sum plus 48, which :func:`tests.test_psf` checks against
+    adaptive quadrature to 1e-6 relative.
+    """
+    k0 = 2 * math.pi / optics.wavelength_um
+    alpha = optics.aperture_half_angle_rad
+    phase = k0 * (
+        optics.medium_index * abs(max_depth_um) * (1 - math.cos(alpha))
+        + optics.numerical_aperture * max_radius_um
+    )
+    return int(math.ceil(0.6 * phase + 48))
+
+
+def footprint_radius_lenslets(optics: Microscope, z_um: float | np.ndarray) -> np.ndarray:
+    """Geometric radius of a point source's light on the lenslet array, in lenslets.
+
+    ``|z| tan(alpha) / (d / M)``: the cone of half-angle ``alpha`` cut by the
+    native object plane, imaged onto the lenslets.
+    """
+    return np.abs(z_um) * math.tan(optics.aperture_half_angle_rad) / optics.lenslet_pitch_specimen_um
+
+
+def _crop_radius_lenslets(optics: Microscope, z_um: float, sampling: Sampling) -> int:
+    airy = 3.0 * optics.wavelength_um / optics.numerical_aperture / optics.lenslet_pitch_specimen_um
+    r = float(footprint_radius_lenslets(optics, z_um)) + 0.5 + airy
+    return int(math.ceil(r)) + sampling.margin_lenslets
+
+
+def choose_sampling(
+    optics: Microscope,
+    max_depth_um: float = 120.0,
+    *,
+    pixels_per_lenslet: int | None = None,
+    oversampling: int | None = None,
+    theta_order: int | None = None,
+    radial_step_um: float = 0.025,
+    margin_lenslets: int = 1,
+    pad_lenslets: int = 1,
+) -> Sampling:
+    """Choose the discretisation from the optics; any part can be overridden.
+
+    The oversampling is the smallest odd factor for which the simulation grid
+    samples the field behind a lenslet at Nyquist: its highest frequency is
+    the objective's image-side band ``NA / (M lambda)`` plus the lenslet
+    phase's local frequency at the lenslet edge ``d / (2 lambda f_ML)``
+    (3 for the paper's optics). The Gauss-Legendre order is chosen for the
+    largest depth and radius the patterns reach up to ``max_depth_um``.
+    """
+    n_px = optics.rectified_pixels_per_lenslet if pixels_per_lenslet is None else pixels_per_lenslet
+    if oversampling is None:
+        need = optics.lenslet_pitch_um * 2.0 * _max_field_frequency(optics) / n_px
+        oversampling = int(math.ceil(need - 1e-9))
+        if oversampling % 2 == 0:
+            oversampling += 1
+    provisional = Sampling(n_px, oversampling, 64, radial_step_um, margin_lenslets, pad_lenslets)
+    if theta_order is None:
+        rl = _crop_radius_lenslets(optics, max_depth_um, provisional) + pad_lenslets + 1
+        r_max = math.sqrt(2.0) * rl * optics.lenslet_pitch_specimen_um + 2.0
+        theta_order = gauss_legendre_order(optics, max_depth_um, r_max)
+    return Sampling(n_px, oversampling, theta_order, radial_step_um, margin_lenslets, pad_lenslets)
+
+
+# ----------------------------------------------------------------------------- Debye field
+def _theta_rule(optics: Microscope, order: int) -> tuple[np.ndarray, np.ndarray]:
+    x, w = roots_legendre(order)
+    alpha = optics.aperture_half_angle_rad
+    theta = 0.5 * alpha * (x + 1.0)
+    return theta, 0.5 * alpha * w
+
+
+def _debye_norm(optics: Microscope) -> float:
+    return math.sqrt(math.pi) * optics.medium_index / optics.wavelength_um
+
+
+class _DebyeEngine:
+    """Radial Debye profiles for many depths from one shared Bessel matrix."""
+
+    def __init__(self, optics: Microscope, order: int, r_max_um: float, step_um: float) -> None:
+        self.optics = optics
+        theta, w = _theta_rule(optics, order)
+        k0 = 2 * math.pi / optics.wavelength_um
+        n = optics.medium_index
+        self.radii = np.arange(0.0, r_max_um + 4 * step_um, step_um)
+        self._phase_coef = -k0 * n * (1.0 - np.cos(theta))
+        self._weights = w * np.sqrt(np.cos(theta)) * np.sin(theta) * _debye_norm(optics)
+        self._bessel = j0(np.outer(self.radii, k0 * n * np.sin(theta)))
+
+    def profile(self, z_um: float, r_max_um: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        n_r = len(self.radii)
+        if r_max_um is not None:
+            n_r = min(n_r, int(np.searchsorted(self.radii, r_max_um)) + 4)
+        vec = self._weights * np.exp(1j * self._phase_coef * z_um)
+        return self.radii[:n_r], self._bessel[:n_r] @ vec
+
+
+def debye_profile(
+    optics: Microscope, z_um: float | np.ndarray, r_um: np.ndarray, order: int | None = None
+) -> np.ndarray:
+    """Debye field ``U(r, z)`` at the native object plane (1 / um, complex).
+
+    Parameters
+    ----------
+    optics : Microscope
+    z_um : float or array of shape (n_z,)
+        Source depth(s) relative to the native object plane (um, > 0 deeper).
+    r_um : array of shape (n_r,)
+        Lateral distances from the source (um, specimen side).
+    order : int, optional
+        Gauss-Legendre order; by default :func:`gauss_legendre_order` for the
+        largest ``|z|`` and ``r``.
+
+    Returns
+    -------
+    ndarray, complex128, shape (n_z, n_r) (or (n_r,) for scalar ``z_um``)
+        Normalised so that ``int |U|^2 dA = (1 - cos alpha) / 2``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lfmloc.optics import Microscope
+    >>> from lfmloc.psf import debye_profile
+    >>> scope = Microscope.preset("song2020")
+    >>> u = debye_profile(scope, 0.0, np.array([0.0, 0.3]))
+    >>> bool(abs(u[1]) < abs(u[0]))
+    True
+    """
+    z = np.atleast_1d(np.asarray(z_um, dtype=float))
+    r = np.asarray(r_um, dtype=float)
+    if order is None:
+        order = gauss_legendre_order(optics, float(np.max(np.abs(z))), float(np.max(r, initial=0)))
+    theta, w = _theta_rule(optics, order)
+    k0 = 2 * math.pi / optics.wavelength_um
+    n = optics.medium_index
+    weights = w * np.sqrt(np.cos(theta)) * np.sin(theta) * _debye_norm(optics)
+    bessel = j0(np.outer(r.ravel(), k0 * n * np.sin(theta)))
+    phase = np.exp(-1j * k0 * n * np.outer(z, 1.0 - np.cos(theta)))
+    out = (phase * weights) @ bessel.T
+    out = out.reshape((len(z),) + r.shape)
+    return out[0] if np.ndim(z_um) == 0 else out
+
+
+# ----------------------------------------------------------------------------- propagation
+class _Propagator:
+    """Lenslet phase and Fresnel transfer function on grids of a given size."""
+
+    def __init__(self, optics: Microscope, sampling: Sampling) -> None:
+        self.optics = optics
+        self.sampling = sampling
+        self.spacing_um = optics.lenslet_pitch_um / sampling.samples_per_lenslet
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def axis(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Image-side coordinates, lenslet phase and transfer function for an ``n``-sample axis."""
+        if n not in self._cache:
+            o = self.optics
+            k0 = 2 * math.pi / o.wavelength_um
+            x = (np.arange(n) - (n - 1) / 2.0) * self.spacing_um
+            centre = o.lenslet_pitch_um * np.round(x / o.lenslet_pitch_um)
+            lens = np.exp(-1j * k0 * (x - centre) ** 2 / (2.0 * o.lenslet_focal_length_um))
+            f = scipy.fft.fftfreq(n, d=self.spacing_um)
+            tf = np.exp(-1j * math.pi * o.wavelength_um * o.lenslet_focal_length_um * f**2)
+            self._cache[n] = (x, lens.astype(np.complex128), tf.astype(np.complex128))
+        return self._cache[n]
+
+    def sensor_intensity(
+        self, profile_r: np.ndarray, profile_u: np.ndarray, x_um: float, y_um: float, n_lenslets: int
+    ) -> np.ndarray:
+        """Sensor intensity (photons per emitted photon per sample) on ``n_lenslets`` lenslets.
+
+        The source sits at lenslet-frame ``(x_um, y_um)`` relative to the
+        centre of the middle lenslet of an odd ``n_lenslets`` wide square.
+        """
+        o = self.optics
+        s = self.sampling
+        pad = s.pad_lenslets
+        n = (n_lenslets + 2 * pad) * s.samples_per_lenslet
+        x, lens, tf = self.axis(n)
+        m = o.magnification
+        spline = CubicSpline(profile_r, profile_u)
+        dx = (x / m - x_um) ** 2
+        dy = (x / m - y_um) ** 2
+        r = np.sqrt(dy[:, None] + dx[None, :])
+        if r.max() > profile_r[-1]:
+            raise RuntimeError("radial profile too short for the grid")  # internal invariant
+        field = spline(r) / m
+        field *= lens[:, None]
+        field *= lens[None, :]
+        spec = scipy.fft.fft2(field, workers=-1, overwrite_x=True)
+        spec *= tf[:, None]
+        spec *= tf[None, :]
+        out = scipy.fft.ifft2(spec, workers=-1, overwrite_x=True)
+        c = pad * s.samples_per_lenslet
+        out = out[c : n - c, c : n - c]
+        inten = out.real**2 + out.imag**2
+        inten *= self.spacing_um**2
+        return inten
+
+
+def _bin(image: np.ndarray, factor: int) -> np.ndarray:
+    if factor == 1:
+        return image
+    h, w = image.shape
+    return image.reshape(h // factor, factor, w // factor, factor).sum(axis=(1, 3))
+
+
+# ----------------------------------------------------------------------------- public patterns
+def _levels(sampling: Sampling, level: str) -> int:
+    if level == "pixel":
+        return sampling.oversampling
+    if level == "fine":
+        return 1
+    raise InputError(f"level = {level!r} must be 'pixel' or 'fine'")
+
+
+def point_pattern(
+    optics: Microscope,
+    x_um: float,
+    y_um: float,
+    z_um: float,
+    sampling: Sampling | None = None,
+    *,
+    level: str = "pixel",
+    n_lenslets: int | None = None,
+    centre_lenslet: tuple[int, int] | None = None,
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Sensor-plane pattern of a point source at lenslet-frame ``(x, y, z)`` um.
+
+    Parameters
+    ----------
+    optics : Microscope
+    x_um, y_um : float
+        Lateral position at the specimen in the lenslet frame (um).
+    z_um : float
+        Depth relative to the native object plane (um, > 0 deeper).
+    sampling : Sampling, optional
+        Default :func:`choose_sampling` for this depth.
+    level : {"pixel", "fine"}
+        ``"pixel"``: integrated over pixels of the lenslet-aligned grid
+        (``pixels_per_lenslet`` per lenslet); ``"fine"``: the simulation grid.
+    n_lenslets : int, optional
+        Odd width of the square window in lenslets; default from the
+        geometric footprint at this depth.
+    centre_lenslet : (int, int), optional
+        Lenslet (k, l) at the middle of the window; default the lenslet
+        nearest the source.
+
+    Returns
+    -------
+    pattern : ndarray, float64, shape (n_lenslets * q, n_lenslets * q)
+        Expected photons per pixel per emitted photon (``q`` pixels or
+        samples per lenslet).
+    centre_lenslet : (int, int)
+        Lenslet (k, l) of the window's middle lenslet.
+    """
+    for name, v in (("x_um", x_um), ("y_um", y_um), ("z_um", z_um)):
+        if not np.isfinite(v):
+            raise InputError(f"{name} = {v} must be finite")
+    if sampling is None:
+        sampling = choose_sampling(optics, max(abs(z_um), 1.0))
+    p = optics.lenslet_pitch_specimen_um
+    if centre_lenslet is None:
+        kl = (int(np.round(y_um / p)), int(np.round(x_um / p)))
+    else:
+        kl = (int(centre_lenslet[0]), int(centre_lenslet[1]))
+    dy, dx = y_um - kl[0] * p, x_um - kl[1] * p
+    if n_lenslets is None:
+        extra = int(math.ceil(max(abs(dx), abs(dy)) / p))
+        n_lenslets = 2 * (_crop_radius_lenslets(optics, z_um, sampling) + extra) + 1
+    if n_lenslets % 2 == 0:
+        raise InputError(f"n_lenslets = {n_lenslets} must be odd")
+    half = (n_lenslets + 2 * sampling.pad_lenslets) / 2.0
+    r_max = math.sqrt(2.0) * half * p + abs(dx) + abs(dy) + 1.0
+    order = max(sampling.theta_order, gauss_legendre_order(optics, z_um, r_max))
+    engine = _DebyeEngine(optics, order, r_max, sampling.radial_step_um)
+    r, u = engine.profile(z_um)
+    prop = _Propagator(optics, sampling)
+    inten = prop.sensor_intensity(r, u, dx, dy, n_lenslets)
+    return _bin(inten, _levels(sampling, level)), kl
+
+
+def lattice_offsets_um(optics: Microscope, n_offsets: int) -> np.ndarray:
+    """Sub-lenslet source offsets (um at the specimen), ``n_offsets`` evenly inside a lenslet.
+
+    Symmetric about the lenslet centre: ``(a - (n - 1) / 2) p / n`` for
+    ``a = 0 .. n - 1`` (for 5: -2, -1, 0, 1, 2 um with the paper's optics).
+    """
+    if n_offsets < 1:
+        raise InputError(f"n_offsets = {n_offsets} must be >= 1")
+    p = optics.lenslet_pitch_specimen_um
+    return (np.arange(n_offsets) - (n_offsets - 1) / 2.0) * p / n_offsets
+
+
+@dataclass
+class PatternStack:
+    """Patterns of point sources over depths and sub-lenslet offsets.
+
+    ``pattern(m, a, b)`` is the pattern of a source at depth ``depths_um[m]``,
+    ``y = offsets_um[a]``, ``x = offsets_um[b]`` from the centre of the middle
+    lenslet of its window (``2 radius_lenslets[m] + 1`` lenslets square).
+    Only the patterns not related by the square lenslet's mirror and diagonal
+    symmetries are stored; the others are views (flips, transposes).
+    """
+
+    optics: Microscope
+    sampling: Sampling
+    level: str
+    depths_um: np.ndarray
+    offsets_um: np.ndarray
+    radius_lenslets: np.ndarray
+    unique: list[np.ndarray]  # per depth: (n_unique, H, W) float32
+
+    @property
+    def samples_per_lenslet(self) -> int:
+        return self.sampling.pixels_per_lenslet * (
+            1 if self.level == "pixel" else self.sampling.oversampling
+        )
+
+    def pattern(self, m: int, a: int, b: int) -> np.ndarray:
+        """Pattern for depth index ``m``, row-offset index ``a``, column-offset index ``b``."""
+        n = len(self.offsets_um)
+        c = (n - 1) / 2.0
+        ua, ub = abs(a - c), abs(b - c)
+        swap = ua > ub
+        if swap:
+            ua, ub = ub, ua
+        idx = _unique_index(n).get((ua, ub))
+        arr = self.unique[m][idx]
+        if swap:
+            arr = arr.T
+        if a < c:
+            arr = arr[::-1, :]
+        if b < c:
+            arr = arr[:, ::-1]
+        return arr
+
+    def depth_index(self, z_um: float) -> int:
+        m = int(np.argmin(np.abs(self.depths_um - z_um)))
+        if abs(self.depths_um[m] - z_um) > 1e-6:
+            raise InputError(f"depth {z_um} um is not in this pattern stack")
+        return m
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(u.nbytes for u in self.unique))
+
+
+def _unique_pairs(n: int) -> list[tuple[float, float]]:
+    c = (n - 1) / 2.0
+    vals = sorted({abs(a - c) for a in range(n)})
+    return [(u, v) for i, u in enumerate(vals) for v in vals[i:]]
+
+
+def _unique_index(n: int) -> dict[tuple[float, float], int]:
+    return {p: i for i, p in enumerate(_unique_pairs(n))}
+
+
+# ----------------------------------------------------------------------------- cache
+def cache_dir() -> Path:
+    """Directory of the on-disk pattern cache.
+
+    ``$LFMLOC_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/lfmloc`` or
+    ``~/.cache/lfmloc``.
+    """
+    env = os.environ.get("LFMLOC_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "lfmloc"
+
+
+def _depth_key(optics: Microscope, sampling: Sampling, level: str, n_offsets: int, z: float) -> str:
+    payload = {
+        "version": _CACHE_VERSION,
+        "optics": optics.to_dict(),
+        "sampling": sampling.to_dict(),
+        "level": level,
+        "n_offsets": n_offsets,
+        "z_um": round(float(z), 6),
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def _cache_load(path: Path, key: str, n_unique: int, side: int) -> np.ndarray | None:
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            if str(f["key"]) != key:
+                return None
+            arr = f["patterns"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    if (
+        arr.dtype != np.float32
+        or arr.shape != (n_unique, side, side)
+        or not np.all(np.isfinite(arr))
+        or arr.min() < 0
+    ):
+        return None
+    return arr
+
+
+def _cache_save(path: Path, key: str, arr: np.ndarray) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, key=np.array(key), patterns=arr)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only or full cache only costs speed
+
+
+def pattern_stack(
+    optics: Microscope,
+    depths_um: np.ndarray,
+    n_offsets: int = 5,
+    sampling: Sampling | None = None,
+    *,
+    level: str = "pixel",
+    cache: bool = True,
+    progress: bool = False,
+) -> PatternStack:
+    """Point-source patterns over depths and a grid of sub-lenslet offsets.
+
+    The Debye profile is computed once per depth from one shared Bessel
+    matrix; offsets related by the square lenslet's symmetries are computed
+    once; each depth is cropped to its geometric footprint. Results are cached
+    on disk per depth (:func:`cache_dir`), keyed by a hash of the optics, the
+    sampling, the level and the offsets; an unreadable or mismatched entry is
+    recomputed.
+
+    Parameters
+    ----------
+    optics : Microscope
+    depths_um : array of shape (n_z,)
+        Depths relative to the native object plane (um).
+    n_offsets : int
+        Offsets per lateral axis inside a lenslet (:func:`lattice_offsets_um`).
+    sampling : Sampling, optional
+        Default :func:`choose_sampling` for the largest depth.
+    level : {"pixel", "fine"}
+        Integrate over output pixels, or keep the simulation grid.
+    cache : bool
+        Read and write the on-disk cache.
+    progress : bool
+        Show a progress bar.
+
+    Returns
+    -------
+    PatternStack
+    """
+    depths = np.asarray(depths_um, dtype=float).ravel()
+    if depths.size == 0 or not np.all(np.isfinite(depths)):
+        raise InputError("depths_um must be a non-empty array of finite depths (um)")
+    if sampling is None:
+        sampling = choose_sampling(optics, float(np.max(np.abs(depths))))
+    binf = _levels(sampling, level)
+    offsets = lattice_offsets_um(optics, n_offsets)
+    pairs = _unique_pairs(n_offsets)
+    c = (n_offsets - 1) / 2.0
+    step = optics.lenslet_pitch_specimen_um / n_offsets
+    q = sampling.samples_per_lenslet // binf
+    radii = np.array([_crop_radius_lenslets(optics, z, sampling) for z in depths], dtype=int)
+    p = optics.lenslet_pitch_specimen_um
+    half_max = (2 * radii.max() + 1 + 2 * sampling.pad_lenslets) / 2.0
+    r_max = math.sqrt(2.0) * (half_max * p + p / 2.0) + 1.0
+    engine: _DebyeEngine | None = None
+    prop = _Propagator(optics, sampling)
+    unique: list[np.ndarray] = []
+    iterator = range(len(depths))
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="light-field patterns", unit="depth")
+    for m in iterator:
+        z = float(depths[m])
+        nl = 2 * int(radii[m]) + 1
+        side = nl * q
+        key = _depth_key(optics, sampling, level, n_offsets, z)
+        path = cache_dir() / "psf" / f"{key}.npz"
+        arr = _cache_load(path, key, len(pairs), side) if cache else None
+        if arr is None:
+            if engine is None:
+                order = max(sampling.theta_order, gauss_legendre_order(optics, depths.max(), r_max))
+                engine = _DebyeEngine(optics, order, r_max, sampling.radial_step_um)
+            half = (nl + 2 * sampling.pad_lenslets) / 2.0
+            r, u = engine.profile(z, math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)
+            arr = np.empty((len(pairs), side, side), dtype=np.float32)
+            for i, (ua, ub) in enumerate(pairs):
+                inten = prop.sensor_intensity(r, u, ub * step, ua * step, nl)
+                arr[i] = _bin(inten, binf)
+            if cache:
+                _cache_save(path, key, arr)
+        unique.append(arr)
+    del c
+    return PatternStack(optics, sampling, level, depths, offsets, radii, unique)
+
+
+# ----------------------------------------------------------------------------- extended sources
+def ball_weights(
+    stack: PatternStack, x_um: float, y_um: float, z_um: float, radius_um: float
+) -> list[tuple[int, int, int, int, int, float]]:
+    """Anti-aliased weights of a uniform ball on the stack's source lattice.
+
+    The lattice has the stack's depths and ``n_offsets`` points per lenslet
+    along x and y. Each lattice point gets the fraction of its cell inside
+    the ball (a linear ramp one cell wide across the surface), so the ball's
+    centroid and volume move continuously with its position and radius. A
+    radius of 0 gives a point source, spread over the nearest lattice points
+    by trilinear weights.
+
+    Returns
+    -------
+    list of (m, a, b, k, l, w)
+        Depth index, row and column offset indices, lenslet (k, l) the
+        lattice point lies in, and weight; the weights sum to 1.
+    """
+    if radius_um < 0 or not np.isfinite(radius_um):
+        raise InputError(f"radius_um = {radius_um} must be finite and >= 0")
+    depths = stack.depths_um
+    n = len(stack.offsets_um)
+    p = stack.optics.lenslet_pitch_specimen_um
+    h = p / n
+    dz = float(np.median(np.diff(depths))) if len(depths) > 1 else 1.0
+    # lattice coordinates: x = (L * n + b') * h where b' in 0..n-1 maps to offsets
+    c = (n - 1) / 2.0
+
+    def lattice_range(centre: float, reach: float) -> np.ndarray:
+        lo = math.floor((centre - reach) / h + c) - 1
+        hi = math.ceil((centre + reach) / h + c) + 1
+        return np.arange(lo, hi + 1)
+
+    if radius_um == 0:
+        gx = (x_um / h) + c
+        gy = (y_um / h) + c
+        mz = np.interp(z_um, depths, np.arange(len(depths)))
+        ix0, iy0, iz0 = math.floor(gx), math.floor(gy), math.floor(mz)
+        fx, fy, fz = gx - ix0, gy - iy0, mz - iz0
+        pts = []
+        for ddz, wz in ((0, 1 - fz), (1, fz)):
+            for ddy, wy in ((0, 1 - fy), (1, fy)):
+                for ddx, wx in ((0, 1 - fx), (1, fx)):
+                    w = wz * wy * wx
+                    if w > 0:
+                        pts.append((iz0 + ddz, iy0 + ddy, ix0 + ddx, w))
+        out = []
+        for iz, iy, ix, w in pts:
+            if not 0 <= iz < len(depths):
+                raise InputError(f"depth {z_um} um is outside the pattern stack's depths")
+            out.append((iz, iy % n, ix % n, iy // n, ix // n, w))
+        return out
+
+    gx = lattice_range(x_um, radius_um)
+    gy = lattice_range(y_um, radius_um)
+    ms = np.nonzero(np.abs(depths - z_um) <= radius_um + dz)[0]
+    if len(ms) == 0 or z_um - radius_um < depths[0] - dz / 2 or z_um + radius_um > depths[-1] + dz / 2:
+        raise InputError(
+            f"ball at z = {z_um} um with radius {radius_um} um reaches outside the stack's "
+            f"depths [{depths[0]}, {depths[-1]}] um"
+        )
+    xs = (gx - c) * h
+    ys = (gy - c) * h
+    # ramp width: the lattice cell's extent in the radial direction (~ its diagonal / 2)
+    width = max(h, dz)
+    out = []
+    total = 0.0
+    for m in ms:
+        dzz = depths[m] - z_um
+        d = np.sqrt((ys[:, None] - y_um) ** 2 + (xs[None, :] - x_um) ** 2 + dzz**2)
+        w = np.clip(0.5 + (radius_um - d) / width, 0.0, 1.0)
+        iy, ix = np.nonzero(w > 0)
+        for a_, b_ in zip(iy, ix, strict=True):
+            ly, lx = int(gy[a_]), int(gx[b_])
+            out.append((int(m), ly % n, lx % n, ly // n, lx // n, float(w[a_, b_])))
+            total += float(w[a_, b_])
+    if total <= 0:
+        raise InputError(f"radius_um = {radius_um} is too small for the stack's lattice")
+    return [(m, a, b, k, l, w / total) for (m, a, b, k, l, w) in out]
+
+
+def render_weights(
+    stack: PatternStack,
+    weights: list[tuple[int, int, int, int, int, float]],
+    image: np.ndarray,
+    origin_lenslet: tuple[int, int] = (0, 0),
+    scale: float = 1.0,
+) -> None:
+    """Add ``scale * sum w pattern(m, a, b)`` placed at lenslets ``(k, l)`` into ``image``.
+
+    ``image`` is a lenslet-aligned array at the stack's level
+    (``samples_per_lenslet`` per lenslet) whose lenslet (0, 0) block is
+    lenslet ``origin_lenslet`` of the frame the weights refer to. Parts
+    outside ``image`` are dropped.
+    """
+    q = stack.samples_per_lenslet
+    h, w = image.shape
+    for m, a, b, k, l, wt in weights:
+        pat = stack.pattern(m, a, b)
+        r = int(stack.radius_lenslets[m])
+        top = (k - origin_lenslet[0] - r) * q
+        left = (l - origin_lenslet[1] - r) * q
+        ph, pw = pat.shape
+        r0, c0 = max(top, 0), max(left, 0)
+        r1, c1 = min(top + ph, h), min(left + pw, w)
+        if r1 <= r0 or c1 <= c0:
+            continue
+        image[r0:r1, c0:c1] += (scale * wt) * pat[r0 - top : r1 - top, c0 - left : c1 - left]
+
+
+def ball_pattern(
+    stack: PatternStack,
+    x_um: float,
+    y_um: float,
+    z_um: float,
+    radius_um: float = 5.0,
+    n_lenslets: int | None = None,
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Pattern of a uniform ball (incoherent sum of point sources filling it).
+
+    Parameters
+    ----------
+    stack : PatternStack
+        Point patterns whose depths cover ``z +- radius`` (1 um steps and 5
+        offsets per lenslet for the paper's optics converge to about 1 %).
+    x_um, y_um, z_um : float
+        Centre, lenslet frame (um).
+    radius_um : float
+        Ball radius (um); 0 gives a point source interpolated on the lattice.
+    n_lenslets : int, optional
+        Odd window width; default the largest pattern's window plus the ball.
+
+    Returns
+    -------
+    pattern : ndarray, float64
+        Photons per pixel per emitted photon, window centred on lenslet
+        ``centre_lenslet``; sums to the collection efficiency when the window
+        holds all the light.
+    centre_lenslet : (int, int)
+    """
+    weights = ball_weights(stack, x_um, y_um, z_um, radius_um)
+    p = stack.optics.lenslet_pitch_specimen_um
+    kl = (int(np.round(y_um / p)), int(np.round(x_um / p)))
+    if n_lenslets is None:
+        reach = max(
+            int(stack.radius_lenslets[m]) + max(abs(k - kl[0]), abs(l - kl[1]))
+            for m, _a, _b, k, l, _w in weights
+        )
+        n_lenslets = 2 * reach + 1
+    q = stack.samples_per_lenslet
+    image = np.zeros((n_lenslets * q, n_lenslets * q))
+    half = n_lenslets // 2
+    render_weights(stack, weights, image, (kl[0] - half, kl[1] - half))
+    return image, kl

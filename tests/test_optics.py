@@ -1,0 +1,102 @@
+"""The instrument model: the supplement's printed numbers, validation, TOML round trip."""
+
+import math
+import warnings
+
+import pytest
+
+from lfmloc.errors import OpticsError
+from lfmloc.optics import FNumberMismatchWarning, Microscope, levoy_depth_of_field_um
+
+
+def test_supplement_numbers_at_650nm(scope):
+    # Supplement B and C.5, evaluated at lambda = 0.65 um as the supplement does.
+    wl = 0.65
+    assert round(scope.sparrow_limit_um(wl), 2) == 7.64
+    # The supplement divides by its rounded 7.64 um: 125 / 7.64 = 16.36; unrounded 16.37.
+    assert round(scope.lenslet_pitch_um / round(scope.sparrow_limit_um(wl), 2), 2) == 16.36
+    assert abs(scope.angular_samples_per_lenslet(wl) - 16.36) < 0.01
+    # DOF with n = 1 and the supplement's N = 16.36: 87.64 um.
+    assert round(levoy_depth_of_field_um(16.36, wl, 1.0, 1.0), 2) == 87.64
+    assert abs(scope.depth_of_field_um(wl, index=1.0) - 87.64) < 0.1
+    assert scope.lenslet_pitch_specimen_um == pytest.approx(5.0, abs=1e-12)
+    assert round(scope.pixels_per_lenslet, 1) == 19.2
+    assert scope.rectified_pixels_per_lenslet == 19
+    assert round(scope.sensor_size_um[0] / 1000, 2) == 13.31
+    assert round(scope.field_of_view_um[0], 2) == 532.48
+    assert scope.lenslets_across == (106, 106)
+    assert round(scope.lenslet_pitch_um / scope.lenslet_focal_length_um, 4) == 0.1
+    assert round(math.degrees(scope.angular_range_rad), 2) == 5.72  # exact 2 atan(d / 2f)
+    assert round(math.degrees(scope.lenslet_pitch_um / scope.lenslet_focal_length_um), 2) == 5.73
+    # 0.1 rad / 19.2 px = 0.2984 deg (the supplement prints 0.2986).
+    assert abs(math.degrees(0.1 / round(scope.pixels_per_lenslet, 1)) - 0.2986) < 3e-4
+    assert scope.objective_focal_length_mm == pytest.approx(7.2)
+    assert scope.image_side_na == pytest.approx(0.04)
+    assert scope.objective_image_f_number == pytest.approx(12.5)
+    assert scope.lenslet_f_number == pytest.approx(10.0)
+
+
+def test_aperture_and_collection(scope):
+    alpha = scope.aperture_half_angle_rad
+    assert math.sin(alpha) * scope.medium_index == pytest.approx(scope.numerical_aperture)
+    # solid-angle fraction of a cone of half-angle alpha
+    assert scope.collection_efficiency == pytest.approx(
+        2 * math.pi * (1 - math.cos(alpha)) / (4 * math.pi)
+    )
+
+
+def test_f_number_check(scope):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert scope.check_f_number()  # the paper's f/10 behind f/12.5 does not warn
+    slow = scope.replace(lenslet_focal_length_um=2000.0)  # f/16: micro-images overlap
+    with pytest.warns(FNumberMismatchWarning, match="overlap"):
+        assert not slow.check_f_number()
+    fast = scope.replace(lenslet_focal_length_um=500.0)
+    with pytest.warns(FNumberMismatchWarning, match="fills only"):
+        assert not fast.check_f_number()
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        ({"numerical_aperture": 1.4}, "numerical_aperture = 1.4 is not below medium_index"),
+        ({"numerical_aperture": 1.33}, "not below medium_index"),
+        ({"wavelength_um": 520.0}, "looks like nanometres"),
+        ({"lenslet_pitch_um": 0.0}, "lenslet_pitch_um = 0 is out of range"),
+        ({"pixel_size_um": -6.5}, "pixel_size_um"),
+        ({"magnification": float("nan")}, "magnification must be finite"),
+        ({"sensor_shape_px": (2048, 0)}, "sensor_shape_px"),
+        ({"sensor_shape_px": (2048.5, 2048)}, "sensor_shape_px"),
+        ({"lenslet_shape": "hexagonal"}, "lenslet_shape"),
+        ({"medium_index": "water"}, "medium_index must be a number"),
+    ],
+)
+def test_bad_optics_one_line_error(scope, changes, match):
+    with pytest.raises(OpticsError, match=match) as exc:
+        scope.replace(**changes)
+    assert "\n" not in str(exc.value)
+
+
+def test_toml_round_trip(scope, tmp_path):
+    path = tmp_path / "scope.toml"
+    path.write_text(scope.to_toml())
+    assert Microscope.from_toml(path) == scope
+    other = scope.replace(numerical_aperture=0.8, sensor_shape_px=(512, 640))
+    assert Microscope.from_toml_string(other.to_toml()) == other
+
+
+def test_toml_errors(scope, tmp_path):
+    text = scope.to_toml()
+    with pytest.raises(OpticsError, match="unknown key.*focal_mm"):
+        Microscope.from_toml_string(text + "focal_mm = 3\n")
+    with pytest.raises(OpticsError, match="missing key.*wavelength_um"):
+        Microscope.from_toml_string(
+            "\n".join(line for line in text.splitlines() if "wavelength" not in line)
+        )
+    with pytest.raises(OpticsError, match="not valid TOML"):
+        Microscope.from_toml_string("[microscope\n")
+    with pytest.raises(OpticsError, match="does not exist"):
+        Microscope.from_toml(tmp_path / "nope.toml")
+    with pytest.raises(OpticsError, match="unknown preset"):
+        Microscope.preset("broxton2013")
