@@ -598,7 +598,6 @@ def pattern_stack(
     binf = _levels(sampling, level)
     offsets = lattice_offsets_um(optics, n_offsets)
     pairs = _unique_pairs(n_offsets)
-    c = (n_offsets - 1) / 2.0
     step = optics.lenslet_pitch_specimen_um / n_offsets
     q = sampling.samples_per_lenslet // binf
     radii = np.array([_crop_radius_lenslets(optics, z, sampling) for z in depths], dtype=int)
@@ -627,24 +626,39 @@ def pattern_stack(
             half = (nl + 2 * sampling.pad_lenslets) / 2.0
             r, u = engine.profile(z, math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)
             arr = np.empty((len(pairs), side, side), dtype=np.float32)
+            pix = None
+            if level == "fine" and cache:
+                q_pix = sampling.pixels_per_lenslet
+                pix = np.empty((len(pairs), nl * q_pix, nl * q_pix), dtype=np.float32)
             for i, (ua, ub) in enumerate(pairs):
                 inten = prop.sensor_intensity(r, u, ub * step, ua * step, nl)
                 arr[i] = _bin(inten, binf)
+                if pix is not None:
+                    pix[i] = _bin(inten, sampling.oversampling)
             if cache:
                 _cache_save(path, key, arr)
+                if pix is not None:  # the pixel level comes for free: keep it too
+                    pkey = _depth_key(optics, sampling, "pixel", n_offsets, z)
+                    _cache_save(cache_dir() / "psf" / f"{pkey}.npz", pkey, pix)
         unique.append(arr)
-    del c
     return PatternStack(optics, sampling, level, depths, offsets, radii, unique)
 
 
 # ----------------------------------------------------------------------------- extended sources
 def ball_weights(
-    stack: PatternStack, x_um: float, y_um: float, z_um: float, radius_um: float
+    optics: Microscope,
+    depths_um: np.ndarray,
+    n_offsets: int,
+    x_um: float,
+    y_um: float,
+    z_um: float,
+    radius_um: float,
 ) -> list[tuple[int, int, int, int, int, float]]:
-    """Anti-aliased weights of a uniform ball on the stack's source lattice.
+    """Anti-aliased weights of a uniform ball on a source lattice.
 
-    The lattice has the stack's depths and ``n_offsets`` points per lenslet
-    along x and y. Each lattice point gets the fraction of its cell inside
+    The lattice has the given (uniformly spaced) depths and ``n_offsets``
+    points per lenslet along x and y (:func:`lattice_offsets_um`), the
+    lattice of a :class:`PatternStack`; positions are lenslet-frame um. Each lattice point gets the fraction of its cell inside
     the ball (a linear ramp one cell wide across the surface), so the ball's
     centroid and volume move continuously with its position and radius. A
     radius of 0 gives a point source, spread over the nearest lattice points
@@ -658,9 +672,9 @@ def ball_weights(
     """
     if radius_um < 0 or not np.isfinite(radius_um):
         raise InputError(f"radius_um = {radius_um} must be finite and >= 0")
-    depths = stack.depths_um
-    n = len(stack.offsets_um)
-    p = stack.optics.lenslet_pitch_specimen_um
+    depths = np.asarray(depths_um, dtype=float)
+    n = int(n_offsets)
+    p = optics.lenslet_pitch_specimen_um
     h = p / n
     dz = float(np.median(np.diff(depths))) if len(depths) > 1 else 1.0
     # lattice coordinates: x = (L * n + b') * h where b' in 0..n-1 maps to offsets
@@ -778,7 +792,9 @@ def ball_pattern(
         holds all the light.
     centre_lenslet : (int, int)
     """
-    weights = ball_weights(stack, x_um, y_um, z_um, radius_um)
+    weights = ball_weights(
+        stack.optics, stack.depths_um, len(stack.offsets_um), x_um, y_um, z_um, radius_um
+    )
     p = stack.optics.lenslet_pitch_specimen_um
     kl = (int(np.round(y_um / p)), int(np.round(x_um / p)))
     if n_lenslets is None:

@@ -1,0 +1,207 @@
+"""Command-line interface: ``lfmloc optics | simulate | demo``.
+
+Errors a user can cause are printed as one line (``lfmloc: error: ...``)
+with exit status 2; nothing a user wrote is overwritten without ``--force``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from . import io as lio
+from .errors import LfmlocError
+from .optics import PRESETS, Microscope
+
+__all__ = ["main"]
+
+
+def _optics_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--preset", choices=PRESETS, default=None, help="built-in instrument (default song2020)")
+    g.add_argument("--optics", metavar="FILE", help="instrument description (TOML)")
+
+
+def _load_optics(args: argparse.Namespace) -> Microscope:
+    if getattr(args, "optics", None):
+        return Microscope.from_toml(args.optics)
+    return Microscope.preset(args.preset or "song2020")
+
+
+def cmd_optics(args: argparse.Namespace) -> int:
+    scope = _load_optics(args)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        scope.check_f_number()
+    rows = scope.derived_table(args.wavelength_um)
+    width = max(len(r[0]) for r in rows)
+    print(f"# {args.optics or ('preset ' + (args.preset or 'song2020'))}")
+    for name, value, unit in rows:
+        print(f"{name:<{width}}  {value} {unit}".rstrip())
+    for w in caught:
+        print(f"warning: {w.message}")
+    if args.write:
+        lio.check_writable(args.write, args.force)
+        Path(args.write).write_text(scope.to_toml())
+        print(f"wrote {args.write}")
+    return 0
+
+
+def _simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Path]:
+    from .grid import LensletGrid
+    from .simulate import Camera, Scattering, random_scene, simulate, white_image
+
+    out = Path(args.out)
+    names = {
+        "raw": out / "raw.tif",
+        "white": out / "white.tif",
+        "truth": out / "truth.csv",
+        "grid": out / "grid.json",
+        "sidecar": out / "simulation.json",
+    }
+    for p in names.values():
+        lio.check_writable(p, args.force)
+    shape = (args.sensor_px, args.sensor_px) if args.sensor_px else scope.sensor_shape_px
+    sized = scope.replace(sensor_shape_px=tuple(shape))
+    rng = np.random.default_rng(args.seed)
+    scene = random_scene(
+        sized,
+        rng,
+        args.n_cells,
+        n_beads=args.n_beads,
+        depth_range_um=tuple(args.depth_range),
+        radius_um=args.radius_um,
+        brightness_range=tuple(args.brightness),
+        min_separation_um=args.min_separation_um,
+    )
+    grid = LensletGrid.from_optics(sized, args.rotation_deg, tuple(args.offset_px))
+    camera = None if args.no_noise else Camera()
+    scattering = Scattering(background_photons_per_px=args.background) if args.scattering else None
+    t0 = time.perf_counter()
+    result = simulate(
+        scope, scene, rng, grid=grid, sensor_shape_px=tuple(shape), camera=camera,
+        scattering=scattering, progress=not args.quiet,
+    )
+    white = white_image(scope, grid, rng, sensor_shape_px=tuple(shape), camera=camera)
+    elapsed = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    lio.write_tiff(names["raw"], result.raw, scope.pixel_size_um, overwrite=args.force)
+    lio.write_tiff(names["white"], white, scope.pixel_size_um, overwrite=args.force)
+    lio.write_table(names["truth"], scene.table(), overwrite=args.force)
+    lio.write_json(names["grid"], grid.to_dict(), overwrite=args.force)
+    sidecar = {
+        "lfmloc_version": __version__,
+        "command": "simulate",
+        "seed": args.seed,
+        "optics": sized.to_dict(),
+        "grid": grid.to_dict(),
+        "scene": {
+            "n_cells": args.n_cells,
+            "n_beads": args.n_beads,
+            "depth_range_um": list(args.depth_range),
+            "radius_um": args.radius_um,
+            "brightness_range_photons": list(args.brightness),
+            "min_separation_um": args.min_separation_um,
+        },
+        "noise": not args.no_noise,
+        "simulation": result.parameters,
+        "elapsed_s": round(elapsed, 3),
+        "files": {k: p.name for k, p in names.items() if k != "sidecar"},
+    }
+    lio.write_json(names["sidecar"], sidecar, overwrite=args.force)
+    if not args.quiet:
+        print(f"simulated {len(scene)} sources on a {shape[0]} x {shape[1]} sensor in {elapsed:.1f} s")
+    return names
+
+
+def _simulate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
+    _optics_args(p)
+    p.add_argument("--out", required=not demo, default="demo_output" if demo else None, help="output directory")
+    p.add_argument("--n-cells", type=int, default=20)
+    p.add_argument("--n-beads", type=int, default=0)
+    p.add_argument("--depth-range", type=float, nargs=2, default=[-40.0, 40.0], metavar=("LOW", "HIGH"),
+                   help="depths of the sources (um, > 0 deeper)")
+    p.add_argument("--radius-um", type=float, default=5.0, help="cell radius (um)")
+    p.add_argument("--brightness", type=float, nargs=2, default=[2e4, 1e5], metavar=("LOW", "HIGH"),
+                   help="detected photons per cell")
+    p.add_argument("--min-separation-um", type=float, default=15.0)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--sensor-px", type=int, default=None, help="square sensor of this many pixels")
+    p.add_argument("--rotation-deg", type=float, default=-1.32 if demo else 0.0,
+                   help="rotation of the lenslet grid on the sensor")
+    p.add_argument("--offset-px", type=float, nargs=2, default=[0.31, -0.17] if demo else [0.0, 0.0],
+                   metavar=("ROW", "COL"), help="sub-pixel offset of the central lenslet")
+    p.add_argument("--no-noise", action="store_true", help="write the noise-free expected photons")
+    sc = p.add_mutually_exclusive_group()
+    sc.add_argument("--scattering", dest="scattering", action="store_true", default=demo)
+    sc.add_argument("--no-scattering", dest="scattering", action="store_false")
+    p.add_argument("--background", type=float, default=5.0, help="scattering background, photons per pixel")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    scope = _load_optics(args)
+    names = _simulate_to_dir(args, scope)
+    for k in ("raw", "white", "truth", "grid", "sidecar"):
+        print(f"{k:>8}: {names[k]}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    scope = _load_optics(args)
+    if not args.quiet:
+        print("lfmloc demo: simulating the paper's instrument (song2020), 20 cells at -40..40 um, "
+              "scattering on, seed 1")
+    names = _simulate_to_dir(args, scope)
+    for k in ("raw", "white", "truth", "grid", "sidecar"):
+        print(f"{k:>8}: {names[k]}")
+    print("localization is not implemented yet (see docs/status.md); these files are its input")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="lfmloc", description="3D localization of cells in light-field microscopy."
+    )
+    parser.add_argument("--version", action="version", version=f"lfmloc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("optics", help="print the instrument's derived numbers")
+    _optics_args(p)
+    p.add_argument("--wavelength-um", type=float, default=None, help="evaluate at another wavelength")
+    p.add_argument("--write", metavar="FILE", help="also write the instrument as TOML")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_optics)
+
+    p = sub.add_parser("simulate", help="simulate a raw light-field image, white image and truth")
+    _simulate_args(p)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("demo", help="the main job on the built-in default")
+    _simulate_args(p, demo=True)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except LfmlocError as exc:
+        print(f"lfmloc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lfmloc: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

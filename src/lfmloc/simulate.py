@@ -1,0 +1,511 @@
+"""Simulated light-field data: scenes of cells and beads, raw and white images, noise, scattering.
+
+The raw image is built in two steps.
+
+1. The sources' light on a fine lenslet-aligned grid (the wave-optics
+   simulation grid of :mod:`lfmloc.psf`, ``pixels_per_lenslet x oversampling``
+   samples per lenslet): each ball-shaped cell is the incoherent sum of point
+   sources filling it, placed on the pattern stack's lattice (1 um depth
+   steps, 5 offsets per lenslet) with anti-aliased weights; each bead is a
+   point source computed exactly at its position.
+2. Integration over the real camera pixels: the lenslet grid sits on the
+   sensor with a sub-pixel offset and a rotation and a non-integer pitch
+   (19.23 px), so every camera pixel is integrated with a 3 x 3 Gauss rule on
+   the (bilinearly interpolated) fine grid.
+
+Scattering (optional) has two parts: each cell keeps a ballistic fraction
+``exp(-depth / l_s)`` of its light (``depth`` below the tissue surface); the
+rest, and a smooth random background emitting through the volume, are
+forward-projected with the light-field patterns of lenslet-sized patches, so
+the background carries the lenslet structure. Camera noise: Poisson photon
+noise, Gaussian read noise, an offset, 16-bit clipping.
+
+Brightness is the expected number of detected photons of a cell (ballistic
+plus scattered) when all its light falls on the sensor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.ndimage import gaussian_filter, map_coordinates
+from scipy.signal import fftconvolve
+
+from . import psf
+from .errors import InputError
+from .grid import LensletGrid, specimen_to_sensor_px
+from .optics import Microscope
+
+__all__ = [
+    "Scene",
+    "random_scene",
+    "Camera",
+    "Scattering",
+    "Simulation",
+    "simulate",
+    "white_image",
+]
+
+
+# ----------------------------------------------------------------------------- scenes
+@dataclass(frozen=True)
+class Scene:
+    """Sources in the specimen, sensor frame (um); ``radius_um == 0`` marks a point bead."""
+
+    x_um: np.ndarray
+    y_um: np.ndarray
+    z_um: np.ndarray
+    radius_um: np.ndarray
+    brightness: np.ndarray
+
+    def __post_init__(self) -> None:
+        arrs = [np.atleast_1d(np.asarray(getattr(self, n), dtype=float)) for n in self.columns()]
+        n = len(arrs[0])
+        if any(a.ndim != 1 or len(a) != n for a in arrs):
+            raise InputError("scene columns must be 1-D arrays of the same length")
+        for name, a in zip(self.columns(), arrs, strict=True):
+            if not np.all(np.isfinite(a)):
+                raise InputError(f"scene column {name} has non-finite values")
+            object.__setattr__(self, name, a)
+        if np.any(self.radius_um < 0) or np.any(self.brightness < 0):
+            raise InputError("scene radius_um and brightness must be >= 0")
+
+    @staticmethod
+    def columns() -> tuple[str, ...]:
+        return ("x_um", "y_um", "z_um", "radius_um", "brightness")
+
+    def __len__(self) -> int:
+        return len(self.x_um)
+
+    def table(self) -> dict[str, np.ndarray]:
+        return {c: getattr(self, c) for c in self.columns()}
+
+
+def random_scene(
+    optics: Microscope,
+    rng: np.random.Generator,
+    n_cells: int = 20,
+    *,
+    n_beads: int = 0,
+    depth_range_um: tuple[float, float] = (-40.0, 40.0),
+    radius_um: float = 5.0,
+    brightness_range: tuple[float, float] = (2e4, 1e5),
+    min_separation_um: float = 15.0,
+    margin_um: float = 10.0,
+    sensor_shape_px: tuple[int, int] | None = None,
+) -> Scene:
+    """Cells (balls) and beads at random positions, at least ``min_separation_um`` apart.
+
+    Lateral positions are uniform over the field of view less ``margin_um``;
+    depths uniform in ``depth_range_um``; brightness (detected photons)
+    uniform in ``brightness_range``. Beads have radius 0.
+    """
+    if n_cells < 0 or n_beads < 0:
+        raise InputError("n_cells and n_beads must be >= 0")
+    lo, hi = depth_range_um
+    if not lo <= hi:
+        raise InputError(f"depth_range_um = {depth_range_um} must be (low, high) with low <= high")
+    shape = optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px
+    half = np.array(shape, float) * optics.pixel_size_specimen_um / 2.0 - margin_um
+    if np.any(half <= 0):
+        raise InputError(f"margin_um = {margin_um} leaves no field of view")
+    total = n_cells + n_beads
+    pts = np.empty((0, 3))
+    tries = 0
+    while len(pts) < total:
+        tries += 1
+        if tries > 200 * total + 1000:
+            raise InputError(
+                f"cannot place {total} sources {min_separation_um} um apart in the volume; "
+                "lower the number of cells or the minimum separation"
+            )
+        p = np.array([rng.uniform(-half[1], half[1]), rng.uniform(-half[0], half[0]), rng.uniform(lo, hi)])
+        if len(pts) and np.min(np.linalg.norm(pts - p, axis=1)) < min_separation_um:
+            continue
+        pts = np.vstack([pts, p])
+    radius = np.r_[np.full(n_cells, float(radius_um)), np.zeros(n_beads)]
+    bright = rng.uniform(brightness_range[0], brightness_range[1], size=total)
+    return Scene(pts[:, 0], pts[:, 1], pts[:, 2], radius, bright)
+
+
+# ----------------------------------------------------------------------------- models
+@dataclass(frozen=True)
+class Camera:
+    """An sCMOS camera (ORCA Flash 4-like): offset, read noise, gain, bit depth."""
+
+    offset_adu: float = 100.0
+    read_noise_e: float = 1.6
+    gain_e_per_adu: float = 1.0
+    max_adu: int = 65535
+
+    def record(self, photons: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Poisson photon noise, read noise, gain, offset, clipping: a uint16 frame."""
+        if np.any(photons < 0) or not np.all(np.isfinite(photons)):
+            raise InputError("expected photon counts must be finite and >= 0")
+        electrons = rng.poisson(photons).astype(np.float64)
+        electrons += rng.normal(0.0, self.read_noise_e, size=photons.shape)
+        adu = np.round(electrons / self.gain_e_per_adu + self.offset_adu)
+        return np.clip(adu, 0, self.max_adu).astype(np.uint16)
+
+
+@dataclass(frozen=True)
+class Scattering:
+    """Tissue scattering.
+
+    Parameters
+    ----------
+    scattering_length_um : float
+        ``l_s``: ballistic fraction ``exp(-depth / l_s)`` (100 um, brain tissue).
+    surface_um : float
+        ``z`` of the tissue surface; depth below it is ``z - surface_um``.
+    halo_spread : float
+        Width of a cell's scattered light, as a fraction of its depth below
+        the surface (lateral and axial Gaussian sigma).
+    background_photons_per_px : float
+        Mean detected photons per camera pixel from the random background.
+    correlation_length_um : float
+        Correlation length of the random background emission.
+    slab_um : (float, float) or None
+        Depths of the background emitters; default the scene's depths +- 20 um.
+    slice_step_um : float
+        Spacing of the background's depth slices.
+    """
+
+    scattering_length_um: float = 100.0
+    surface_um: float = -60.0
+    halo_spread: float = 0.25
+    background_photons_per_px: float = 5.0
+    correlation_length_um: float = 25.0
+    slab_um: tuple[float, float] | None = None
+    slice_step_um: float = 5.0
+
+    def ballistic_fraction(self, z_um: np.ndarray) -> np.ndarray:
+        depth = np.clip(np.asarray(z_um, float) - self.surface_um, 0.0, None)
+        return np.exp(-depth / self.scattering_length_um)
+
+
+@dataclass
+class Simulation:
+    """The output of :func:`simulate`."""
+
+    raw: np.ndarray  # uint16 counts (camera) or float32 expected photons (no camera)
+    expected: np.ndarray  # float32 expected photons per pixel, before noise and offset
+    grid: LensletGrid
+    scene: Scene
+    parameters: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- rendering
+_GAUSS3 = (np.array([-math.sqrt(0.15), 0.0, math.sqrt(0.15)]), np.array([5.0, 8.0, 5.0]) / 18.0)
+
+
+class _FineCanvas:
+    """Fine lenslet-aligned image covering every lenslet that touches the sensor."""
+
+    def __init__(self, optics: Microscope, grid: LensletGrid, sampling: psf.Sampling, shape) -> None:
+        self.optics = optics
+        self.grid = grid
+        self.sampling = sampling
+        self.shape = tuple(shape)
+        self.kr, self.lr = grid.lenslet_range(self.shape, whole=False)
+        self.q = sampling.samples_per_lenslet
+        self.image = np.zeros((len(self.kr) * self.q, len(self.lr) * self.q), dtype=np.float32)
+
+    @property
+    def origin(self) -> tuple[int, int]:
+        return (self.kr.start, self.lr.start)
+
+    def add_pixel_level(self, pix: np.ndarray) -> None:
+        """Add a lenslet-aligned pixel-level image (same lenslets), spread evenly over samples."""
+        os_ = self.sampling.oversampling
+        up = np.repeat(np.repeat(pix.astype(np.float32) / os_**2, os_, axis=0), os_, axis=1)
+        self.image += up
+
+    def integrate(self, chunk_rows: int = 128) -> np.ndarray:
+        """Integrate over the camera pixels (3 x 3 Gauss rule, bilinear samples)."""
+        rows, cols = self.shape
+        g, w = _GAUSS3
+        rp, cp = self.grid.pitch_px
+        scale = self.q**2 / (rp * cp)  # fine samples per camera pixel
+        out = np.zeros(self.shape, dtype=np.float64)
+        c = np.arange(cols, dtype=float)
+        for r0 in range(0, rows, chunk_rows):
+            r = np.arange(r0, min(r0 + chunk_rows, rows), dtype=float)
+            acc = np.zeros((len(r), cols))
+            for gi, wi in zip(g, w, strict=True):
+                for gj, wj in zip(g, w, strict=True):
+                    rr, cc = np.meshgrid(r + gi, c + gj, indexing="ij")
+                    k, l = self.grid.sensor_to_lenslet(rr, cc)
+                    fr = (k - self.kr.start) * self.q + (self.q - 1) / 2.0
+                    fc = (l - self.lr.start) * self.q + (self.q - 1) / 2.0
+                    vals = map_coordinates(self.image, [fr, fc], order=1, mode="constant", cval=0.0)
+                    acc += (wi * wj) * vals
+            out[int(r[0]) : int(r[-1]) + 1] = acc * scale
+        return out
+
+
+def _to_lenslet_frame(
+    optics: Microscope, grid: LensletGrid, scene: Scene
+) -> tuple[np.ndarray, np.ndarray]:
+    row, col = specimen_to_sensor_px(optics, scene.x_um, scene.y_um)
+    k, l = grid.sensor_to_lenslet(row, col)
+    p = optics.lenslet_pitch_specimen_um
+    return l * p, k * p
+
+
+def _depth_lattice(zmin: float, zmax: float, step: float) -> np.ndarray:
+    lo = math.floor(zmin / step) - 1
+    hi = math.ceil(zmax / step) + 1
+    return np.arange(lo, hi + 1) * step
+
+
+def _patch_pattern(stack: psf.PatternStack, m: int) -> np.ndarray:
+    """Light field of a uniform lenslet-sized patch at depth ``m`` (mean over offsets)."""
+    n = len(stack.offsets_um)
+    acc = np.zeros_like(stack.pattern(m, 0, 0), dtype=np.float64)
+    for a in range(n):
+        for b in range(n):
+            acc += stack.pattern(m, a, b)
+    return acc / n**2
+
+
+def _project_volume(
+    stack: psf.PatternStack, volume: np.ndarray, reach: int, out_shape_lenslets: tuple[int, int]
+) -> np.ndarray:
+    """Pixel-level light field of emitters on the lenslet lattice.
+
+    ``volume[m, k, l]``: detected photons emitted at depth ``m`` by the patch
+    of lenslet ``(k - reach, l - reach)`` relative to the output's first
+    lenslet. Returns the lenslet-aligned pixel image of the output lenslets.
+    """
+    q = stack.samples_per_lenslet
+    eff = stack.optics.collection_efficiency
+    kk, ll = out_shape_lenslets
+    out = np.zeros((kk, q, ll, q))
+    for m in range(volume.shape[0]):
+        w = volume[m]
+        if not np.any(w):
+            continue
+        pat = _patch_pattern(stack, m) / eff
+        r = int(stack.radius_lenslets[m])
+        nl = 2 * r + 1
+        p4 = pat.reshape(nl, q, nl, q)
+        # keep the emitters that reach the output: w rows [reach - r, reach + kk + r)
+        sub = w[reach - r : reach + kk + r, reach - r : reach + ll + r]
+        conv = fftconvolve(sub[:, None, :, None], p4, mode="valid", axes=(0, 2))
+        out += np.clip(conv, 0.0, None)
+    return out.reshape(kk * q, ll * q)
+
+
+def _background_volume(
+    optics: Microscope,
+    scat: Scattering,
+    rng: np.random.Generator,
+    n_slices: int,
+    n_k: int,
+    n_l: int,
+) -> np.ndarray:
+    p = optics.lenslet_pitch_specimen_um
+    white = rng.standard_normal((n_slices, n_k, n_l))
+    sig = (scat.correlation_length_um / scat.slice_step_um, scat.correlation_length_um / p,
+           scat.correlation_length_um / p)
+    field_ = gaussian_filter(white, sig, mode="wrap")
+    field_ /= field_.std() + 1e-30
+    return np.exp(field_)
+
+
+def simulate(
+    optics: Microscope,
+    scene: Scene,
+    rng: np.random.Generator,
+    *,
+    grid: LensletGrid | None = None,
+    sensor_shape_px: tuple[int, int] | None = None,
+    camera: Camera | None = None,
+    scattering: Scattering | None = None,
+    n_offsets: int = 5,
+    depth_step_um: float = 1.0,
+    sampling: psf.Sampling | None = None,
+    cache: bool = True,
+    progress: bool = False,
+) -> Simulation:
+    """Raw light-field image of ``scene``.
+
+    Parameters
+    ----------
+    optics : Microscope
+    scene : Scene
+        Sources in the sensor frame (um).
+    rng : numpy.random.Generator
+        Used for the background field and the noise only.
+    grid : LensletGrid, optional
+        Lenslet grid on the sensor; default :meth:`LensletGrid.from_optics`.
+    sensor_shape_px : (int, int), optional
+        Sensor size; default the optics' sensor.
+    camera : Camera, optional
+        Noise model; ``None`` returns the noise-free expected photons.
+    scattering : Scattering, optional
+        Tissue scattering; ``None`` for a clear specimen.
+    n_offsets, depth_step_um : int, float
+        Source lattice of the cells (offsets per lenslet, depth step).
+    sampling : psf.Sampling, optional
+        Wave-optics discretisation; default :func:`lfmloc.psf.choose_sampling`.
+    cache, progress : bool
+        Use the on-disk pattern cache; show progress bars.
+
+    Returns
+    -------
+    Simulation
+        ``raw`` (uint16 with a camera, float32 expected photons without) and
+        ``expected`` photons per pixel, shape ``sensor_shape_px``.
+    """
+    shape = tuple(optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px)
+    if len(shape) != 2 or min(shape) < 8:
+        raise InputError(f"sensor_shape_px = {shape} must be two integers >= 8")
+    sized = optics.replace(sensor_shape_px=shape)
+    if grid is None:
+        grid = LensletGrid.from_optics(sized)
+    if abs(grid.pitch_px[0] - optics.pixels_per_lenslet) > 0.05 * optics.pixels_per_lenslet:
+        raise InputError(
+            f"grid pitch {grid.pitch_px} px does not match the optics' "
+            f"{optics.pixels_per_lenslet:.3f} pixels per lenslet"
+        )
+    eff = optics.collection_efficiency
+    x_l, y_l = _to_lenslet_frame(sized, grid, scene)
+    cells = np.nonzero(scene.radius_um > 0)[0]
+    beads = np.nonzero(scene.radius_um == 0)[0]
+    fb = np.ones(len(scene)) if scattering is None else scattering.ballistic_fraction(scene.z_um)
+
+    zs = [0.0]
+    if len(cells):
+        zs += [float(np.min(scene.z_um[cells] - scene.radius_um[cells])),
+               float(np.max(scene.z_um[cells] + scene.radius_um[cells]))]
+    if len(beads):
+        zs += [float(np.min(scene.z_um[beads])), float(np.max(scene.z_um[beads]))]
+    if sampling is None:
+        sampling = psf.choose_sampling(optics, max(abs(min(zs)), abs(max(zs)), 1.0) + 25.0)
+    canvas = _FineCanvas(sized, grid, sampling, shape)
+
+    # ---- cells: stream over the depth lattice
+    depths = _depth_lattice(min(zs), max(zs), depth_step_um)
+    by_depth: dict[int, list] = {}
+    for i in cells:
+        for w in psf.ball_weights(
+            optics, depths, n_offsets, x_l[i], y_l[i], scene.z_um[i], scene.radius_um[i]
+        ):
+            by_depth.setdefault(w[0], []).append((0,) + w[1:5] + (w[5] * scene.brightness[i] * fb[i] / eff,))
+    iterator = sorted(by_depth)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc="cells", unit="depth")
+    for m in iterator:
+        st = psf.pattern_stack(optics, depths[m : m + 1], n_offsets, sampling, level="fine", cache=cache)
+        psf.render_weights(st, by_depth[m], canvas.image, canvas.origin)
+
+    # ---- beads: exact point patterns
+    for i in beads:
+        pat, kl = psf.point_pattern(optics, x_l[i], y_l[i], scene.z_um[i], sampling, level="fine")
+        nl = pat.shape[0] // canvas.q
+        w = [(0, 0, 0, kl[0], kl[1], scene.brightness[i] * fb[i] / eff)]
+        one = psf.PatternStack(optics, sampling, "fine", np.array([scene.z_um[i]]),
+                               np.zeros(1), np.array([nl // 2]), [pat[None].astype(np.float32)])
+        psf.render_weights(one, w, canvas.image, canvas.origin)
+
+    # ---- scattering: scattered light of the cells and a random background
+    params: dict = {}
+    if scattering is not None and (len(scene) or scattering.background_photons_per_px > 0):
+        slab = scattering.slab_um
+        if slab is None:
+            slab = (float(np.min(scene.z_um)) - 20.0, float(np.max(scene.z_um)) + 20.0) if len(scene) \
+                else (-40.0, 40.0)
+        slices = np.arange(
+            math.floor(slab[0] / scattering.slice_step_um), math.ceil(slab[1] / scattering.slice_step_um) + 1
+        ) * scattering.slice_step_um
+        bstack = psf.pattern_stack(optics, slices, n_offsets, sampling, level="pixel", cache=cache,
+                                   progress=progress)
+        reach = int(bstack.radius_lenslets.max())
+        nk, nlen = len(canvas.kr), len(canvas.lr)
+        vol = _background_volume(optics, scattering, rng, len(slices), nk + 2 * reach, nlen + 2 * reach)
+        # scale: mean background per camera pixel over the sensor's own lenslets
+        inner = vol[:, reach : reach + nk, reach : reach + nlen]
+        n_px = shape[0] * shape[1]
+        n_lens_sensor = n_px / (grid.pitch_px[0] * grid.pitch_px[1])
+        vol *= scattering.background_photons_per_px * n_px / (inner.sum() / (nk * nlen) * n_lens_sensor)
+        # scattered halos of the cells
+        p = optics.lenslet_pitch_specimen_um
+        kc = np.arange(nk + 2 * reach) + canvas.kr.start - reach
+        lc = np.arange(nlen + 2 * reach) + canvas.lr.start - reach
+        for i in range(len(scene)):
+            lost = scene.brightness[i] * (1.0 - fb[i])
+            if lost <= 0:
+                continue
+            depth = max(scene.z_um[i] - scattering.surface_um, 0.0)
+            sig = max(scattering.halo_spread * depth, scene.radius_um[i], p)
+            g = np.exp(-0.5 * ((slices - scene.z_um[i]) / sig) ** 2)[:, None, None] \
+                * np.exp(-0.5 * ((kc * p - y_l[i]) / sig) ** 2)[None, :, None] \
+                * np.exp(-0.5 * ((lc * p - x_l[i]) / sig) ** 2)[None, None, :]
+            if g.sum() > 0:
+                vol += lost * g / g.sum()
+        canvas.add_pixel_level(_project_volume(bstack, vol, reach, (nk, nlen)))
+        params["background_slices_um"] = slices.tolist()
+
+    expected = canvas.integrate().astype(np.float32)
+    raw = expected if camera is None else camera.record(expected, rng)
+    params.update(
+        {
+            "sensor_shape_px": list(shape),
+            "n_offsets": n_offsets,
+            "depth_step_um": depth_step_um,
+            "sampling": sampling.to_dict(),
+            "camera": None if camera is None else asdict(camera),
+            "scattering": None if scattering is None else asdict(scattering),
+        }
+    )
+    return Simulation(raw, expected, grid, scene, params)
+
+
+def white_image(
+    optics: Microscope,
+    grid: LensletGrid,
+    rng: np.random.Generator | None = None,
+    *,
+    sensor_shape_px: tuple[int, int] | None = None,
+    mean_photons: float = 2000.0,
+    vignetting: float = 0.2,
+    camera: Camera | None = None,
+    n_offsets: int = 5,
+    sampling: psf.Sampling | None = None,
+    cache: bool = True,
+) -> np.ndarray:
+    """Flat-field image of the lenslet grid: a uniform fluorescent sheet at the native plane.
+
+    Every micro-image is the image of the objective's pupil (a disc of
+    diameter ``micro_image_fill`` lenslets, blurred by diffraction); the
+    brightness falls off towards the corners by ``vignetting`` (fraction).
+    Returns uint16 counts with a camera (needs ``rng``), else float32 expected photons.
+    """
+    shape = tuple(optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px)
+    if sampling is None:
+        sampling = psf.choose_sampling(optics, 25.0)
+    st = psf.pattern_stack(optics, np.array([0.0]), n_offsets, sampling, level="fine", cache=cache)
+    patch = _patch_pattern(st, 0)
+    q = st.samples_per_lenslet
+    nl = patch.shape[0] // q
+    tile = patch.reshape(nl, q, nl, q).sum(axis=(0, 2))
+    canvas = _FineCanvas(optics.replace(sensor_shape_px=shape), grid, sampling, shape)
+    canvas.image[:] = np.tile(tile, (len(canvas.kr), len(canvas.lr))).astype(np.float32)
+    img = canvas.integrate()
+    rows, cols = shape
+    rr, cc = np.meshgrid(np.arange(rows) - (rows - 1) / 2, np.arange(cols) - (cols - 1) / 2, indexing="ij")
+    rho2 = (rr**2 + cc**2) / (((rows - 1) / 2) ** 2 + ((cols - 1) / 2) ** 2)
+    img *= 1.0 - vignetting * rho2
+    img *= mean_photons / img.mean()
+    img = img.astype(np.float32)
+    if camera is None:
+        return img
+    if rng is None:
+        raise InputError("white_image with a camera needs a random generator (rng)")
+    return camera.record(img, rng)
