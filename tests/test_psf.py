@@ -23,7 +23,12 @@ def _debye_quad(optics, r, z):
     def integrand(t, part):
         phase = -u * math.sin(t / 2) ** 2 / (2 * math.sin(alpha / 2) ** 2)
         trig = math.cos if part == 0 else math.sin
-        return math.sqrt(math.cos(t)) * j0(v * math.sin(t) / math.sin(alpha)) * trig(phase) * math.sin(t)
+        return (
+            math.sqrt(math.cos(t))
+            * j0(v * math.sin(t) / math.sin(alpha))
+            * trig(phase)
+            * math.sin(t)
+        )
 
     kw = dict(limit=5000, epsabs=1e-14, epsrel=1e-12)
     re = quad(integrand, 0, alpha, args=(0,), **kw)[0]
@@ -43,7 +48,9 @@ def test_airy_limit_at_focus():
     assert np.max(np.abs(inten - airy)) < 2e-3
     # first zero at v = 3.8317
     vv = np.linspace(3.7, 3.95, 2501)
-    first_zero = vv[np.argmin(np.abs(psf.debye_profile(low, 0.0, vv / (k0 * low.numerical_aperture))))]
+    first_zero = vv[
+        np.argmin(np.abs(psf.debye_profile(low, 0.0, vv / (k0 * low.numerical_aperture))))
+    ]
     assert abs(first_zero - 3.8317) < 2e-3
 
 
@@ -148,8 +155,13 @@ def test_stack_matches_direct_patterns(scope):
     for m, z in enumerate(depths):
         for a, b in [(0, 4), (3, 1), (4, 4), (2, 2), (1, 0)]:
             direct, _ = psf.point_pattern(
-                scope, offs[b], offs[a], z, stack.sampling,
-                n_lenslets=2 * int(stack.radius_lenslets[m]) + 1, centre_lenslet=(0, 0),
+                scope,
+                offs[b],
+                offs[a],
+                z,
+                stack.sampling,
+                n_lenslets=2 * int(stack.radius_lenslets[m]) + 1,
+                centre_lenslet=(0, 0),
             )
             got = stack.pattern(m, a, b)
             assert np.max(np.abs(got - direct)) < 1e-5 * direct.max()
@@ -188,9 +200,13 @@ def test_ball_pattern(scope):
     assert kl == (0, 0)
     assert ball.sum() == pytest.approx(scope.collection_efficiency, rel=0.01)
     # a ball is smoother than a point at its centre, and a tiny ball tends to the point
-    point, _ = psf.point_pattern(scope, 1.3, -0.4, 10.2, stack.sampling, n_lenslets=ball.shape[0] // 19)
+    point, _ = psf.point_pattern(
+        scope, 1.3, -0.4, 10.2, stack.sampling, n_lenslets=ball.shape[0] // 19
+    )
     assert ball.max() < 0.5 * point.max()
-    small, _ = psf.ball_pattern(stack, 1.3, -0.4, 10.2, radius_um=0.0, n_lenslets=ball.shape[0] // 19)
+    small, _ = psf.ball_pattern(
+        stack, 1.3, -0.4, 10.2, radius_um=0.0, n_lenslets=ball.shape[0] // 19
+    )
     assert np.linalg.norm(small - point) / np.linalg.norm(point) < 0.6
     # mirror symmetry of a centred ball
     centred, _ = psf.ball_pattern(stack, 0.0, 0.0, 10.0, radius_um=4.0)

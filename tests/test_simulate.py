@@ -70,7 +70,9 @@ def test_white_image_follows_the_grid(small_scope, rng):
     corner_r, corner_c = grid.lenslet_to_sensor(kk + 0.5, ll + 0.5)
     inside = (corner_r > 0) & (corner_r < SMALL[0] - 1) & (corner_c > 0) & (corner_c < SMALL[1] - 1)
     centre_vals = white[np.round(cr).astype(int), np.round(cc).astype(int)]
-    corner_vals = white[np.round(corner_r[inside]).astype(int), np.round(corner_c[inside]).astype(int)]
+    corner_vals = white[
+        np.round(corner_r[inside]).astype(int), np.round(corner_c[inside]).astype(int)
+    ]
     assert centre_vals.min() > 10 * corner_vals.max()
     # the micro-image is the pupil: a disc of diameter micro_image_fill lenslets
     lit = np.count_nonzero(white > 0.5 * np.median(centre_vals)) / white.size
@@ -127,8 +129,14 @@ def test_random_scene(small_scope, rng):
     assert d.min() >= 15
     assert s.z_um.min() >= -30 and s.z_um.max() <= 20
     assert np.count_nonzero(s.radius_um == 0) == 5
-    again = sim.random_scene(big, np.random.default_rng(12345), 30, n_beads=5,
-                             depth_range_um=(-30, 20), min_separation_um=15)
+    again = sim.random_scene(
+        big,
+        np.random.default_rng(12345),
+        30,
+        n_beads=5,
+        depth_range_um=(-30, 20),
+        min_separation_um=15,
+    )
     assert np.array_equal(again.x_um, s.x_um)
     with pytest.raises(InputError, match="cannot place"):
         sim.random_scene(small_scope, rng, 500, min_separation_um=15)

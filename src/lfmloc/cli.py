@@ -24,7 +24,9 @@ __all__ = ["main"]
 
 def _optics_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--preset", choices=PRESETS, default=None, help="built-in instrument (default song2020)")
+    g.add_argument(
+        "--preset", choices=PRESETS, default=None, help="built-in instrument (default song2020)"
+    )
     g.add_argument("--optics", metavar="FILE", help="instrument description (TOML)")
 
 
@@ -85,8 +87,14 @@ def _simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, P
     scattering = Scattering(background_photons_per_px=args.background) if args.scattering else None
     t0 = time.perf_counter()
     result = simulate(
-        scope, scene, rng, grid=grid, sensor_shape_px=tuple(shape), camera=camera,
-        scattering=scattering, progress=not args.quiet,
+        scope,
+        scene,
+        rng,
+        grid=grid,
+        sensor_shape_px=tuple(shape),
+        camera=camera,
+        scattering=scattering,
+        progress=not args.quiet,
     )
     white = white_image(scope, grid, rng, sensor_shape_px=tuple(shape), camera=camera)
     elapsed = time.perf_counter() - t0
@@ -116,32 +124,60 @@ def _simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, P
     }
     lio.write_json(names["sidecar"], sidecar, overwrite=args.force)
     if not args.quiet:
-        print(f"simulated {len(scene)} sources on a {shape[0]} x {shape[1]} sensor in {elapsed:.1f} s")
+        print(
+            f"simulated {len(scene)} sources on a {shape[0]} x {shape[1]} sensor in {elapsed:.1f} s"
+        )
     return names
 
 
 def _simulate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     _optics_args(p)
-    p.add_argument("--out", required=not demo, default="demo_output" if demo else None, help="output directory")
+    p.add_argument(
+        "--out", required=not demo, default="demo_output" if demo else None, help="output directory"
+    )
     p.add_argument("--n-cells", type=int, default=20)
     p.add_argument("--n-beads", type=int, default=0)
-    p.add_argument("--depth-range", type=float, nargs=2, default=[-40.0, 40.0], metavar=("LOW", "HIGH"),
-                   help="depths of the sources (um, > 0 deeper)")
+    p.add_argument(
+        "--depth-range",
+        type=float,
+        nargs=2,
+        default=[-40.0, 40.0],
+        metavar=("LOW", "HIGH"),
+        help="depths of the sources (um, > 0 deeper)",
+    )
     p.add_argument("--radius-um", type=float, default=5.0, help="cell radius (um)")
-    p.add_argument("--brightness", type=float, nargs=2, default=[2e4, 1e5], metavar=("LOW", "HIGH"),
-                   help="detected photons per cell")
+    p.add_argument(
+        "--brightness",
+        type=float,
+        nargs=2,
+        default=[2e4, 1e5],
+        metavar=("LOW", "HIGH"),
+        help="detected photons per cell",
+    )
     p.add_argument("--min-separation-um", type=float, default=15.0)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--sensor-px", type=int, default=None, help="square sensor of this many pixels")
-    p.add_argument("--rotation-deg", type=float, default=-1.32 if demo else 0.0,
-                   help="rotation of the lenslet grid on the sensor")
-    p.add_argument("--offset-px", type=float, nargs=2, default=[0.31, -0.17] if demo else [0.0, 0.0],
-                   metavar=("ROW", "COL"), help="sub-pixel offset of the central lenslet")
+    p.add_argument(
+        "--rotation-deg",
+        type=float,
+        default=-1.32 if demo else 0.0,
+        help="rotation of the lenslet grid on the sensor",
+    )
+    p.add_argument(
+        "--offset-px",
+        type=float,
+        nargs=2,
+        default=[0.31, -0.17] if demo else [0.0, 0.0],
+        metavar=("ROW", "COL"),
+        help="sub-pixel offset of the central lenslet",
+    )
     p.add_argument("--no-noise", action="store_true", help="write the noise-free expected photons")
     sc = p.add_mutually_exclusive_group()
     sc.add_argument("--scattering", dest="scattering", action="store_true", default=demo)
     sc.add_argument("--no-scattering", dest="scattering", action="store_false")
-    p.add_argument("--background", type=float, default=5.0, help="scattering background, photons per pixel")
+    p.add_argument(
+        "--background", type=float, default=5.0, help="scattering background, photons per pixel"
+    )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -157,8 +193,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     scope = _load_optics(args)
     if not args.quiet:
-        print("lfmloc demo: simulating the paper's instrument (song2020), 20 cells at -40..40 um, "
-              "scattering on, seed 1")
+        print(
+            "lfmloc demo: simulating the paper's instrument (song2020), 20 cells at -40..40 um, "
+            "scattering on, seed 1"
+        )
     names = _simulate_to_dir(args, scope)
     for k in ("raw", "white", "truth", "grid", "sidecar"):
         print(f"{k:>8}: {names[k]}")
@@ -175,7 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("optics", help="print the instrument's derived numbers")
     _optics_args(p)
-    p.add_argument("--wavelength-um", type=float, default=None, help="evaluate at another wavelength")
+    p.add_argument(
+        "--wavelength-um", type=float, default=None, help="evaluate at another wavelength"
+    )
     p.add_argument("--write", metavar="FILE", help="also write the instrument as TOML")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_optics)

@@ -82,13 +82,15 @@ class LensletGrid:
 
     @property
     def basis(self) -> np.ndarray:
-        """2 x 2 matrix whose columns are the sensor (row, col) steps for ``k + 1`` and ``l + 1``."""
+        """2 x 2 matrix; its columns are the sensor (row, col) steps for ``k + 1`` and ``l + 1``."""
         r = math.radians(self.rotation_deg)
         rp, cp = self.pitch_px
-        return np.array([[rp * math.cos(r), -cp * math.sin(r)], [rp * math.sin(r), cp * math.cos(r)]])
+        return np.array(
+            [[rp * math.cos(r), -cp * math.sin(r)], [rp * math.sin(r), cp * math.cos(r)]]
+        )
 
     def lenslet_to_sensor(self, k: np.ndarray, l: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Sensor (row, col) of lenslet-frame coordinates (k, l) (in lenslets, may be fractional)."""
+        """Sensor (row, col) of lenslet-frame coordinates (k, l) (fractional lenslets)."""
         b = self.basis
         k = np.asarray(k, dtype=float)
         l = np.asarray(l, dtype=float)

@@ -96,7 +96,9 @@ def _pixel_size(tif: tifffile.TiffFile) -> float | None:
 
 def _check_frame_array(arr: np.ndarray, source: str) -> None:
     if arr.ndim == 3 and arr.shape[-1] in (3, 4):
-        raise InputError(f"{source} is a colour image ({arr.shape}); give a single-channel camera frame")
+        raise InputError(
+            f"{source} is a colour image ({arr.shape}); give a single-channel camera frame"
+        )
     if arr.ndim != 2:
         raise InputError(f"{source} has shape {arr.shape}; expected a 2-D frame (rows, cols)")
     if arr.size == 0:
@@ -165,7 +167,9 @@ def iter_frames(path: str | Path) -> Iterator[np.ndarray]:
         if arr.ndim == 2:
             arr = arr[None]
         if arr.ndim != 3 or info.n_frames == 0:
-            raise InputError(f"{path} has shape {arr.shape}; expected (rows, cols) or (frames, rows, cols)")
+            raise InputError(
+                f"{path} has shape {arr.shape}; expected (rows, cols) or (frames, rows, cols)"
+            )
         for f in arr:
             yield _checked(np.asarray(f), f"{path}")
         return
@@ -177,7 +181,9 @@ def iter_frames(path: str | Path) -> Iterator[np.ndarray]:
             try:
                 arr = page.asarray()
             except (ValueError, OSError, EOFError, tifffile.TiffFileError) as exc:
-                raise InputError(f"{path}: a frame cannot be decoded ({exc}); the file may be truncated") from None
+                raise InputError(
+                    f"{path}: a frame cannot be decoded ({exc}); the file may be truncated"
+                ) from None
             yield _checked(arr, str(path))
 
 
@@ -226,7 +232,9 @@ def write_tiff(
     return path
 
 
-def write_table(path: str | Path, columns: dict[str, np.ndarray], *, overwrite: bool = False) -> Path:
+def write_table(
+    path: str | Path, columns: dict[str, np.ndarray], *, overwrite: bool = False
+) -> Path:
     """Write equal-length columns as CSV with a header row."""
     path = check_writable(path, overwrite)
     names = list(columns)

@@ -170,7 +170,8 @@ class Microscope:
         try:
             shape = tuple(int(s) for s in shape)
             ok = len(shape) == 2 and all(
-                s > 0 and float(s) == float(t) for s, t in zip(shape, self.sensor_shape_px, strict=True)
+                s > 0 and float(s) == float(t)
+                for s, t in zip(shape, self.sensor_shape_px, strict=True)
             )
         except (TypeError, ValueError):
             ok = False
@@ -434,7 +435,11 @@ class Microscope:
             ("rectified pixels per lenslet", f"{self.rectified_pixels_per_lenslet}", "px"),
             ("Sparrow limit (image side)", f"{self.sparrow_limit_um(wl):.3f}", "um"),
             ("angular samples per lenslet", f"{self.angular_samples_per_lenslet(wl):.2f}", ""),
-            ("depth of field (n = 1, as the paper)", f"{self.depth_of_field_um(wl, 1.0):.2f}", "um"),
+            (
+                "depth of field (n = 1, as the paper)",
+                f"{self.depth_of_field_um(wl, 1.0):.2f}",
+                "um",
+            ),
             ("depth of field (n = medium)", f"{self.depth_of_field_um(wl):.2f}", "um"),
             ("sensor size", f"{sensor[0] / 1000:.3f} x {sensor[1] / 1000:.3f}", "mm"),
             ("field of view at specimen", f"{fov[0]:.2f} x {fov[1]:.2f}", "um"),

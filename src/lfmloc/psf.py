@@ -64,6 +64,7 @@ __all__ = [
     "point_pattern",
     "PatternStack",
     "pattern_stack",
+    "PatternComputer",
     "lattice_offsets_um",
     "ball_weights",
     "render_weights",
@@ -159,7 +160,9 @@ def footprint_radius_lenslets(optics: Microscope, z_um: float | np.ndarray) -> n
     ``|z| tan(alpha) / (d / M)``: the cone of half-angle ``alpha`` cut by the
     native object plane, imaged onto the lenslets.
     """
-    return np.abs(z_um) * math.tan(optics.aperture_half_angle_rad) / optics.lenslet_pitch_specimen_um
+    return (
+        np.abs(z_um) * math.tan(optics.aperture_half_angle_rad) / optics.lenslet_pitch_specimen_um
+    )
 
 
 def _crop_radius_lenslets(optics: Microscope, z_um: float, sampling: Sampling) -> int:
@@ -222,6 +225,7 @@ class _DebyeEngine:
         theta, w = _theta_rule(optics, order)
         k0 = 2 * math.pi / optics.wavelength_um
         n = optics.medium_index
+        self.order = order
         self.radii = np.arange(0.0, r_max_um + 4 * step_um, step_um)
         self._phase_coef = -k0 * n * (1.0 - np.cos(theta))
         self._weights = w * np.sqrt(np.cos(theta)) * np.sin(theta) * _debye_norm(optics)
@@ -305,7 +309,12 @@ class _Propagator:
         return self._cache[n]
 
     def sensor_intensity(
-        self, profile_r: np.ndarray, profile_u: np.ndarray, x_um: float, y_um: float, n_lenslets: int
+        self,
+        profile_r: np.ndarray,
+        profile_u: np.ndarray,
+        x_um: float,
+        y_um: float,
+        n_lenslets: int,
     ) -> np.ndarray:
         """Sensor intensity (photons per emitted photon per sample) on ``n_lenslets`` lenslets.
 
@@ -398,7 +407,7 @@ def point_pattern(
         if not np.isfinite(v):
             raise InputError(f"{name} = {v} must be finite")
     if sampling is None:
-        sampling = choose_sampling(optics, max(abs(z_um), 1.0))
+        sampling = choose_sampling(optics)
     p = optics.lenslet_pitch_specimen_um
     if centre_lenslet is None:
         kl = (int(np.round(y_um / p)), int(np.round(x_um / p)))
@@ -551,6 +560,94 @@ def _cache_save(path: Path, key: str, arr: np.ndarray) -> None:
         pass  # a read-only or full cache only costs speed
 
 
+class PatternComputer:
+    """Computes and caches pattern stacks for one optics and sampling.
+
+    Holds the shared Bessel matrix and the propagation grids, so that calling
+    :meth:`stack` for several depth ranges (for instance streaming over
+    depths) costs no more than one call for all of them.
+    """
+
+    def __init__(self, optics: Microscope, sampling: Sampling | None = None) -> None:
+        self.optics = optics
+        self.sampling = choose_sampling(optics) if sampling is None else sampling
+        self._engine: _DebyeEngine | None = None
+        self._prop = _Propagator(optics, self.sampling)
+
+    def _engine_for(self, z_max: float, r_max: float) -> _DebyeEngine:
+        order = max(self.sampling.theta_order, gauss_legendre_order(self.optics, z_max, r_max))
+        e = self._engine
+        if e is None or e.order < order or e.radii[-1] < r_max:
+            if e is not None:
+                order = max(order, e.order)
+                r_max = max(r_max, float(e.radii[-1]))
+            e = _DebyeEngine(self.optics, order, r_max, self.sampling.radial_step_um)
+            self._engine = e
+        return e
+
+    def stack(
+        self,
+        depths_um: np.ndarray,
+        n_offsets: int = 5,
+        *,
+        level: str = "pixel",
+        cache: bool = True,
+        progress: bool = False,
+    ) -> PatternStack:
+        """See :func:`pattern_stack`."""
+        optics, sampling = self.optics, self.sampling
+        depths = np.asarray(depths_um, dtype=float).ravel()
+        if depths.size == 0 or not np.all(np.isfinite(depths)):
+            raise InputError("depths_um must be a non-empty array of finite depths (um)")
+        binf = _levels(sampling, level)
+        offsets = lattice_offsets_um(optics, n_offsets)
+        pairs = _unique_pairs(n_offsets)
+        step = optics.lenslet_pitch_specimen_um / n_offsets
+        q = sampling.samples_per_lenslet // binf
+        radii = np.array([_crop_radius_lenslets(optics, z, sampling) for z in depths], dtype=int)
+        p = optics.lenslet_pitch_specimen_um
+        r_all = (
+            math.sqrt(2.0) * ((2 * radii.max() + 1 + 2 * sampling.pad_lenslets) / 2.0 * p + p / 2.0)
+            + 1.0
+        )
+        z_all = float(np.max(np.abs(depths)))
+        unique: list[np.ndarray] = []
+        iterator = range(len(depths))
+        if progress:
+            from tqdm import tqdm
+
+            iterator = tqdm(iterator, desc="light-field patterns", unit="depth")
+        for m in iterator:
+            z = float(depths[m])
+            nl = 2 * int(radii[m]) + 1
+            side = nl * q
+            key = _depth_key(optics, sampling, level, n_offsets, z)
+            path = cache_dir() / "psf" / f"{key}.npz"
+            arr = _cache_load(path, key, len(pairs), side) if cache else None
+            if arr is None:
+                half = (nl + 2 * sampling.pad_lenslets) / 2.0
+                r_need = math.sqrt(2.0) * (half * p + p / 2.0) + 1.0
+                engine = self._engine_for(z_all, r_all)
+                r, u = engine.profile(z, r_need)
+                arr = np.empty((len(pairs), side, side), dtype=np.float32)
+                pix = None
+                if level == "fine" and cache:
+                    q_pix = sampling.pixels_per_lenslet
+                    pix = np.empty((len(pairs), nl * q_pix, nl * q_pix), dtype=np.float32)
+                for i, (ua, ub) in enumerate(pairs):
+                    inten = self._prop.sensor_intensity(r, u, ub * step, ua * step, nl)
+                    arr[i] = _bin(inten, binf)
+                    if pix is not None:
+                        pix[i] = _bin(inten, sampling.oversampling)
+                if cache:
+                    _cache_save(path, key, arr)
+                    if pix is not None:  # the pixel level comes for free: keep it too
+                        pkey = _depth_key(optics, sampling, "pixel", n_offsets, z)
+                        _cache_save(cache_dir() / "psf" / f"{pkey}.npz", pkey, pix)
+            unique.append(arr)
+        return PatternStack(optics, sampling, level, depths, offsets, radii, unique)
+
+
 def pattern_stack(
     optics: Microscope,
     depths_um: np.ndarray,
@@ -578,7 +675,8 @@ def pattern_stack(
     n_offsets : int
         Offsets per lateral axis inside a lenslet (:func:`lattice_offsets_um`).
     sampling : Sampling, optional
-        Default :func:`choose_sampling` for the largest depth.
+        Default :func:`choose_sampling` (the same for every depth range, so
+        cached depths are shared between calls).
     level : {"pixel", "fine"}
         Integrate over output pixels, or keep the simulation grid.
     cache : bool
@@ -589,59 +687,20 @@ def pattern_stack(
     Returns
     -------
     PatternStack
-    """
-    depths = np.asarray(depths_um, dtype=float).ravel()
-    if depths.size == 0 or not np.all(np.isfinite(depths)):
-        raise InputError("depths_um must be a non-empty array of finite depths (um)")
-    if sampling is None:
-        sampling = choose_sampling(optics, float(np.max(np.abs(depths))))
-    binf = _levels(sampling, level)
-    offsets = lattice_offsets_um(optics, n_offsets)
-    pairs = _unique_pairs(n_offsets)
-    step = optics.lenslet_pitch_specimen_um / n_offsets
-    q = sampling.samples_per_lenslet // binf
-    radii = np.array([_crop_radius_lenslets(optics, z, sampling) for z in depths], dtype=int)
-    p = optics.lenslet_pitch_specimen_um
-    half_max = (2 * radii.max() + 1 + 2 * sampling.pad_lenslets) / 2.0
-    r_max = math.sqrt(2.0) * (half_max * p + p / 2.0) + 1.0
-    engine: _DebyeEngine | None = None
-    prop = _Propagator(optics, sampling)
-    unique: list[np.ndarray] = []
-    iterator = range(len(depths))
-    if progress:
-        from tqdm import tqdm
 
-        iterator = tqdm(iterator, desc="light-field patterns", unit="depth")
-    for m in iterator:
-        z = float(depths[m])
-        nl = 2 * int(radii[m]) + 1
-        side = nl * q
-        key = _depth_key(optics, sampling, level, n_offsets, z)
-        path = cache_dir() / "psf" / f"{key}.npz"
-        arr = _cache_load(path, key, len(pairs), side) if cache else None
-        if arr is None:
-            if engine is None:
-                order = max(sampling.theta_order, gauss_legendre_order(optics, depths.max(), r_max))
-                engine = _DebyeEngine(optics, order, r_max, sampling.radial_step_um)
-            half = (nl + 2 * sampling.pad_lenslets) / 2.0
-            r, u = engine.profile(z, math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)
-            arr = np.empty((len(pairs), side, side), dtype=np.float32)
-            pix = None
-            if level == "fine" and cache:
-                q_pix = sampling.pixels_per_lenslet
-                pix = np.empty((len(pairs), nl * q_pix, nl * q_pix), dtype=np.float32)
-            for i, (ua, ub) in enumerate(pairs):
-                inten = prop.sensor_intensity(r, u, ub * step, ua * step, nl)
-                arr[i] = _bin(inten, binf)
-                if pix is not None:
-                    pix[i] = _bin(inten, sampling.oversampling)
-            if cache:
-                _cache_save(path, key, arr)
-                if pix is not None:  # the pixel level comes for free: keep it too
-                    pkey = _depth_key(optics, sampling, "pixel", n_offsets, z)
-                    _cache_save(cache_dir() / "psf" / f"{pkey}.npz", pkey, pix)
-        unique.append(arr)
-    return PatternStack(optics, sampling, level, depths, offsets, radii, unique)
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lfmloc.optics import Microscope
+    >>> from lfmloc.psf import pattern_stack
+    >>> scope = Microscope.preset("song2020")
+    >>> stack = pattern_stack(scope, np.array([0.0]), n_offsets=3, cache=False)
+    >>> stack.pattern(0, 0, 2).shape      # 5 x 5 lenslets of 19 x 19 pixels
+    (95, 95)
+    """
+    return PatternComputer(optics, sampling).stack(
+        depths_um, n_offsets, level=level, cache=cache, progress=progress
+    )
 
 
 # ----------------------------------------------------------------------------- extended sources
@@ -658,8 +717,9 @@ def ball_weights(
 
     The lattice has the given (uniformly spaced) depths and ``n_offsets``
     points per lenslet along x and y (:func:`lattice_offsets_um`), the
-    lattice of a :class:`PatternStack`; positions are lenslet-frame um. Each lattice point gets the fraction of its cell inside
-    the ball (a linear ramp one cell wide across the surface), so the ball's
+    lattice of a :class:`PatternStack`; positions are lenslet-frame um. Each
+    lattice point gets the fraction of its cell inside the ball (a linear
+    ramp one cell wide across the surface), so the ball's
     centroid and volume move continuously with its position and radius. A
     radius of 0 gives a point source, spread over the nearest lattice points
     by trilinear weights.
@@ -708,7 +768,11 @@ def ball_weights(
     gx = lattice_range(x_um, radius_um)
     gy = lattice_range(y_um, radius_um)
     ms = np.nonzero(np.abs(depths - z_um) <= radius_um + dz)[0]
-    if len(ms) == 0 or z_um - radius_um < depths[0] - dz / 2 or z_um + radius_um > depths[-1] + dz / 2:
+    if (
+        len(ms) == 0
+        or z_um - radius_um < depths[0] - dz / 2
+        or z_um + radius_um > depths[-1] + dz / 2
+    ):
         raise InputError(
             f"ball at z = {z_um} um with radius {radius_um} um reaches outside the stack's "
             f"depths [{depths[0]}, {depths[-1]}] um"

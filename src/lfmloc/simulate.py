@@ -121,7 +121,9 @@ def random_scene(
                 f"cannot place {total} sources {min_separation_um} um apart in the volume; "
                 "lower the number of cells or the minimum separation"
             )
-        p = np.array([rng.uniform(-half[1], half[1]), rng.uniform(-half[0], half[0]), rng.uniform(lo, hi)])
+        p = np.array(
+            [rng.uniform(-half[1], half[1]), rng.uniform(-half[0], half[0]), rng.uniform(lo, hi)]
+        )
         if len(pts) and np.min(np.linalg.norm(pts - p, axis=1)) < min_separation_um:
             continue
         pts = np.vstack([pts, p])
@@ -201,34 +203,30 @@ class Simulation:
 _GAUSS3 = (np.array([-math.sqrt(0.15), 0.0, math.sqrt(0.15)]), np.array([5.0, 8.0, 5.0]) / 18.0)
 
 
-class _FineCanvas:
-    """Fine lenslet-aligned image covering every lenslet that touches the sensor."""
+class _Canvas:
+    """Lenslet-aligned image, ``q`` samples per lenslet, over every lenslet touching the sensor."""
 
-    def __init__(self, optics: Microscope, grid: LensletGrid, sampling: psf.Sampling, shape) -> None:
-        self.optics = optics
+    def __init__(self, grid: LensletGrid, shape: tuple[int, int], q: int) -> None:
         self.grid = grid
-        self.sampling = sampling
         self.shape = tuple(shape)
         self.kr, self.lr = grid.lenslet_range(self.shape, whole=False)
-        self.q = sampling.samples_per_lenslet
-        self.image = np.zeros((len(self.kr) * self.q, len(self.lr) * self.q), dtype=np.float32)
+        self.q = q
+        self.image = np.zeros((len(self.kr) * q, len(self.lr) * q), dtype=np.float32)
 
     @property
     def origin(self) -> tuple[int, int]:
         return (self.kr.start, self.lr.start)
 
-    def add_pixel_level(self, pix: np.ndarray) -> None:
-        """Add a lenslet-aligned pixel-level image (same lenslets), spread evenly over samples."""
-        os_ = self.sampling.oversampling
-        up = np.repeat(np.repeat(pix.astype(np.float32) / os_**2, os_, axis=0), os_, axis=1)
-        self.image += up
-
     def integrate(self, chunk_rows: int = 128) -> np.ndarray:
-        """Integrate over the camera pixels (3 x 3 Gauss rule, bilinear samples)."""
+        """Integrate over the camera pixels (3 x 3 Gauss rule, bilinear samples).
+
+        The canvas holds photons per sample; sample centres are at
+        ``(k + (i - (q - 1) / 2) / q)`` lenslets.
+        """
         rows, cols = self.shape
         g, w = _GAUSS3
         rp, cp = self.grid.pitch_px
-        scale = self.q**2 / (rp * cp)  # fine samples per camera pixel
+        scale = self.q**2 / (rp * cp)  # samples per camera pixel
         out = np.zeros(self.shape, dtype=np.float64)
         c = np.arange(cols, dtype=float)
         for r0 in range(0, rows, chunk_rows):
@@ -309,8 +307,11 @@ def _background_volume(
 ) -> np.ndarray:
     p = optics.lenslet_pitch_specimen_um
     white = rng.standard_normal((n_slices, n_k, n_l))
-    sig = (scat.correlation_length_um / scat.slice_step_um, scat.correlation_length_um / p,
-           scat.correlation_length_um / p)
+    sig = (
+        scat.correlation_length_um / scat.slice_step_um,
+        scat.correlation_length_um / p,
+        scat.correlation_length_um / p,
+    )
     field_ = gaussian_filter(white, sig, mode="wrap")
     field_ /= field_.std() + 1e-30
     return np.exp(field_)
@@ -327,6 +328,7 @@ def simulate(
     scattering: Scattering | None = None,
     n_offsets: int = 5,
     depth_step_um: float = 1.0,
+    cell_level: str = "pixel",
     sampling: psf.Sampling | None = None,
     cache: bool = True,
     progress: bool = False,
@@ -350,6 +352,11 @@ def simulate(
         Tissue scattering; ``None`` for a clear specimen.
     n_offsets, depth_step_um : int, float
         Source lattice of the cells (offsets per lenslet, depth step).
+    cell_level : {"pixel", "fine"}
+        Grid the cells are rendered on before integration over camera pixels:
+        ``"pixel"`` (default) the lenslet-aligned pixel grid, 9 x faster and
+        about 1 % different (relative L2) for 10 um cells; ``"fine"`` the
+        wave-optics simulation grid. Beads always use the fine grid.
     sampling : psf.Sampling, optional
         Wave-optics discretisation; default :func:`lfmloc.psf.choose_sampling`.
     cache, progress : bool
@@ -372,93 +379,122 @@ def simulate(
             f"grid pitch {grid.pitch_px} px does not match the optics' "
             f"{optics.pixels_per_lenslet:.3f} pixels per lenslet"
         )
+    if cell_level not in ("pixel", "fine"):
+        raise InputError(f"cell_level = {cell_level!r} must be 'pixel' or 'fine'")
     eff = optics.collection_efficiency
     x_l, y_l = _to_lenslet_frame(sized, grid, scene)
     cells = np.nonzero(scene.radius_um > 0)[0]
     beads = np.nonzero(scene.radius_um == 0)[0]
     fb = np.ones(len(scene)) if scattering is None else scattering.ballistic_fraction(scene.z_um)
-
-    zs = [0.0]
-    if len(cells):
-        zs += [float(np.min(scene.z_um[cells] - scene.radius_um[cells])),
-               float(np.max(scene.z_um[cells] + scene.radius_um[cells]))]
-    if len(beads):
-        zs += [float(np.min(scene.z_um[beads])), float(np.max(scene.z_um[beads]))]
     if sampling is None:
-        sampling = psf.choose_sampling(optics, max(abs(min(zs)), abs(max(zs)), 1.0) + 25.0)
-    canvas = _FineCanvas(sized, grid, sampling, shape)
+        sampling = psf.choose_sampling(optics)
+    computer = psf.PatternComputer(optics, sampling)
+    q_pix, q_fine = sampling.pixels_per_lenslet, sampling.samples_per_lenslet
+    canvases: dict[str, _Canvas] = {}
 
-    # ---- cells: stream over the depth lattice
-    depths = _depth_lattice(min(zs), max(zs), depth_step_um)
-    by_depth: dict[int, list] = {}
-    for i in cells:
-        for w in psf.ball_weights(
-            optics, depths, n_offsets, x_l[i], y_l[i], scene.z_um[i], scene.radius_um[i]
-        ):
-            by_depth.setdefault(w[0], []).append((0,) + w[1:5] + (w[5] * scene.brightness[i] * fb[i] / eff,))
-    iterator = sorted(by_depth)
-    if progress:
-        from tqdm import tqdm
+    def canvas(level: str) -> _Canvas:
+        if level not in canvases:
+            canvases[level] = _Canvas(grid, shape, q_pix if level == "pixel" else q_fine)
+        return canvases[level]
 
-        iterator = tqdm(iterator, desc="cells", unit="depth")
-    for m in iterator:
-        st = psf.pattern_stack(optics, depths[m : m + 1], n_offsets, sampling, level="fine", cache=cache)
-        psf.render_weights(st, by_depth[m], canvas.image, canvas.origin)
+    # ---- cells: balls on the source lattice
+    if len(cells):
+        zc = scene.z_um[cells]
+        rc = scene.radius_um[cells]
+        depths = _depth_lattice(float(np.min(zc - rc)), float(np.max(zc + rc)), depth_step_um)
+        by_depth: dict[int, list] = {}
+        for i in cells:
+            for w in psf.ball_weights(
+                optics, depths, n_offsets, x_l[i], y_l[i], scene.z_um[i], scene.radius_um[i]
+            ):
+                scale = w[5] * scene.brightness[i] * fb[i] / eff
+                by_depth.setdefault(w[0], []).append((w[0], w[1], w[2], w[3], w[4], scale))
+        used = sorted(by_depth)
+        cv = canvas(cell_level)
+        chunk = len(used) if cell_level == "pixel" else 8  # fine patterns: stream over depths
+        for c0 in range(0, len(used), chunk):
+            ms = used[c0 : c0 + chunk]
+            st = computer.stack(
+                depths[ms], n_offsets, level=cell_level, cache=cache, progress=progress
+            )
+            local = {m: j for j, m in enumerate(ms)}
+            weights = [(local[m],) + w[1:] for m in ms for w in by_depth[m]]
+            psf.render_weights(st, weights, cv.image, cv.origin)
 
-    # ---- beads: exact point patterns
+    # ---- beads: exact point patterns on the fine grid
     for i in beads:
         pat, kl = psf.point_pattern(optics, x_l[i], y_l[i], scene.z_um[i], sampling, level="fine")
-        nl = pat.shape[0] // canvas.q
+        nl = pat.shape[0] // q_fine
+        one = psf.PatternStack(
+            optics,
+            sampling,
+            "fine",
+            np.array([scene.z_um[i]]),
+            np.zeros(1),
+            np.array([nl // 2]),
+            [pat[None].astype(np.float32)],
+        )
         w = [(0, 0, 0, kl[0], kl[1], scene.brightness[i] * fb[i] / eff)]
-        one = psf.PatternStack(optics, sampling, "fine", np.array([scene.z_um[i]]),
-                               np.zeros(1), np.array([nl // 2]), [pat[None].astype(np.float32)])
-        psf.render_weights(one, w, canvas.image, canvas.origin)
+        psf.render_weights(one, w, canvas("fine").image, canvas("fine").origin)
 
-    # ---- scattering: scattered light of the cells and a random background
+    # ---- scattering: scattered light of the sources and a random background
     params: dict = {}
     if scattering is not None and (len(scene) or scattering.background_photons_per_px > 0):
         slab = scattering.slab_um
         if slab is None:
-            slab = (float(np.min(scene.z_um)) - 20.0, float(np.max(scene.z_um)) + 20.0) if len(scene) \
+            slab = (
+                (float(np.min(scene.z_um)) - 20.0, float(np.max(scene.z_um)) + 20.0)
+                if len(scene)
                 else (-40.0, 40.0)
-        slices = np.arange(
-            math.floor(slab[0] / scattering.slice_step_um), math.ceil(slab[1] / scattering.slice_step_um) + 1
-        ) * scattering.slice_step_um
-        bstack = psf.pattern_stack(optics, slices, n_offsets, sampling, level="pixel", cache=cache,
-                                   progress=progress)
+            )
+        step = scattering.slice_step_um
+        slices = np.arange(math.floor(slab[0] / step), math.ceil(slab[1] / step) + 1) * step
+        bstack = computer.stack(slices, n_offsets, level="pixel", cache=cache, progress=progress)
+        cv = canvas("pixel")
         reach = int(bstack.radius_lenslets.max())
-        nk, nlen = len(canvas.kr), len(canvas.lr)
-        vol = _background_volume(optics, scattering, rng, len(slices), nk + 2 * reach, nlen + 2 * reach)
+        nk, nlen = len(cv.kr), len(cv.lr)
+        vol = _background_volume(
+            optics, scattering, rng, len(slices), nk + 2 * reach, nlen + 2 * reach
+        )
         # scale: mean background per camera pixel over the sensor's own lenslets
         inner = vol[:, reach : reach + nk, reach : reach + nlen]
         n_px = shape[0] * shape[1]
         n_lens_sensor = n_px / (grid.pitch_px[0] * grid.pitch_px[1])
-        vol *= scattering.background_photons_per_px * n_px / (inner.sum() / (nk * nlen) * n_lens_sensor)
-        # scattered halos of the cells
+        vol *= (
+            scattering.background_photons_per_px
+            * n_px
+            / (inner.sum() / (nk * nlen) * n_lens_sensor)
+        )
         p = optics.lenslet_pitch_specimen_um
-        kc = np.arange(nk + 2 * reach) + canvas.kr.start - reach
-        lc = np.arange(nlen + 2 * reach) + canvas.lr.start - reach
+        kc = np.arange(nk + 2 * reach) + cv.kr.start - reach
+        lc = np.arange(nlen + 2 * reach) + cv.lr.start - reach
         for i in range(len(scene)):
             lost = scene.brightness[i] * (1.0 - fb[i])
             if lost <= 0:
                 continue
             depth = max(scene.z_um[i] - scattering.surface_um, 0.0)
             sig = max(scattering.halo_spread * depth, scene.radius_um[i], p)
-            g = np.exp(-0.5 * ((slices - scene.z_um[i]) / sig) ** 2)[:, None, None] \
-                * np.exp(-0.5 * ((kc * p - y_l[i]) / sig) ** 2)[None, :, None] \
+            g = (
+                np.exp(-0.5 * ((slices - scene.z_um[i]) / sig) ** 2)[:, None, None]
+                * np.exp(-0.5 * ((kc * p - y_l[i]) / sig) ** 2)[None, :, None]
                 * np.exp(-0.5 * ((lc * p - x_l[i]) / sig) ** 2)[None, None, :]
+            )
             if g.sum() > 0:
                 vol += lost * g / g.sum()
-        canvas.add_pixel_level(_project_volume(bstack, vol, reach, (nk, nlen)))
+        cv.image += _project_volume(bstack, vol, reach, (nk, nlen)).astype(np.float32)
         params["background_slices_um"] = slices.tolist()
 
-    expected = canvas.integrate().astype(np.float32)
+    expected = np.zeros(shape)
+    for cv in canvases.values():
+        expected += cv.integrate()
+    expected = expected.astype(np.float32)
     raw = expected if camera is None else camera.record(expected, rng)
     params.update(
         {
             "sensor_shape_px": list(shape),
             "n_offsets": n_offsets,
             "depth_step_um": depth_step_um,
+            "cell_level": cell_level,
             "sampling": sampling.to_dict(),
             "camera": None if camera is None else asdict(camera),
             "scattering": None if scattering is None else asdict(scattering),
@@ -489,17 +525,19 @@ def white_image(
     """
     shape = tuple(optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px)
     if sampling is None:
-        sampling = psf.choose_sampling(optics, 25.0)
+        sampling = psf.choose_sampling(optics)
     st = psf.pattern_stack(optics, np.array([0.0]), n_offsets, sampling, level="fine", cache=cache)
     patch = _patch_pattern(st, 0)
     q = st.samples_per_lenslet
     nl = patch.shape[0] // q
     tile = patch.reshape(nl, q, nl, q).sum(axis=(0, 2))
-    canvas = _FineCanvas(optics.replace(sensor_shape_px=shape), grid, sampling, shape)
-    canvas.image[:] = np.tile(tile, (len(canvas.kr), len(canvas.lr))).astype(np.float32)
-    img = canvas.integrate()
+    cv = _Canvas(grid, shape, q)
+    cv.image[:] = np.tile(tile, (len(cv.kr), len(cv.lr))).astype(np.float32)
+    img = cv.integrate()
     rows, cols = shape
-    rr, cc = np.meshgrid(np.arange(rows) - (rows - 1) / 2, np.arange(cols) - (cols - 1) / 2, indexing="ij")
+    rr, cc = np.meshgrid(
+        np.arange(rows) - (rows - 1) / 2, np.arange(cols) - (cols - 1) / 2, indexing="ij"
+    )
     rho2 = (rr**2 + cc**2) / (((rows - 1) / 2) ** 2 + ((cols - 1) / 2) ** 2)
     img *= 1.0 - vignetting * rho2
     img *= mean_photons / img.mean()
