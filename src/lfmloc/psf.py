@@ -213,6 +213,13 @@ def _theta_rule(optics: Microscope, order: int) -> tuple[np.ndarray, np.ndarray]
     return theta, 0.5 * alpha * w
 
 
+def _apodisation(theta: np.ndarray, obliquity: bool) -> np.ndarray:
+    """Pupil amplitude: ``sqrt(cos t)`` (sine condition); times ``(1 + cos t) / 2`` with
+    ``obliquity`` (the Broxton / pyolaf convention, for comparison only)."""
+    a = np.sqrt(np.cos(theta))
+    return a * (1.0 + np.cos(theta)) / 2.0 if obliquity else a
+
+
 def _debye_norm(optics: Microscope) -> float:
     return math.sqrt(math.pi) * optics.medium_index / optics.wavelength_um
 
@@ -220,7 +227,14 @@ def _debye_norm(optics: Microscope) -> float:
 class _DebyeEngine:
     """Radial Debye profiles for many depths from one shared Bessel matrix."""
 
-    def __init__(self, optics: Microscope, order: int, r_max_um: float, step_um: float) -> None:
+    def __init__(
+        self,
+        optics: Microscope,
+        order: int,
+        r_max_um: float,
+        step_um: float,
+        obliquity: bool = False,
+    ) -> None:
         self.optics = optics
         theta, w = _theta_rule(optics, order)
         k0 = 2 * math.pi / optics.wavelength_um
@@ -228,7 +242,7 @@ class _DebyeEngine:
         self.order = order
         self.radii = np.arange(0.0, r_max_um + 4 * step_um, step_um)
         self._phase_coef = -k0 * n * (1.0 - np.cos(theta))
-        self._weights = w * np.sqrt(np.cos(theta)) * np.sin(theta) * _debye_norm(optics)
+        self._weights = w * _apodisation(theta, obliquity) * np.sin(theta) * _debye_norm(optics)
         self._bessel = j0(np.outer(self.radii, k0 * n * np.sin(theta)))
 
     def profile(self, z_um: float, r_max_um: float | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -240,7 +254,12 @@ class _DebyeEngine:
 
 
 def debye_profile(
-    optics: Microscope, z_um: float | np.ndarray, r_um: np.ndarray, order: int | None = None
+    optics: Microscope,
+    z_um: float | np.ndarray,
+    r_um: np.ndarray,
+    order: int | None = None,
+    *,
+    obliquity: bool = False,
 ) -> np.ndarray:
     """Debye field ``U(r, z)`` at the native object plane (1 / um, complex).
 
@@ -254,6 +273,9 @@ def debye_profile(
     order : int, optional
         Gauss-Legendre order; by default :func:`gauss_legendre_order` for the
         largest ``|z|`` and ``r``.
+    obliquity : bool
+        Multiply the integrand by ``(1 + cos t) / 2`` as Broxton et al. and
+        pyolaf do (for comparisons; the energy is then no longer normalised).
 
     Returns
     -------
@@ -277,7 +299,7 @@ def debye_profile(
     theta, w = _theta_rule(optics, order)
     k0 = 2 * math.pi / optics.wavelength_um
     n = optics.medium_index
-    weights = w * np.sqrt(np.cos(theta)) * np.sin(theta) * _debye_norm(optics)
+    weights = w * _apodisation(theta, obliquity) * np.sin(theta) * _debye_norm(optics)
     bessel = j0(np.outer(r.ravel(), k0 * n * np.sin(theta)))
     phase = np.exp(-1j * k0 * n * np.outer(z, 1.0 - np.cos(theta)))
     out = (phase * weights) @ bessel.T
@@ -373,6 +395,7 @@ def point_pattern(
     level: str = "pixel",
     n_lenslets: int | None = None,
     centre_lenslet: tuple[int, int] | None = None,
+    obliquity: bool = False,
 ) -> tuple[np.ndarray, tuple[int, int]]:
     """Sensor-plane pattern of a point source at lenslet-frame ``(x, y, z)`` um.
 
@@ -394,6 +417,8 @@ def point_pattern(
     centre_lenslet : (int, int), optional
         Lenslet (k, l) at the middle of the window; default the lenslet
         nearest the source.
+    obliquity : bool
+        Use the Broxton / pyolaf integrand (see :func:`debye_profile`).
 
     Returns
     -------
@@ -422,7 +447,7 @@ def point_pattern(
     half = (n_lenslets + 2 * sampling.pad_lenslets) / 2.0
     r_max = math.sqrt(2.0) * half * p + abs(dx) + abs(dy) + 1.0
     order = max(sampling.theta_order, gauss_legendre_order(optics, z_um, r_max))
-    engine = _DebyeEngine(optics, order, r_max, sampling.radial_step_um)
+    engine = _DebyeEngine(optics, order, r_max, sampling.radial_step_um, obliquity)
     r, u = engine.profile(z_um)
     prop = _Propagator(optics, sampling)
     inten = prop.sensor_intensity(r, u, dx, dy, n_lenslets)

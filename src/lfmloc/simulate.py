@@ -27,6 +27,8 @@ plus scattered) when all its light falls on the sensor.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -244,6 +246,26 @@ class _Canvas:
         return out
 
 
+def _render_threaded(stack: psf.PatternStack, weights: list, cv: _Canvas) -> None:
+    """Render ``weights`` into ``cv`` with one thread per core (numpy frees the GIL)."""
+    n = min(os.cpu_count() or 1, 4)
+    if n == 1 or len(weights) < 64:
+        psf.render_weights(stack, weights, cv.image, cv.origin)
+        return
+    parts = [weights[i::n] for i in range(n)]
+    extra = [np.zeros_like(cv.image) for _ in range(n - 1)]
+    targets = [cv.image, *extra]
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        jobs = [
+            pool.submit(psf.render_weights, stack, p, t, cv.origin)
+            for p, t in zip(parts, targets, strict=True)
+        ]
+        for job in jobs:
+            job.result()
+    for e in extra:
+        cv.image += e
+
+
 def _to_lenslet_frame(
     optics: Microscope, grid: LensletGrid, scene: Scene
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -328,7 +350,7 @@ def simulate(
     scattering: Scattering | None = None,
     n_offsets: int = 5,
     depth_step_um: float = 1.0,
-    cell_level: str = "pixel",
+    cell_level: str = "fine",
     sampling: psf.Sampling | None = None,
     cache: bool = True,
     progress: bool = False,
@@ -352,11 +374,13 @@ def simulate(
         Tissue scattering; ``None`` for a clear specimen.
     n_offsets, depth_step_um : int, float
         Source lattice of the cells (offsets per lenslet, depth step).
-    cell_level : {"pixel", "fine"}
+    cell_level : {"fine", "pixel"}
         Grid the cells are rendered on before integration over camera pixels:
-        ``"pixel"`` (default) the lenslet-aligned pixel grid, 9 x faster and
-        about 1 % different (relative L2) for 10 um cells; ``"fine"`` the
-        wave-optics simulation grid. Beads always use the fine grid.
+        ``"fine"`` (default) the wave-optics simulation grid; ``"pixel"`` the
+        lenslet-aligned pixel grid, about 9 x faster but blurred by the
+        resampling from one pixel grid to another (6 to 16 % relative L2 for
+        10 um cells on a rotated grid): for quick looks only. Beads always use
+        the fine grid.
     sampling : psf.Sampling, optional
         Wave-optics discretisation; default :func:`lfmloc.psf.choose_sampling`.
     cache, progress : bool
@@ -419,7 +443,7 @@ def simulate(
             )
             local = {m: j for j, m in enumerate(ms)}
             weights = [(local[m],) + w[1:] for m in ms for w in by_depth[m]]
-            psf.render_weights(st, weights, cv.image, cv.origin)
+            _render_threaded(st, weights, cv)
 
     # ---- beads: exact point patterns on the fine grid
     for i in beads:
