@@ -94,6 +94,7 @@ def _simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, P
         sensor_shape_px=tuple(shape),
         camera=camera,
         scattering=scattering,
+        cell_level=args.cell_level,
         progress=not args.quiet,
     )
     white = white_image(scope, grid, rng, sensor_shape_px=tuple(shape), camera=camera)
@@ -177,6 +178,13 @@ def _simulate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     sc.add_argument("--no-scattering", dest="scattering", action="store_false")
     p.add_argument(
         "--background", type=float, default=5.0, help="scattering background, photons per pixel"
+    )
+    p.add_argument(
+        "--cell-level",
+        choices=("fine", "pixel"),
+        default="fine",
+        help="render cells on the wave-optics grid (fine, default) or, 9x faster and "
+        "blurrier, on the lenslet-aligned pixel grid",
     )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
