@@ -13,12 +13,14 @@ def test_supplement_numbers_at_650nm(scope):
     # Supplement B and C.5, evaluated at lambda = 0.65 um as the supplement does.
     wl = 0.65
     assert round(scope.sparrow_limit_um(wl), 2) == 7.64
-    # The supplement divides by its rounded 7.64 um: 125 / 7.64 = 16.36; unrounded 16.37.
-    assert round(scope.lenslet_pitch_um / round(scope.sparrow_limit_um(wl), 2), 2) == 16.36
-    assert abs(scope.angular_samples_per_lenslet(wl) - 16.36) < 0.01
-    # DOF with n = 1 and the supplement's N = 16.36: 87.64 um.
-    assert round(levoy_depth_of_field_um(16.36, wl, 1.0, 1.0), 2) == 87.64
-    assert abs(scope.depth_of_field_um(wl, index=1.0) - 87.64) < 0.1
+    # The supplement divides by its rounded 7.64 um: 125 / 7.64 = 16.36 and, with that N,
+    # DOF = 87.64 um. Unrounded, the same formulas give 16.37 and 87.71 um: the deviation
+    # is the supplement's intermediate rounding, accepted here and stated in docs/physics.md.
+    n_printed = scope.lenslet_pitch_um / round(scope.sparrow_limit_um(wl), 2)
+    assert round(n_printed, 2) == 16.36
+    assert round(levoy_depth_of_field_um(round(n_printed, 2), wl, 1.0, 1.0), 2) == 87.64
+    assert round(scope.angular_samples_per_lenslet(wl), 2) == 16.37
+    assert round(scope.depth_of_field_um(wl, index=1.0), 2) == 87.71
     assert scope.lenslet_pitch_specimen_um == pytest.approx(5.0, abs=1e-12)
     assert round(scope.pixels_per_lenslet, 1) == 19.2
     assert scope.rectified_pixels_per_lenslet == 19
@@ -28,8 +30,10 @@ def test_supplement_numbers_at_650nm(scope):
     assert round(scope.lenslet_pitch_um / scope.lenslet_focal_length_um, 4) == 0.1
     assert round(math.degrees(scope.angular_range_rad), 2) == 5.72  # exact 2 atan(d / 2f)
     assert round(math.degrees(scope.lenslet_pitch_um / scope.lenslet_focal_length_um), 2) == 5.73
-    # 0.1 rad / 19.2 px = 0.2984 deg (the supplement prints 0.2986).
-    assert abs(math.degrees(0.1 / round(scope.pixels_per_lenslet, 1)) - 0.2986) < 3e-4
+    # the angle per pixel: the supplement's 0.1 rad / 19.2 px = 0.2984 deg, printed 0.2986
+    # (its rounding); ours from pixel / f_ML is 0.2979 deg, within 0.001 deg of both
+    assert abs(math.degrees(scope.angular_step_rad) - 0.2986) < 1e-3
+    assert round(math.degrees(scope.angular_step_rad), 4) == 0.2979
     assert scope.objective_focal_length_mm == pytest.approx(7.2)
     assert scope.image_side_na == pytest.approx(0.04)
     assert scope.objective_image_f_number == pytest.approx(12.5)

@@ -153,7 +153,7 @@ def test_stack_matches_direct_patterns(scope):
     stack = psf.pattern_stack(scope, depths, n_offsets=5, cache=False)
     offs = stack.offsets_um
     for m, z in enumerate(depths):
-        for a, b in [(0, 4), (3, 1), (4, 4), (2, 2), (1, 0)]:
+        for a, b in [(0, 4), (3, 1), (4, 4), (2, 2), (1, 0), (4, 3), (0, 2), (3, 0)]:
             direct, _ = psf.point_pattern(
                 scope,
                 offs[b],
@@ -204,10 +204,14 @@ def test_ball_pattern(scope):
         scope, 1.3, -0.4, 10.2, stack.sampling, n_lenslets=ball.shape[0] // 19
     )
     assert ball.max() < 0.5 * point.max()
-    small, _ = psf.ball_pattern(
-        stack, 1.3, -0.4, 10.2, radius_um=0.0, n_lenslets=ball.shape[0] // 19
-    )
-    assert np.linalg.norm(small - point) / np.linalg.norm(point) < 0.6
+    # radius 0 interpolates point patterns on the lattice: close to the exact point
+    # between lattice points, exact on one
+    nl = ball.shape[0] // 19
+    small, _ = psf.ball_pattern(stack, 1.3, -0.4, 10.2, radius_um=0.0, n_lenslets=nl)
+    assert np.linalg.norm(small - point) / np.linalg.norm(point) < 0.35
+    on, _ = psf.ball_pattern(stack, 1.0, -1.0, 10.0, radius_um=0.0, n_lenslets=nl)
+    exact, _ = psf.point_pattern(scope, 1.0, -1.0, 10.0, stack.sampling, n_lenslets=nl)
+    assert np.max(np.abs(on - exact)) < 1e-3 * exact.max()  # the stack crops its tails
     # mirror symmetry of a centred ball
     centred, _ = psf.ball_pattern(stack, 0.0, 0.0, 10.0, radius_um=4.0)
     assert np.max(np.abs(centred - centred[:, ::-1])) < 1e-6 * centred.max()
@@ -222,3 +226,33 @@ def test_bad_inputs(scope):
         psf.Sampling(pixels_per_lenslet=18, oversampling=3, theta_order=100)
     with pytest.raises(InputError, match="non-empty"):
         psf.pattern_stack(scope, np.array([]))
+
+
+def test_ball_weights_invariants(scope):
+    depths = np.arange(0.0, 21.0, 1.0)
+    offs = psf.lattice_offsets_um(scope, 5)
+    p = scope.lenslet_pitch_specimen_um
+    for x, y, z, r in [(0.3, -1.7, 9.6, 5.0), (2.49, 0.0, 10.0, 3.0), (-7.2, 4.4, 11.1, 4.5)]:
+        w = psf.ball_weights(scope, depths, 5, x, y, z, r)
+        wt = np.array([t[5] for t in w])
+        assert wt.sum() == pytest.approx(1.0) and wt.min() > 0
+        px = np.array([t[4] * p + offs[t[2]] for t in w])
+        py = np.array([t[3] * p + offs[t[1]] for t in w])
+        pz = np.array([depths[t[0]] for t in w])
+        # the weights' centroid is the ball's centre; their spread is a ball's (r^2 / 5)
+        assert np.allclose([wt @ px, wt @ py, wt @ pz], [x, y, z], atol=0.02)
+        assert wt @ (px - x) ** 2 == pytest.approx(r**2 / 5, rel=0.1)
+    with pytest.raises(InputError, match="evenly spaced"):
+        psf.ball_weights(scope, np.array([0.0, 1.0, 3.0]), 5, 0, 0, 1.0, 0.0)
+    with pytest.raises(InputError, match="outside"):
+        psf.ball_weights(scope, depths, 5, 0, 0, 100.0, 0.0)
+    with pytest.raises(InputError, match="positive integer"):
+        psf.ball_weights(scope, depths, 0, 0, 0, 1.0, 1.0)
+
+
+def test_stack_index_errors(scope):
+    stack = psf.pattern_stack(scope, np.array([0.0]), n_offsets=3, cache=False)
+    with pytest.raises(InputError, match="out of range"):
+        stack.pattern(0, 3, 0)
+    with pytest.raises(InputError, match="out of range"):
+        stack.pattern(1, 0, 0)

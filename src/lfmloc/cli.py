@@ -60,6 +60,8 @@ def _simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, P
     from .simulate import Camera, Scattering, random_scene, simulate, white_image
 
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise LfmlocError(f"--out {out} is a file; give a directory for the outputs")
     names = {
         "raw": out / "raw.tif",
         "white": out / "white.tif",

@@ -40,7 +40,12 @@ class LensletGrid:
     origin_px : (float, float)
         Sensor (row, col) of the centre of lenslet (0, 0).
     lenslets : (int, int)
-        (n_rows, n_cols) of whole lenslets inside the sensor.
+        (n_rows, n_cols): the extent of the lenslet index ranges ``k`` and
+        ``l`` that hold every lenslet lying wholly on the sensor. Without
+        rotation all of them are whole (105 x 105 for the paper's sensor with a
+        lenslet at its centre; :attr:`Microscope.lenslets_across` gives 106 for a
+        grid aligned with the sensor's edge); with rotation some lenslets in
+        that index box are partial and must be masked.
     """
 
     pitch_px: tuple[float, float]

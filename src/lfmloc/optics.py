@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import tomllib
 import warnings
 from dataclasses import dataclass, field
@@ -141,7 +142,7 @@ class Microscope:
     def __post_init__(self) -> None:
         for name, (lo, hi) in _POSITIVE_FIELDS.items():
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | float):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise OpticsError(f"{name} must be a number, got {value!r}")
             value = float(value)
             if not math.isfinite(value):
@@ -364,7 +365,8 @@ class Microscope:
     def angular_step_rad(self) -> float:
         """Image-side ray angle per camera pixel behind a lenslet, ``pixel / (relay f_ML)``.
 
-        The supplement's ``0.1 / 19.2 rad = 0.2984 deg`` (it prints 0.2986).
+        0.2979 deg for the paper's optics; the supplement divides the paraxial
+        0.1 rad by 19.2 px (0.2984 deg) and prints 0.2986 deg.
         """
         return self.pixel_size_um / (self.relay_magnification * self.lenslet_focal_length_um)
 
@@ -419,7 +421,11 @@ class Microscope:
 
     def derived_table(self, wavelength_um: float | None = None) -> list[tuple[str, str, str]]:
         """(quantity, value, unit) rows of the derived numbers, for printing."""
-        wl = self.wavelength_um if wavelength_um is None else wavelength_um
+        wl = (
+            self.wavelength_um
+            if wavelength_um is None
+            else self.replace(wavelength_um=wavelength_um).wavelength_um
+        )  # validated like the constructor
         fov = self.field_of_view_um
         sensor = self.sensor_size_um
         nl = self.lenslets_across

@@ -38,9 +38,11 @@ centre of lenslet (0, 0) along the lenslet grid's columns and rows; lenslet
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
+import numbers
 import os
 import tempfile
 import zipfile
@@ -72,7 +74,18 @@ __all__ = [
     "cache_dir",
 ]
 
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2
+_MAX_GRID = 16384  # samples per side of one propagation grid (4 GB complex128)
+#: Microscope fields that the light-field patterns depend on (the cache key).
+_PSF_FIELDS = (
+    "magnification",
+    "numerical_aperture",
+    "medium_index",
+    "wavelength_um",
+    "lenslet_pitch_um",
+    "lenslet_focal_length_um",
+    "lenslet_shape",
+)
 
 
 # ----------------------------------------------------------------------------- sampling
@@ -107,6 +120,16 @@ class Sampling:
     pad_lenslets: int = 1
 
     def __post_init__(self) -> None:
+        for name in (
+            "pixels_per_lenslet",
+            "oversampling",
+            "theta_order",
+            "margin_lenslets",
+            "pad_lenslets",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise InputError(f"{name} = {v!r} must be an integer")
         if self.pixels_per_lenslet < 3 or self.pixels_per_lenslet % 2 == 0:
             raise InputError(
                 f"pixels_per_lenslet = {self.pixels_per_lenslet} must be an odd integer >= 3"
@@ -142,8 +165,8 @@ def gauss_legendre_order(optics: Microscope, max_depth_um: float, max_radius_um:
 
     The integrand's phase runs through ``k0 n |z| (1 - cos a)`` radians and the
     Bessel factor through ``k0 NA r``; the rule takes about 0.6 nodes per
-    radian of the sum plus 48, which :func:`tests.test_psf` checks against
-    adaptive quadrature to 1e-6 relative.
+    radian of the sum plus 48, which the test suite checks against adaptive
+    quadrature to 1e-6 relative (and that a quarter of it fails).
     """
     k0 = 2 * math.pi / optics.wavelength_um
     alpha = optics.aperture_half_angle_rad
@@ -407,10 +430,11 @@ def point_pattern(
     z_um : float
         Depth relative to the native object plane (um, > 0 deeper).
     sampling : Sampling, optional
-        Default :func:`choose_sampling` for this depth.
+        Default :func:`choose_sampling` (the same for all depths).
     level : {"pixel", "fine"}
-        ``"pixel"``: integrated over pixels of the lenslet-aligned grid
-        (``pixels_per_lenslet`` per lenslet); ``"fine"``: the simulation grid.
+        ``"pixel"``: integrated over the pixels of the lenslet-aligned
+        (rectified) grid, ``pixels_per_lenslet`` per lenslet (d / 19 = 6.58 um
+        for the paper, not the camera's 6.5 um); ``"fine"``: the simulation grid.
     n_lenslets : int, optional
         Odd width of the square window in lenslets; default from the
         geometric footprint at this depth.
@@ -442,8 +466,14 @@ def point_pattern(
     if n_lenslets is None:
         extra = int(math.ceil(max(abs(dx), abs(dy)) / p))
         n_lenslets = 2 * (_crop_radius_lenslets(optics, z_um, sampling) + extra) + 1
-    if n_lenslets % 2 == 0:
-        raise InputError(f"n_lenslets = {n_lenslets} must be odd")
+    if n_lenslets < 1 or n_lenslets % 2 == 0:
+        raise InputError(f"n_lenslets = {n_lenslets} must be a positive odd integer")
+    side = (n_lenslets + 2 * sampling.pad_lenslets) * sampling.samples_per_lenslet
+    if side > _MAX_GRID:
+        raise InputError(
+            f"a {side} x {side} simulation grid is too large (|z| = {abs(z_um):g} um needs "
+            f"{n_lenslets} lenslets); the model is meant for |z| up to about 200 um"
+        )
     half = (n_lenslets + 2 * sampling.pad_lenslets) / 2.0
     r_max = math.sqrt(2.0) * half * p + abs(dx) + abs(dy) + 1.0
     order = max(sampling.theta_order, gauss_legendre_order(optics, z_um, r_max))
@@ -466,7 +496,7 @@ def lattice_offsets_um(optics: Microscope, n_offsets: int) -> np.ndarray:
     return (np.arange(n_offsets) - (n_offsets - 1) / 2.0) * p / n_offsets
 
 
-@dataclass
+@dataclass(eq=False)
 class PatternStack:
     """Patterns of point sources over depths and sub-lenslet offsets.
 
@@ -494,12 +524,17 @@ class PatternStack:
     def pattern(self, m: int, a: int, b: int) -> np.ndarray:
         """Pattern for depth index ``m``, row-offset index ``a``, column-offset index ``b``."""
         n = len(self.offsets_um)
+        if not (0 <= m < len(self.unique) and 0 <= a < n and 0 <= b < n):
+            raise InputError(
+                f"pattern index (m={m}, a={a}, b={b}) out of range: {len(self.unique)} depths, "
+                f"{n} offsets"
+            )
         c = (n - 1) / 2.0
         ua, ub = abs(a - c), abs(b - c)
         swap = ua > ub
         if swap:
             ua, ub = ub, ua
-        idx = _unique_index(n).get((ua, ub))
+        idx = _unique_index(n)[(ua, ub)]
         arr = self.unique[m][idx]
         if swap:
             arr = arr.T
@@ -526,6 +561,7 @@ def _unique_pairs(n: int) -> list[tuple[float, float]]:
     return [(u, v) for i, u in enumerate(vals) for v in vals[i:]]
 
 
+@functools.lru_cache(maxsize=16)
 def _unique_index(n: int) -> dict[tuple[float, float], int]:
     return {p: i for i, p in enumerate(_unique_pairs(n))}
 
@@ -545,9 +581,12 @@ def cache_dir() -> Path:
 
 
 def _depth_key(optics: Microscope, sampling: Sampling, level: str, n_offsets: int, z: float) -> str:
+    from . import __version__
+
     payload = {
         "version": _CACHE_VERSION,
-        "optics": optics.to_dict(),
+        "lfmloc": __version__,
+        "optics": {f: getattr(optics, f) for f in _PSF_FIELDS},
         "sampling": sampling.to_dict(),
         "level": level,
         "n_offsets": n_offsets,
@@ -578,11 +617,17 @@ def _cache_save(path: Path, key: str, arr: np.ndarray) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    except OSError:
+        return  # a read-only cache only costs speed
+    try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, key=np.array(key), patterns=arr)
         os.replace(tmp, path)
     except OSError:
-        pass  # a read-only or full cache only costs speed
+        pass  # a full disk only costs speed
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 class PatternComputer:
@@ -757,11 +802,22 @@ def ball_weights(
     """
     if radius_um < 0 or not np.isfinite(radius_um):
         raise InputError(f"radius_um = {radius_um} must be finite and >= 0")
-    depths = np.asarray(depths_um, dtype=float)
+    depths = np.asarray(depths_um, dtype=float).ravel()
+    if isinstance(n_offsets, bool) or int(n_offsets) != n_offsets or n_offsets < 1:
+        raise InputError(f"n_offsets = {n_offsets} must be a positive integer")
+    for name, v in (("x_um", x_um), ("y_um", y_um), ("z_um", z_um)):
+        if not np.isfinite(v):
+            raise InputError(f"{name} = {v} must be finite")
+    if len(depths) == 0:
+        raise InputError("the source lattice needs at least one depth")
+    if len(depths) > 1:
+        steps = np.diff(depths)
+        if np.any(steps <= 0) or np.ptp(steps) > 1e-6 * max(abs(steps[0]), 1e-12):
+            raise InputError("the lattice depths must be strictly increasing and evenly spaced")
     n = int(n_offsets)
     p = optics.lenslet_pitch_specimen_um
     h = p / n
-    dz = float(np.median(np.diff(depths))) if len(depths) > 1 else 1.0
+    dz = float(depths[1] - depths[0]) if len(depths) > 1 else 1.0
     # lattice coordinates: x = (L * n + b') * h where b' in 0..n-1 maps to offsets
     c = (n - 1) / 2.0
 
@@ -773,8 +829,13 @@ def ball_weights(
     if radius_um == 0:
         gx = (x_um / h) + c
         gy = (y_um / h) + c
-        mz = np.interp(z_um, depths, np.arange(len(depths)))
-        ix0, iy0, iz0 = math.floor(gx), math.floor(gy), math.floor(mz)
+        if not depths[0] - 1e-9 <= z_um <= depths[-1] + 1e-9:
+            raise InputError(
+                f"depth {z_um} um is outside the pattern stack's depths "
+                f"[{depths[0]}, {depths[-1]}] um"
+            )
+        mz = 0.0 if len(depths) == 1 else min((z_um - depths[0]) / dz, len(depths) - 1.0)
+        ix0, iy0, iz0 = math.floor(gx), math.floor(gy), min(math.floor(mz), len(depths) - 1)
         fx, fy, fz = gx - ix0, gy - iy0, mz - iz0
         pts = []
         for ddz, wz in ((0, 1 - fz), (1, fz)):
@@ -785,13 +846,12 @@ def ball_weights(
                         pts.append((iz0 + ddz, iy0 + ddy, ix0 + ddx, w))
         out = []
         for iz, iy, ix, w in pts:
-            if not 0 <= iz < len(depths):
-                raise InputError(f"depth {z_um} um is outside the pattern stack's depths")
             out.append((iz, iy % n, ix % n, iy // n, ix // n, w))
         return out
 
-    gx = lattice_range(x_um, radius_um)
-    gy = lattice_range(y_um, radius_um)
+    width = max(h, dz)  # ramp width across the surface: one lattice cell
+    gx = lattice_range(x_um, radius_um + width / 2)
+    gy = lattice_range(y_um, radius_um + width / 2)
     ms = np.nonzero(np.abs(depths - z_um) <= radius_um + dz)[0]
     if (
         len(ms) == 0
@@ -804,8 +864,6 @@ def ball_weights(
         )
     xs = (gx - c) * h
     ys = (gy - c) * h
-    # ramp width: the lattice cell's extent in the radial direction (~ its diagonal / 2)
-    width = max(h, dz)
     out = []
     total = 0.0
     for m in ms:

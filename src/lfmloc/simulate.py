@@ -52,7 +52,7 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------- scenes
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Scene:
     """Sources in the specimen, sensor frame (um); ``radius_um == 0`` marks a point bead."""
 
@@ -70,6 +70,8 @@ class Scene:
         for name, a in zip(self.columns(), arrs, strict=True):
             if not np.all(np.isfinite(a)):
                 raise InputError(f"scene column {name} has non-finite values")
+            a = a.copy()
+            a.setflags(write=False)
             object.__setattr__(self, name, a)
         if np.any(self.radius_um < 0) or np.any(self.brightness < 0):
             raise InputError("scene radius_um and brightness must be >= 0")
@@ -87,7 +89,7 @@ class Scene:
 
 def random_scene(
     optics: Microscope,
-    rng: np.random.Generator,
+    rng: np.random.Generator | int | None,
     n_cells: int = 20,
     *,
     n_beads: int = 0,
@@ -104,6 +106,7 @@ def random_scene(
     depths uniform in ``depth_range_um``; brightness (detected photons)
     uniform in ``brightness_range``. Beads have radius 0.
     """
+    rng = np.random.default_rng(rng)
     if n_cells < 0 or n_beads < 0:
         raise InputError("n_cells and n_beads must be >= 0")
     lo, hi = depth_range_um
@@ -112,7 +115,10 @@ def random_scene(
     shape = optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px
     half = np.array(shape, float) * optics.pixel_size_specimen_um / 2.0 - margin_um
     if np.any(half <= 0):
-        raise InputError(f"margin_um = {margin_um} leaves no field of view")
+        raise InputError(
+            f"the sensor's field of view ({2 * (half + margin_um).min():.1f} um) is no larger "
+            f"than twice the margin of {margin_um} um; use a larger sensor"
+        )
     total = n_cells + n_beads
     pts = np.empty((0, 3))
     tries = 0
@@ -144,8 +150,19 @@ class Camera:
     gain_e_per_adu: float = 1.0
     max_adu: int = 65535
 
-    def record(self, photons: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.offset_adu) and self.offset_adu >= 0):
+            raise InputError(f"offset_adu = {self.offset_adu} must be >= 0")
+        if not (np.isfinite(self.read_noise_e) and self.read_noise_e >= 0):
+            raise InputError(f"read_noise_e = {self.read_noise_e} must be >= 0")
+        if not (np.isfinite(self.gain_e_per_adu) and self.gain_e_per_adu > 0):
+            raise InputError(f"gain_e_per_adu = {self.gain_e_per_adu} must be > 0")
+        if not 0 < self.max_adu <= 65535:
+            raise InputError(f"max_adu = {self.max_adu} must be in (0, 65535] (16-bit camera)")
+
+    def record(self, photons: np.ndarray, rng: np.random.Generator | int | None) -> np.ndarray:
         """Poisson photon noise, read noise, gain, offset, clipping: a uint16 frame."""
+        rng = np.random.default_rng(rng)
         if np.any(photons < 0) or not np.all(np.isfinite(photons)):
             raise InputError("expected photon counts must be finite and >= 0")
         electrons = rng.poisson(photons).astype(np.float64)
@@ -185,12 +202,24 @@ class Scattering:
     slab_um: tuple[float, float] | None = None
     slice_step_um: float = 5.0
 
+    def __post_init__(self) -> None:
+        for name in ("scattering_length_um", "correlation_length_um", "slice_step_um"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > 0):
+                raise InputError(f"{name} = {v} must be > 0")
+        for name in ("halo_spread", "background_photons_per_px"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise InputError(f"{name} = {v} must be >= 0")
+        if self.slab_um is not None and not self.slab_um[0] < self.slab_um[1]:
+            raise InputError(f"slab_um = {self.slab_um} must be (low, high) with low < high")
+
     def ballistic_fraction(self, z_um: np.ndarray) -> np.ndarray:
         depth = np.clip(np.asarray(z_um, float) - self.surface_um, 0.0, None)
         return np.exp(-depth / self.scattering_length_um)
 
 
-@dataclass
+@dataclass(eq=False)
 class Simulation:
     """The output of :func:`simulate`."""
 
@@ -342,7 +371,7 @@ def _background_volume(
 def simulate(
     optics: Microscope,
     scene: Scene,
-    rng: np.random.Generator,
+    rng: np.random.Generator | int | None = None,
     *,
     grid: LensletGrid | None = None,
     sensor_shape_px: tuple[int, int] | None = None,
@@ -362,8 +391,9 @@ def simulate(
     optics : Microscope
     scene : Scene
         Sources in the sensor frame (um).
-    rng : numpy.random.Generator
-        Used for the background field and the noise only.
+    rng : numpy.random.Generator or int, optional
+        Seed or generator for the background field and the noise (the
+        sources' light is deterministic).
     grid : LensletGrid, optional
         Lenslet grid on the sensor; default :meth:`LensletGrid.from_optics`.
     sensor_shape_px : (int, int), optional
@@ -392,16 +422,23 @@ def simulate(
         ``raw`` (uint16 with a camera, float32 expected photons without) and
         ``expected`` photons per pixel, shape ``sensor_shape_px``.
     """
+    rng = np.random.default_rng(rng)
     shape = tuple(optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px)
     if len(shape) != 2 or min(shape) < 8:
         raise InputError(f"sensor_shape_px = {shape} must be two integers >= 8")
+    if not (np.isfinite(depth_step_um) and depth_step_um > 0):
+        raise InputError(f"depth_step_um = {depth_step_um} must be > 0")
+    if isinstance(n_offsets, bool) or int(n_offsets) != n_offsets or n_offsets < 1:
+        raise InputError(f"n_offsets = {n_offsets} must be a positive integer")
     sized = optics.replace(sensor_shape_px=shape)
     if grid is None:
         grid = LensletGrid.from_optics(sized)
-    if abs(grid.pitch_px[0] - optics.pixels_per_lenslet) > 0.05 * optics.pixels_per_lenslet:
+    if any(
+        abs(p - optics.pixels_per_lenslet) > 0.05 * optics.pixels_per_lenslet for p in grid.pitch_px
+    ):
         raise InputError(
             f"grid pitch {grid.pitch_px} px does not match the optics' "
-            f"{optics.pixels_per_lenslet:.3f} pixels per lenslet"
+            f"{optics.pixels_per_lenslet:.3f} pixels per lenslet (more than 5 % off)"
         )
     if cell_level not in ("pixel", "fine"):
         raise InputError(f"cell_level = {cell_level!r} must be 'pixel' or 'fine'")
@@ -530,7 +567,7 @@ def simulate(
 def white_image(
     optics: Microscope,
     grid: LensletGrid,
-    rng: np.random.Generator | None = None,
+    rng: np.random.Generator | int | None = None,
     *,
     sensor_shape_px: tuple[int, int] | None = None,
     mean_photons: float = 2000.0,
@@ -545,9 +582,13 @@ def white_image(
     Every micro-image is the image of the objective's pupil (a disc of
     diameter ``micro_image_fill`` lenslets, blurred by diffraction); the
     brightness falls off towards the corners by ``vignetting`` (fraction).
-    Returns uint16 counts with a camera (needs ``rng``), else float32 expected photons.
+    Returns uint16 counts with a camera, else float32 expected photons.
     """
     shape = tuple(optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px)
+    if not 0 <= vignetting < 1:
+        raise InputError(f"vignetting = {vignetting} must be in [0, 1)")
+    if not (np.isfinite(mean_photons) and mean_photons > 0):
+        raise InputError(f"mean_photons = {mean_photons} must be > 0")
     if sampling is None:
         sampling = psf.choose_sampling(optics)
     st = psf.pattern_stack(optics, np.array([0.0]), n_offsets, sampling, level="fine", cache=cache)
@@ -568,6 +609,4 @@ def white_image(
     img = img.astype(np.float32)
     if camera is None:
         return img
-    if rng is None:
-        raise InputError("white_image with a camera needs a random generator (rng)")
     return camera.record(img, rng)
