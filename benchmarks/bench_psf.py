@@ -19,7 +19,6 @@ Usage: ``python benchmarks/bench_psf.py [--repeats N] [--skip-pyolaf] [--quick]`
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import tempfile
@@ -34,90 +33,7 @@ from _util import measure, print_table  # noqa: E402
 from lfmloc import Microscope, psf  # noqa: E402
 from lfmloc import simulate as sim  # noqa: E402
 from lfmloc.grid import LensletGrid  # noqa: E402
-
-
-def _olaf_setup(scope, spacing_px, depths_olaf, workdir):
-    """pyolaf Camera / Resolution for ``scope`` on an ideal grid (no white image)."""
-    import yaml
-    from pyolaf import geometry, lf
-
-    cfg = dict(
-        gridType="reg",
-        focus="single",
-        plenoptic=1,
-        M=scope.magnification,
-        NA=scope.numerical_aperture,
-        n=scope.medium_index,
-        ftl=scope.tube_focal_length_mm * 1000.0,
-        lensPitch=scope.lenslet_pitch_um,
-        pixelPitch=scope.pixel_size_um,
-        fm=scope.lenslet_focal_length_um,
-        uLensMask=1,
-        WaveLength=scope.wavelength_um,
-        tube2mla=0,
-        mla2sensor=0,
-    )
-    path = Path(workdir) / f"camera{spacing_px}.yaml"
-    path.write_text(yaml.safe_dump(cfg))
-    camera = geometry.LFM_setCameraParams(str(path), spacing_px)
-    depths = np.asarray(depths_olaf, float)
-    step = float(np.diff(np.sort(depths)).min()) if len(depths) > 1 else 1.0
-    centres, res, _, _ = geometry.LFM_computeGeometryParameters(
-        camera,
-        np.array([]),
-        [depths.min(), depths.max()],
-        step,
-        "default",
-        False,
-        imgSize=np.array([spacing_px * 41, spacing_px * 41]),
-    )
-    res["depths"] = depths.copy()
-    dr = np.array(res["depthRange"]) + camera["offsetFobj"]
-    size = lf.LFM_computePSFsize(dr[np.argmax(np.abs(dr))], camera)
-    res["usedLensletCenters"] = lf.LFM_getUsedCenters(size, centres)
-    half = int(max(res["Nnum"][1] * size, 2 * res["Nnum"][1]))
-    sr, nh = res["sensorRes"], res["Nnum_half"]
-    res["yspace"] = sr[0] * np.arange(-half, half + 1)
-    res["xspace"] = sr[1] * np.arange(-half, half + 1)
-    res["yMLspace"] = sr[0] * np.arange(-nh[0] + 1, nh[0])
-    res["xMLspace"] = sr[1] * np.arange(-nh[1] + 1, nh[1])
-    return camera, res, half
-
-
-def _olaf_patterns(scope, spacing_px, z_ours, offsets_um, workdir):
-    """pyolaf's forward patterns (its LFM_computeForwardPatternsWaves steps: native-plane
-    field, shift, MLA with the vacuum wavenumber, prop2Sensor) for the quarter of the
-    offsets its 'quarter' symmetry computes; returns the on-axis pattern and the time."""
-    from pyolaf import lf
-
-    t0 = time.perf_counter()
-    camera, res, half = _olaf_setup(scope, spacing_px, [-z_ours], workdir)
-    field = lf.LFM_calcPSF(0, 0, -z_ours, camera, res)
-    vac = dict(camera)
-    vac["k"] = 2 * math.pi / scope.wavelength_um
-    mla = lf.LFM_mlaTransmittance(vac, res, lf.LFM_ulensTransmittance(vac, res))
-    px_um = res["sensorRes"][0] / scope.magnification  # object-side sample
-    quarter = sorted({round(abs(o) / px_um) for o in offsets_um})
-    on_axis = None
-    for sy in quarter:
-        for sx in quarter:
-            shifted = lf.imShift2(field, sy, sx)
-            sensor = lf.prop2Sensor(
-                shifted * mla, res["sensorRes"], camera["mla2sensor"], camera["WaveLength"], False
-            )
-            inten = np.abs(sensor) ** 2
-            if sy == 0 and sx == 0:
-                on_axis = inten
-    elapsed = time.perf_counter() - t0
-    return on_axis, half, elapsed
-
-
-def _binned_window(inten, half, spacing_px, m, n_px=19):
-    q = spacing_px
-    lo, hi = half - q // 2 - m * q, half + q // 2 + 1 + m * q
-    f = q // n_px
-    w = inten[lo:hi, lo:hi]
-    return w.reshape((2 * m + 1) * n_px, f, (2 * m + 1) * n_px, f).sum(axis=(1, 3))
+from lfmloc.reference import pyolaf_point_pattern  # noqa: E402
 
 
 def main() -> None:
@@ -156,22 +72,23 @@ def main() -> None:
             print("pyolaf is not installed (pip install pyolaf==0.2.1); skipping it")
         else:
             offsets = psf.lattice_offsets_um(scope, 5)
-            work = tempfile.mkdtemp(prefix="olaf-")
             for spacing in (19, 57):
+                # pyolaf's quarter symmetry: whole-pixel shifts for |offset| in 0, 1, 2 um
+                px_um = scope.lenslet_pitch_specimen_um / spacing
+                quarter = sorted({round(abs(o) / px_um) for o in offsets})
+                shifts = [(a, b) for a in quarter for b in quarter if (a, b) != (0, 0)]
                 times, ours_t, errs = [], [], []
                 for z in args.pyolaf_depths:
-                    theirs, half, dt = _olaf_patterns(scope, spacing, z, offsets, work)
-                    times.append(dt)
+                    t0 = time.perf_counter()
+                    theirs = pyolaf_point_pattern(scope, z, spacing, 7, shifts_px=shifts)
+                    times.append(time.perf_counter() - t0)
                     t0 = time.perf_counter()
                     psf.pattern_stack(scope, np.array([z]), 5, cache=False)
                     ours_t.append(time.perf_counter() - t0)
-                    m = min(3, (half - spacing // 2) // spacing)
-                    b = _binned_window(theirs, half, spacing, m)
-                    a, _ = psf.point_pattern(
-                        scope, 0.0, 0.0, z, n_lenslets=2 * m + 1, obliquity=True
-                    )
-                    a, b = a / a.sum(), b / b.sum()
-                    errs.append(np.linalg.norm(a - b) / np.linalg.norm(b))
+                    nl = theirs.shape[0] // scope.rectified_pixels_per_lenslet
+                    a, _ = psf.point_pattern(scope, 0.0, 0.0, z, n_lenslets=nl, obliquity=True)
+                    a = a / a.sum()
+                    errs.append(np.linalg.norm(a - theirs) / np.linalg.norm(theirs))
                 per = float(np.mean(times))
                 ours_per = float(np.mean(ours_t))
                 rows.append(

@@ -144,3 +144,15 @@ def test_random_scene(small_scope, rng):
         sim.Scene([np.nan], [0], [0], [5], [1])
     with pytest.raises(InputError, match="same length"):
         sim.Scene([0, 1], [0], [0], [5], [1])
+
+
+def test_pixel_level_cells_are_a_blurred_approximation(small_scope):
+    grid = LensletGrid.from_optics(small_scope, 3.72, (0.3, -0.2))
+    scene = sim.Scene([2.3], [-1.1], [2.0], [5.0], [1e5])
+    fine = sim.simulate(small_scope, scene, grid=grid, cell_level="fine").expected
+    pix = sim.simulate(small_scope, scene, grid=grid, cell_level="pixel").expected
+    assert pix.sum() == pytest.approx(fine.sum(), rel=0.005)
+    diff = np.linalg.norm(pix - fine) / np.linalg.norm(fine)
+    assert 0.005 < diff < 0.12
+    with pytest.raises(InputError, match="cell_level"):
+        sim.simulate(small_scope, scene, grid=grid, cell_level="coarse")
