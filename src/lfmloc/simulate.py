@@ -473,14 +473,21 @@ def simulate(
         used = sorted(by_depth)
         cv = canvas(cell_level)
         chunk = len(used) if cell_level == "pixel" else 8  # fine patterns: stream over depths
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(used), desc="cells (patterns and rendering)", unit="depth")
         for c0 in range(0, len(used), chunk):
             ms = used[c0 : c0 + chunk]
-            st = computer.stack(
-                depths[ms], n_offsets, level=cell_level, cache=cache, progress=progress
-            )
+            st = computer.stack(depths[ms], n_offsets, level=cell_level, cache=cache)
             local = {m: j for j, m in enumerate(ms)}
             weights = [(local[m],) + w[1:] for m in ms for w in by_depth[m]]
             _render_threaded(st, weights, cv)
+            if bar is not None:
+                bar.update(len(ms))
+        if bar is not None:
+            bar.close()
 
     # ---- beads: exact point patterns on the fine grid
     for i in beads:
