@@ -896,6 +896,8 @@ def render_weights(
     """
     q = stack.samples_per_lenslet
     h, w = image.shape
+    side = max(u.shape[-1] for u in stack.unique)
+    scratch = np.empty(side * side, dtype=image.dtype)  # no temporary per add
     for m, a, b, k, l, wt in weights:
         pat = stack.pattern(m, a, b)
         r = int(stack.radius_lenslets[m])
@@ -906,7 +908,10 @@ def render_weights(
         r1, c1 = min(top + ph, h), min(left + pw, w)
         if r1 <= r0 or c1 <= c0:
             continue
-        image[r0:r1, c0:c1] += (scale * wt) * pat[r0 - top : r1 - top, c0 - left : c1 - left]
+        dst = image[r0:r1, c0:c1]
+        tmp = scratch[: dst.size].reshape(dst.shape)
+        np.multiply(pat[r0 - top : r1 - top, c0 - left : c1 - left], scale * wt, out=tmp)
+        dst += tmp
 
 
 def ball_pattern(
