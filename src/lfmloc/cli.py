@@ -1,4 +1,4 @@
-"""Command-line interface: ``lfmloc optics | simulate | demo``.
+"""Command-line interface: ``lfmloc optics | simulate | calibrate | demo``.
 
 Errors a user can cause are printed as one line (``lfmloc: error: ...``)
 with exit status 2; nothing a user wrote is overwritten without ``--force``.
@@ -214,6 +214,37 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from .calibrate import calibrate_grid
+
+    scope = _load_optics(args)
+    out = lio.check_writable(args.out, args.force)
+    image, info = lio.read_image(args.white)
+    sized = scope.replace(sensor_shape_px=image.shape)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        grid, report = calibrate_grid(image, sized)
+    d = grid.to_dict()
+    d["source"] = str(args.white)
+    d["fit"] = {
+        "lenslets_fitted": report.n_lenslets_fitted,
+        "rejected": report.n_rejected,
+        "residual_rms_px": round(report.residual_rms_px, 4),
+    }
+    lio.write_json(out, d, overwrite=args.force)
+    print(
+        f"pitch {grid.pitch_px[0]:.4f} x {grid.pitch_px[1]:.4f} px, rotation "
+        f"{grid.rotation_deg:+.4f} deg, origin "
+        f"({grid.origin_px[0]:.3f}, {grid.origin_px[1]:.3f}) px, "
+        f"{grid.lenslets[0]} x {grid.lenslets[1]} lenslets; residual "
+        f"{report.residual_rms_px:.3f} px rms over {report.n_lenslets_fitted} lenslets"
+    )
+    for w in caught:
+        print(f"warning: {w.message}")
+    print(f"wrote {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lfmloc", description="3D localization of cells in light-field microscopy."
@@ -233,6 +264,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", help="simulate a raw light-field image, white image and truth")
     _simulate_args(p)
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("calibrate", help="estimate the lenslet grid from a white image")
+    p.add_argument("white", metavar="WHITE.tif", help="white (flat-field) image")
+    _optics_args(p)
+    p.add_argument("--out", required=True, help="grid.json to write")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output")
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("demo", help="the main job on the built-in default")
     _simulate_args(p, demo=True)

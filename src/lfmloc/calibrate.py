@@ -1,0 +1,278 @@
+"""Lenslet-grid calibration: pitch, rotation and origin of the lenslet grid from an image.
+
+The estimate has three steps:
+
+1. **Coarse lattice from the spectrum.** The flat-fielded image's power
+   spectrum has peaks at the reciprocal lattice; the two fundamental peaks
+   nearest the expected frequency ``1 / pixels_per_lenslet`` (one per axis)
+   are refined to sub-bin precision by a parabola through their neighbours.
+   They give the two lattice vectors, hence pitch and rotation. An image with
+   no such peaks is refused.
+2. **Every lenslet centre.** The centre of each micro-image predicted by the
+   coarse lattice is refined by an iterated, soft-edged centroid of the
+   flat-fielded image in a disc of 0.45 pitch (the micro-images of a white
+   image are symmetric discs), which removes the coarse lattice's error.
+3. **Least-squares lattice.** An affine lattice ``c(k, l) = o + k u + l v`` is
+   fitted to all centres with iterative rejection of outliers (partial
+   micro-images at the border, hot pixels, dust), giving the pitch along each
+   axis, the rotation and the centre of the lenslet nearest the sensor centre.
+
+Status: white images only. Calibrating from a data frame (no white image)
+is not done yet: its micro-images are not symmetric discs, and the centroids
+used here are biased by several tenths of a pixel there (measured: 0.06 deg
+and 0.7 % pitch error on a simulated scattering frame).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from .errors import InputError
+from .grid import LensletGrid
+from .optics import Microscope
+
+__all__ = ["calibrate_grid", "CalibrationReport", "PitchMismatchWarning"]
+
+
+class PitchMismatchWarning(UserWarning):
+    """The measured pitch differs from the optics' pixels per lenslet."""
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationReport:
+    """Diagnostics of a calibration: residuals of the lattice fit and what was used."""
+
+    n_lenslets_fitted: int
+    n_rejected: int
+    residual_rms_px: float
+    spectral_contrast: float
+
+
+def _flat_field(image: np.ndarray, pitch: float) -> np.ndarray:
+    """Remove the camera offset and vignetting: divide by a smooth local mean."""
+    img = ndimage.median_filter(image, size=3)  # hot and dead pixels
+    img = img - np.percentile(img, 1.0)
+    smooth = ndimage.uniform_filter(img, size=int(round(3 * pitch)) | 1)
+    floor = max(float(np.percentile(smooth, 50)) * 1e-3, 1e-12)
+    return img / np.maximum(smooth, floor)
+
+
+def _spectral_lattice(flat: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Two lattice vectors (row, col) in pixels from the spectrum's fundamental peaks."""
+    rows, cols = flat.shape
+    n = 1 << int(math.ceil(math.log2(max(rows, cols))))
+    win = np.outer(np.hanning(rows), np.hanning(cols))
+    x = (flat - flat.mean()) * win
+    spec = np.abs(np.fft.fft2(x, s=(n, n))) ** 2
+    spec = np.fft.fftshift(spec)
+    c = n // 2
+    f0 = n / pitch  # expected fundamental, in bins
+    yy, xx = np.mgrid[0:n, 0:n] - c
+    rr = np.hypot(yy, xx)
+    ring = (rr > 0.8 * f0) & (rr < 1.2 * f0)
+    background = float(np.median(spec[ring]))
+    peaks = []
+    for direction in ((0, 1), (1, 0)):  # near the col axis (row steps), near the row axis
+        ang = np.arctan2(yy, xx) - math.atan2(direction[0], direction[1])
+        ang = np.angle(np.exp(1j * ang))
+        sel = ring & (np.abs(ang) < math.radians(15))
+        if not sel.any():
+            raise InputError("image too small to calibrate the lenslet grid")
+        idx = np.argmax(np.where(sel, spec, -np.inf))
+        py, px = np.unravel_index(idx, spec.shape)
+
+        # sub-bin refinement: parabola through log power along each axis
+        def refine(a, b, cval):
+            if a <= 0 or b <= 0 or cval <= 0:
+                return 0.0
+            la, lb, lc = math.log(a), math.log(b), math.log(cval)
+            den = la - 2 * lc + lb
+            return 0.0 if den == 0 else 0.5 * (la - lb) / den
+
+        dy = refine(spec[py - 1, px], spec[py + 1, px], spec[py, px])
+        dx = refine(spec[py, px - 1], spec[py, px + 1], spec[py, px])
+        peaks.append((np.array([py - c + dy, px - c + dx]) / n, spec[py, px]))
+    contrast = float(min(p[1] for p in peaks) / (background + 1e-300))
+    # reciprocal vectors g1 (along cols), g2 (along rows) -> real lattice vectors
+    g = np.array([peaks[0][0], peaks[1][0]])  # rows: g1, g2 in (row, col) cycles/px
+    a = np.linalg.inv(g).T  # a_i . g_j = delta_ij
+    return a[0], a[1], contrast
+
+
+def _refine_centres(
+    flat: np.ndarray, centres: np.ndarray, radius: float, n_iter: int = 4
+) -> tuple[np.ndarray, np.ndarray]:
+    """Soft-edged iterated centroids of micro-images around ``centres`` (N, 2)."""
+    rows, cols = flat.shape
+    r_int = int(math.ceil(radius)) + 1
+    offs = np.arange(-r_int, r_int + 1)
+    oy, ox = np.meshgrid(offs, offs, indexing="ij")
+    cur = centres.astype(float).copy()
+    mass = np.zeros(len(cur))
+    ok = np.ones(len(cur), bool)
+    for _ in range(n_iter):
+        base = np.round(cur).astype(int)
+        inside = (
+            (base[:, 0] - r_int >= 0)
+            & (base[:, 0] + r_int < rows)
+            & (base[:, 1] - r_int >= 0)
+            & (base[:, 1] + r_int < cols)
+        )
+        ok &= inside
+        b = base[ok]
+        patch = flat[b[:, 0, None, None] + oy[None], b[:, 1, None, None] + ox[None]]
+        dy = (b[:, 0, None, None] + oy[None]) - cur[ok, 0, None, None]
+        dx = (b[:, 1, None, None] + ox[None]) - cur[ok, 1, None, None]
+        w = np.clip(radius + 0.5 - np.hypot(dy, dx), 0.0, 1.0) * np.clip(patch, 0.0, None)
+        m = w.sum(axis=(1, 2))
+        good = m > 0
+        upd = np.zeros((len(b), 2))
+        upd[good, 0] = (w * dy).sum(axis=(1, 2))[good] / m[good]
+        upd[good, 1] = (w * dx).sum(axis=(1, 2))[good] / m[good]
+        idx = np.nonzero(ok)[0]
+        cur[idx] += upd
+        mass[idx] = m
+        ok[idx[~good]] = False
+    return cur, np.where(ok, mass, 0.0)
+
+
+def calibrate_grid(
+    image: np.ndarray,
+    optics: Microscope,
+    *,
+    reject_sigma: float = 4.0,
+) -> tuple[LensletGrid, CalibrationReport]:
+    """Estimate the lenslet grid of a white (flat-field) image.
+
+    Parameters
+    ----------
+    image : ndarray, shape (rows, cols)
+        White (flat-field) image, camera counts (offset, vignetting, hot
+        pixels are handled).
+    optics : Microscope
+        Gives the expected pixels per lenslet (used as a starting point and
+        checked: a measured pitch more than 2 % away warns).
+    reject_sigma : float
+        Outlier threshold of the lattice fit, in robust standard deviations.
+
+    Returns
+    -------
+    grid : LensletGrid
+        ``pitch_px`` (row, col), ``rotation_deg``, ``origin_px`` of the
+        lenslet nearest the sensor centre, ``lenslets``.
+    report : CalibrationReport
+
+    Raises
+    ------
+    InputError
+        For a non-2-D or non-finite image, one too small for a few lenslets, or
+        one without a lenslet pattern (uniform, pure noise, all zero).
+    """
+    img = np.asarray(image, dtype=np.float64)
+    if img.ndim != 2:
+        raise InputError(f"image has shape {img.shape}; expected a 2-D frame (rows, cols)")
+    if not np.all(np.isfinite(img)):
+        raise InputError("image contains NaN or infinite pixels")
+    pitch0 = optics.pixels_per_lenslet
+    if min(img.shape) < 6 * pitch0:
+        raise InputError(
+            f"image {img.shape} is smaller than 6 lenslets ({6 * pitch0:.0f} px) across"
+        )
+    if float(img.max() - img.min()) <= 0:
+        raise InputError("image is uniform: no lenslet pattern to calibrate from")
+    flat = _flat_field(img, pitch0)
+    u, v, contrast = _spectral_lattice(flat, pitch0)
+    if contrast < 20.0:
+        raise InputError(
+            f"no lenslet pattern found (spectral peak only {contrast:.1f}x the background "
+            "at the expected pitch); is this a light-field image of this microscope?"
+        )
+    # orient: u ~ +row step (k), v ~ +col step (l)
+    if abs(u[0]) < abs(u[1]):
+        u, v = v, u
+    if u[0] < 0:
+        u = -u
+    if v[1] < 0:
+        v = -v
+    rows, cols = img.shape
+    centre = np.array([(rows - 1) / 2.0, (cols - 1) / 2.0])
+    # seed: the micro-image centre nearest the sensor centre (a maximum of the
+    # image smoothed over about a micro-image)
+    basis = np.column_stack([u, v])
+    blur = ndimage.gaussian_filter(flat, 0.3 * pitch0)
+    h = int(math.ceil(pitch0))
+    r0, c0 = int(round(centre[0])), int(round(centre[1]))
+    win = blur[r0 - h : r0 + h + 1, c0 - h : c0 + h + 1]
+    yy, xx = np.mgrid[-h : h + 1, -h : h + 1]
+    maxima = (win == ndimage.maximum_filter(win, size=int(0.6 * pitch0) | 1)) & (
+        win > np.median(win)
+    )
+    if not maxima.any():
+        raise InputError("no micro-image found near the sensor centre; is the image lit?")
+    dist = np.where(maxima, np.hypot(yy, xx), np.inf)
+    iy, ix = np.unravel_index(np.argmin(dist), dist.shape)
+    seed, _ = _refine_centres(
+        flat, np.array([[r0 + yy[iy, ix], c0 + xx[iy, ix]]], float), 0.45 * pitch0
+    )
+    o = seed[0]
+    # all lenslets predicted inside the sensor
+    inv = np.linalg.inv(basis)
+    corners = np.array([[0, 0], [0, cols - 1], [rows - 1, 0], [rows - 1, cols - 1]], float) - o
+    kl = corners @ inv.T
+    kk, ll = np.meshgrid(
+        np.arange(math.floor(kl[:, 0].min()) - 1, math.ceil(kl[:, 0].max()) + 2),
+        np.arange(math.floor(kl[:, 1].min()) - 1, math.ceil(kl[:, 1].max()) + 2),
+        indexing="ij",
+    )
+    idx = np.c_[kk.ravel(), ll.ravel()].astype(float)
+    pred = o + idx @ basis.T
+    margin = 0.6 * pitch0
+    inside = (
+        (pred[:, 0] > margin)
+        & (pred[:, 0] < rows - 1 - margin)
+        & (pred[:, 1] > margin)
+        & (pred[:, 1] < cols - 1 - margin)
+    )
+    idx, pred = idx[inside], pred[inside]
+    found, mass = _refine_centres(flat, pred, 0.45 * pitch0)
+    keep = mass > 0
+    if keep.sum() < 9:
+        raise InputError("too few lenslets could be located; is the image lit?")
+    # least squares c = o + k u + l v with iterative rejection
+    design = np.c_[np.ones(len(idx)), idx]
+    n_rejected = 0
+    for _ in range(5):
+        coef, *_ = np.linalg.lstsq(design[keep], found[keep], rcond=None)
+        res = found - design @ coef
+        d = np.hypot(res[:, 0], res[:, 1])
+        mad = float(np.median(d[keep])) * 1.4826 + 1e-9
+        new = keep & (d < reject_sigma * mad + 0.05)
+        if new.sum() == keep.sum():
+            break
+        n_rejected += int(keep.sum() - new.sum())
+        keep = new
+    o, u, v = coef[0], coef[1], coef[2]
+    row_pitch = float(np.hypot(*u))
+    col_pitch = float(np.hypot(*v))
+    # rotation: k-step = rp (cos r, sin r), l-step = cp (-sin r, cos r); average both
+    r1 = math.atan2(u[1], u[0])
+    r2 = math.atan2(-v[0], v[1])
+    rot = math.degrees(math.atan2(math.sin(r1) + math.sin(r2), math.cos(r1) + math.cos(r2)))
+    grid = LensletGrid((row_pitch, col_pitch), rot, (float(o[0]), float(o[1])))
+    grid = grid.recentred(img.shape)
+    for p in (row_pitch, col_pitch):
+        if abs(p - pitch0) > 0.02 * pitch0:
+            warnings.warn(
+                f"measured lenslet pitch {p:.3f} px differs from the optics' "
+                f"{pitch0:.3f} pixels per lenslet by more than 2 %; check the optics file",
+                PitchMismatchWarning,
+                stacklevel=2,
+            )
+            break
+    rms = float(np.sqrt(np.mean(np.sum(res[keep] ** 2, axis=1))))
+    return grid, CalibrationReport(int(keep.sum()), n_rejected, rms, contrast)

@@ -1,0 +1,91 @@
+"""Lenslet-grid calibration on simulated white images and data: accuracy and refusals."""
+
+import numpy as np
+import pytest
+
+from lfmloc import simulate as sim
+from lfmloc.calibrate import PitchMismatchWarning, calibrate_grid
+from lfmloc.errors import InputError
+from lfmloc.grid import LensletGrid
+from lfmloc.optics import Microscope
+
+SHAPE = (448, 448)
+
+
+@pytest.fixture(scope="module")
+def optics():
+    return Microscope.preset().replace(sensor_shape_px=SHAPE)
+
+
+def _centre_errors(truth, est, shape):
+    kk, ll = np.meshgrid(np.arange(-14, 15), np.arange(-14, 15), indexing="ij")
+    a = np.array(truth.lenslet_to_sensor(kk, ll))
+    b = np.array(est.lenslet_to_sensor(kk, ll))
+    inside = (a[0] > 0) & (a[0] < shape[0] - 1) & (a[1] > 0) & (a[1] < shape[1] - 1)
+    return np.hypot(*(a - b))[inside]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_white_image_accuracy(optics, seed):
+    rng = np.random.default_rng(seed)
+    truth = LensletGrid.from_optics(optics, rng.uniform(-5, 5), tuple(rng.uniform(-9, 9, 2)))
+    white = sim.white_image(optics, truth, rng, camera=sim.Camera(), mean_photons=400.0)
+    white = white.astype(float)
+    hot = rng.integers(0, SHAPE[0], size=(30, 2))
+    white[hot[:, 0], hot[:, 1]] = 65535  # hot pixels
+    white[hot[:5, 1], hot[:5, 0]] = 0  # dead pixels
+    est, report = calibrate_grid(white, optics)
+    assert abs(est.pitch_px[0] - truth.pitch_px[0]) < 0.005
+    assert abs(est.pitch_px[1] - truth.pitch_px[1]) < 0.005
+    assert abs(est.rotation_deg - truth.rotation_deg) < 0.02
+    assert _centre_errors(truth, est, SHAPE).max() < 0.1
+    assert report.n_lenslets_fitted > 300
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda rng: np.zeros(SHAPE), "uniform"),
+        (lambda rng: np.full(SHAPE, 500.0), "uniform"),
+        (lambda rng: rng.poisson(100.0, SHAPE).astype(float), "no lenslet pattern"),
+        (lambda rng: np.zeros((40, 40)), "smaller than 6 lenslets"),
+        (lambda rng: np.full(SHAPE, np.nan), "NaN"),
+        (lambda rng: np.zeros((3, 100, 100)), "2-D"),
+    ],
+)
+def test_refusals(optics, make, match):
+    with pytest.raises(InputError, match=match) as exc:
+        calibrate_grid(make(np.random.default_rng(0)), optics)
+    assert "\n" not in str(exc.value)
+
+
+def test_pitch_mismatch_warns(optics):
+    truth = LensletGrid.from_optics(optics, 1.0)
+    white = sim.white_image(optics, truth, vignetting=0.1)
+    wrong = optics.replace(pixel_size_um=6.9)  # expects 18.1 px per lenslet
+    with pytest.warns(PitchMismatchWarning, match="19.2"):
+        est, _ = calibrate_grid(white, wrong)
+    assert abs(est.pitch_px[0] - truth.pitch_px[0]) < 0.005
+
+
+def test_cli_calibrate(optics, tmp_path, capsys):
+    import json
+
+    from lfmloc import io as lio
+    from lfmloc.cli import main
+
+    truth = LensletGrid.from_optics(optics, -1.32, (2.0, -3.0))
+    white = sim.white_image(optics, truth, 1, camera=sim.Camera())
+    lio.write_tiff(tmp_path / "white.tif", white, 6.5)
+    out = tmp_path / "grid.json"
+    assert main(["calibrate", str(tmp_path / "white.tif"), "--out", str(out)]) == 0
+    got = LensletGrid.from_dict(json.loads(out.read_text()))
+    assert abs(got.rotation_deg + 1.32) < 0.02
+    assert np.allclose(got.origin_px, truth.origin_px, atol=0.1)
+    capsys.readouterr()
+    assert main(["calibrate", str(tmp_path / "white.tif"), "--out", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+    noise = np.random.default_rng(0).poisson(50, SHAPE).astype(np.uint16)
+    lio.write_tiff(tmp_path / "noise.tif", noise)
+    assert main(["calibrate", str(tmp_path / "noise.tif"), "--out", str(tmp_path / "g2.json")]) == 2
+    assert "no lenslet pattern" in capsys.readouterr().err
