@@ -110,3 +110,48 @@ def test_errors(optics, grid):
     lf = rectify(np.zeros(SHAPE), optics, grid)
     with pytest.raises(InputError, match="angular"):
         lf.view(19, 0)
+
+
+def test_cli_views(optics, grid, tmp_path, capsys):
+    import json
+
+    from lfmloc import io as lio
+    from lfmloc.cli import main
+
+    raw = _bead(optics, grid, 0, 0, 15.0)
+    lio.write_tiff(tmp_path / "raw.tif", raw.astype(np.float32), 6.5)
+    (tmp_path / "grid.json").write_text(json.dumps(grid.to_dict()))
+    out = tmp_path / "views.png"
+    assert (
+        main(
+            [
+                "views",
+                str(tmp_path / "raw.tif"),
+                "--grid",
+                str(tmp_path / "grid.json"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # a grid made for another sensor size is refused with one line
+    other = LensletGrid.from_optics(optics.replace(sensor_shape_px=(640, 640)))
+    (tmp_path / "other.json").write_text(json.dumps(other.to_dict()))
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "views",
+                str(tmp_path / "raw.tif"),
+                "--grid",
+                str(tmp_path / "other.json"),
+                "--out",
+                str(tmp_path / "v2.png"),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "another camera" in err and "\n" not in err.strip()

@@ -1,4 +1,4 @@
-"""Command-line interface: ``lfmloc optics | simulate | calibrate | demo``.
+"""Command-line interface: ``lfmloc optics | simulate | calibrate | views | demo``.
 
 Errors a user can cause are printed as one line (``lfmloc: error: ...``)
 with exit status 2; nothing a user wrote is overwritten without ``--force``.
@@ -245,6 +245,31 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_views(args: argparse.Namespace) -> int:
+    from .figures import views_figure
+    from .grid import LensletGrid
+    from .lightfield import rectify
+
+    scope = _load_optics(args)
+    out = lio.check_writable(args.out, args.force)
+    raw, info = lio.read_image(args.raw)
+    grid = LensletGrid.from_dict(lio.read_json(args.grid))
+    expected = grid.recentred(raw.shape).lenslets
+    if grid.lenslets != (0, 0) and tuple(grid.lenslets) != tuple(expected):
+        raise LfmlocError(
+            f"{args.grid} describes {grid.lenslets[0]} x {grid.lenslets[1]} lenslets but "
+            f"{args.raw} ({raw.shape[0]} x {raw.shape[1]} px) holds {expected[0]} x {expected[1]}; "
+            "was the grid made for another camera or binning?"
+        )
+    sized = scope.replace(sensor_shape_px=raw.shape)
+    lf = rectify(raw - np.percentile(raw, 1), sized, grid)
+    views_figure(lf, out)
+    print(
+        f"wrote {out} (light field {lf.shape[0]} x {lf.shape[1]} x {lf.shape[2]} x {lf.shape[3]})"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lfmloc", description="3D localization of cells in light-field microscopy."
@@ -271,6 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="grid.json to write")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("views", help="decode a raw image and draw its views and EPIs")
+    p.add_argument("raw", metavar="RAW.tif")
+    p.add_argument("--grid", required=True, help="grid.json (from lfmloc calibrate)")
+    _optics_args(p)
+    p.add_argument("--out", required=True, help="PNG to write")
+    p.add_argument("--force", action="store_true")
+    p.set_defaults(func=cmd_views)
 
     p = sub.add_parser("demo", help="the main job on the built-in default")
     _simulate_args(p, demo=True)
