@@ -72,7 +72,10 @@ def _spectral_lattice(flat: np.ndarray, pitch: float) -> tuple[np.ndarray, np.nd
     spec = np.fft.fftshift(spec)
     c = n // 2
     f0 = n / pitch  # expected fundamental, in bins
-    yy, xx = np.mgrid[0:n, 0:n] - c
+    h = min(int(math.ceil(1.2 * f0)) + 2, c - 1)  # search only the box around the ring
+    spec = spec[c - h : c + h + 1, c - h : c + h + 1]
+    c = h
+    yy, xx = np.mgrid[-h : h + 1, -h : h + 1]
     rr = np.hypot(yy, xx)
     ring = (rr > 0.8 * f0) & (rr < 1.2 * f0)
     background = float(np.median(spec[ring]))
@@ -105,7 +108,7 @@ def _spectral_lattice(flat: np.ndarray, pitch: float) -> tuple[np.ndarray, np.nd
 
 
 def _refine_centres(
-    flat: np.ndarray, centres: np.ndarray, radius: float, n_iter: int = 4
+    flat: np.ndarray, centres: np.ndarray, radius: float, n_iter: int = 3
 ) -> tuple[np.ndarray, np.ndarray]:
     """Soft-edged iterated centroids of micro-images around ``centres`` (N, 2)."""
     rows, cols = flat.shape
@@ -204,10 +207,13 @@ def calibrate_grid(
     # seed: the micro-image centre nearest the sensor centre (a maximum of the
     # image smoothed over about a micro-image)
     basis = np.column_stack([u, v])
-    blur = ndimage.gaussian_filter(flat, 0.3 * pitch0)
     h = int(math.ceil(pitch0))
     r0, c0 = int(round(centre[0])), int(round(centre[1]))
-    win = blur[r0 - h : r0 + h + 1, c0 - h : c0 + h + 1]
+    pad = 3 * h
+    sub = flat[max(r0 - pad, 0) : r0 + pad + 1, max(c0 - pad, 0) : c0 + pad + 1]
+    blur = ndimage.gaussian_filter(sub, 0.3 * pitch0)
+    br, bc = r0 - max(r0 - pad, 0), c0 - max(c0 - pad, 0)
+    win = blur[br - h : br + h + 1, bc - h : bc + h + 1]
     yy, xx = np.mgrid[-h : h + 1, -h : h + 1]
     maxima = (win == ndimage.maximum_filter(win, size=int(0.6 * pitch0) | 1)) & (
         win > np.median(win)
