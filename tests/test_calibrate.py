@@ -89,3 +89,25 @@ def test_cli_calibrate(optics, tmp_path, capsys):
     lio.write_tiff(tmp_path / "noise.tif", noise)
     assert main(["calibrate", str(tmp_path / "noise.tif"), "--out", str(tmp_path / "g2.json")]) == 2
     assert "no lenslet pattern" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("rotation", [20.0, -33.0])
+def test_large_rotations(optics, rotation):
+    truth = LensletGrid.from_optics(optics, rotation, (1.0, 2.0))
+    est, _ = calibrate_grid(sim.white_image(optics, truth, vignetting=0.1), optics)
+    assert abs(est.rotation_deg - rotation) < 0.02
+    assert _centre_errors(truth, est, SHAPE).max() < 0.1
+
+
+def test_anisotropic_pitch(optics):
+    truth = LensletGrid((19.0, 19.6), 2.5, (224.1, 223.7)).recentred(SHAPE)
+    est, _ = calibrate_grid(sim.white_image(optics, truth, vignetting=0.1), optics)
+    assert abs(est.pitch_px[0] - 19.0) < 0.005 and abs(est.pitch_px[1] - 19.6) < 0.005
+    assert _centre_errors(truth, est, SHAPE).max() < 0.1
+
+
+def test_wrong_optics_by_a_factor_two_is_refused(optics):
+    binned = optics.replace(pixel_size_um=3.25)  # 38.5 px per lenslet on this camera
+    white = sim.white_image(binned, LensletGrid.from_optics(binned, 1.0), vignetting=0.1)
+    with pytest.raises(InputError, match="does not fit|no lenslet pattern"):
+        calibrate_grid(white, optics)

@@ -105,8 +105,9 @@ def test_errors(optics, grid):
         rectify(np.full(SHAPE, np.nan), optics, grid)
     with pytest.raises(InputError, match="odd"):
         rectify(np.zeros(SHAPE), optics, grid, n_angular=18)
+    small = optics.replace(sensor_shape_px=(30, 30))
     with pytest.raises(InputError, match="fewer than 2 x 2"):
-        rectify(np.zeros((30, 30)), optics, grid)
+        rectify(np.zeros((30, 30)), small, grid)
     lf = rectify(np.zeros(SHAPE), optics, grid)
     with pytest.raises(InputError, match="angular"):
         lf.view(19, 0)
@@ -155,3 +156,36 @@ def test_cli_views(optics, grid, tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert "another camera" in err and "\n" not in err.strip()
+
+
+@pytest.mark.parametrize("z", [-20.0, 20.0])
+def test_vertical_parallax(optics, grid, z):
+    lf = rectify(_bead(optics, grid, 0, 0, z), optics, grid)
+    c = lf.n_angular // 2
+    iis = np.arange(-4, 5)
+    ks = []
+    for i in iis:
+        v = lf.view(c + i, c)
+        ks.append((v * np.arange(v.shape[0])[:, None]).sum() / v.sum())
+    slope = np.polyfit(iis, ks, 1)[0]
+    assert np.sign(slope) == np.sign(z) and abs(slope) > 0.3
+
+
+def test_pitch_above_n_has_no_empty_masked_in_pixels(optics):
+    g = LensletGrid((18.3, 18.3), 0.0, (159.5, 159.5)).recentred(SHAPE)
+    lf = rectify(np.ones(SHAPE), optics, g, n_angular=19)
+    assert np.all(lf.data[:, :, lf.mask] > 0)
+
+
+def test_rectify_input_checks(optics, grid):
+    with pytest.raises(InputError, match="sensor is"):
+        rectify(np.zeros((300, 300)), optics, grid)
+    with pytest.raises(InputError, match="integer"):
+        rectify(np.zeros(SHAPE), optics, grid, n_angular=19.0)
+    with pytest.raises(InputError, match="dtype"):
+        rectify(np.zeros(SHAPE, complex), optics, grid)
+    lf = rectify(np.zeros(SHAPE), optics, grid)
+    with pytest.raises(InputError, match="integer"):
+        lf.view(1.5, 0)
+    with pytest.raises(InputError, match="mask"):
+        LightField(lf.data, np.ones((2, 2), bool), optics, grid, (0, 0))

@@ -85,3 +85,13 @@ def test_errors(rng):
         purify_svd(lf, 81)
     with pytest.raises(InputError, match="lam"):
         purify_rpca(lf, lam=-1.0)
+    with pytest.raises(InputError, match="rank"):
+        purify_svd(lf, 1.0)
+    with pytest.raises(InputError, match="max_iter"):
+        purify_rpca(lf, max_iter=0)
+    with pytest.raises(RuntimeWarning, match="did not converge"):
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            purify_rpca(lf, max_iter=2)

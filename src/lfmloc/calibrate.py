@@ -79,27 +79,30 @@ def _spectral_lattice(flat: np.ndarray, pitch: float) -> tuple[np.ndarray, np.nd
     rr = np.hypot(yy, xx)
     ring = (rr > 0.8 * f0) & (rr < 1.2 * f0)
     background = float(np.median(spec[ring]))
-    peaks = []
-    for direction in ((0, 1), (1, 0)):  # near the col axis (row steps), near the row axis
-        ang = np.arctan2(yy, xx) - math.atan2(direction[0], direction[1])
-        ang = np.angle(np.exp(1j * ang))
-        sel = ring & (np.abs(ang) < math.radians(15))
-        if not sel.any():
-            raise InputError("image too small to calibrate the lenslet grid")
+
+    def refine(a, b, cval):
+        # sub-bin refinement: parabola through the log power of three bins
+        if a <= 0 or b <= 0 or cval <= 0:
+            return 0.0
+        la, lb, lc = math.log(a), math.log(b), math.log(cval)
+        den = la - 2 * lc + lb
+        return 0.0 if den == 0 else 0.5 * (la - lb) / den
+
+    def peak(sel):
         idx = np.argmax(np.where(sel, spec, -np.inf))
         py, px = np.unravel_index(idx, spec.shape)
-
-        # sub-bin refinement: parabola through log power along each axis
-        def refine(a, b, cval):
-            if a <= 0 or b <= 0 or cval <= 0:
-                return 0.0
-            la, lb, lc = math.log(a), math.log(b), math.log(cval)
-            den = la - 2 * lc + lb
-            return 0.0 if den == 0 else 0.5 * (la - lb) / den
-
         dy = refine(spec[py - 1, px], spec[py + 1, px], spec[py, px])
         dx = refine(spec[py, px - 1], spec[py, px + 1], spec[py, px])
-        peaks.append((np.array([py - c + dy, px - c + dx]) / n, spec[py, px]))
+        return np.array([py - c + dy, px - c + dx]) / n, spec[py, px], math.atan2(py - c, px - c)
+
+    if not ring.any():
+        raise InputError("image too small to calibrate the lenslet grid")
+    # the strongest fundamental anywhere on the ring, then the strongest about 90 deg from it
+    first = peak(ring)
+    ang = np.angle(np.exp(1j * (np.arctan2(yy, xx) - first[2] - math.pi / 2)))
+    ang2 = np.angle(np.exp(1j * (np.arctan2(yy, xx) - first[2] + math.pi / 2)))
+    second = peak(ring & ((np.abs(ang) < math.radians(10)) | (np.abs(ang2) < math.radians(10))))
+    peaks = [first, second]
     contrast = float(min(p[1] for p in peaks) / (background + 1e-300))
     # reciprocal vectors g1 (along cols), g2 (along rows) -> real lattice vectors
     g = np.array([peaks[0][0], peaks[1][0]])  # rows: g1, g2 in (row, col) cycles/px
@@ -176,7 +179,10 @@ def calibrate_grid(
         For a non-2-D or non-finite image, one too small for a few lenslets, or
         one without a lenslet pattern (uniform, pure noise, all zero).
     """
-    img = np.asarray(image, dtype=np.float64)
+    img = np.asarray(image)
+    if not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
+        raise InputError(f"image has dtype {img.dtype}; expected integer or real pixels")
+    img = img.astype(np.float64)
     if img.ndim != 2:
         raise InputError(f"image has shape {img.shape}; expected a 2-D frame (rows, cols)")
     if not np.all(np.isfinite(img)):
@@ -252,16 +258,25 @@ def calibrate_grid(
     # least squares c = o + k u + l v with iterative rejection
     design = np.c_[np.ones(len(idx)), idx]
     n_rejected = 0
-    for _ in range(5):
+    for _ in range(6):
         coef, *_ = np.linalg.lstsq(design[keep], found[keep], rcond=None)
         res = found - design @ coef
         d = np.hypot(res[:, 0], res[:, 1])
         mad = float(np.median(d[keep])) * 1.4826 + 1e-9
         new = keep & (d < reject_sigma * mad + 0.05)
-        if new.sum() == keep.sum():
+        if new.sum() == keep.sum() or new.sum() < 9:
             break
         n_rejected += int(keep.sum() - new.sum())
         keep = new
+    coef, *_ = np.linalg.lstsq(design[keep], found[keep], rcond=None)
+    res = found - design @ coef
+    rms = float(np.sqrt(np.mean(np.sum(res[keep] ** 2, axis=1))))
+    if rms > 0.1 * pitch0 or keep.sum() < 0.5 * len(idx):
+        raise InputError(
+            f"the lenslet lattice does not fit this image (residual {rms:.2f} px rms, "
+            f"{int(keep.sum())} of {len(idx)} lenslets); check that the optics' "
+            f"{pitch0:.3f} pixels per lenslet (pixel size, relay, binning) match the camera"
+        )
     o, u, v = coef[0], coef[1], coef[2]
     row_pitch = float(np.hypot(*u))
     col_pitch = float(np.hypot(*v))
@@ -280,5 +295,4 @@ def calibrate_grid(
                 stacklevel=2,
             )
             break
-    rms = float(np.sqrt(np.mean(np.sum(res[keep] ** 2, axis=1))))
     return grid, CalibrationReport(int(keep.sum()), n_rejected, rms, contrast)

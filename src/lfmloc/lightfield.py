@@ -15,6 +15,7 @@ extrapolated).
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +50,17 @@ class LightField:
     optics: Microscope
     grid: LensletGrid
     first_lenslet: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        d = self.data
+        if d.ndim != 4 or d.shape[0] != d.shape[1] or d.shape[0] % 2 == 0:
+            raise InputError(
+                f"light field data has shape {d.shape}; expected (N, N, K, L) with N odd"
+            )
+        if np.shape(self.mask) != d.shape[2:]:
+            raise InputError(
+                f"mask has shape {np.shape(self.mask)}; expected the lenslet shape {d.shape[2:]}"
+            )
 
     @property
     def n_angular(self) -> int:
@@ -158,6 +170,8 @@ class LightField:
         )
 
     def _check_angle(self, v: int, name: str) -> None:
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+            raise InputError(f"{name} = {v!r} must be an integer")
         if not 0 <= v < self.n_angular:
             raise InputError(f"{name} = {v} is outside the {self.n_angular} angular samples")
 
@@ -194,8 +208,19 @@ def rectify(
     raw = np.asarray(raw)
     if raw.ndim != 2:
         raise InputError(f"raw has shape {raw.shape}; expected a 2-D frame (rows, cols)")
+    if not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)):
+        raise InputError(f"raw has dtype {raw.dtype}; expected integer or real pixels")
     if not np.all(np.isfinite(raw)):
         raise InputError("raw contains NaN or infinite pixels")
+    if tuple(raw.shape) != tuple(optics.sensor_shape_px):
+        raise InputError(
+            f"the frame is {raw.shape[0]} x {raw.shape[1]} px but the optics' sensor is "
+            f"{optics.sensor_shape_px[0]} x {optics.sensor_shape_px[1]}; pass "
+            "optics.replace(sensor_shape_px=frame.shape) (positions are relative to its centre)"
+        )
+    for name, v in (("order", order), ("n_angular", n_angular)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, numbers.Integral)):
+            raise InputError(f"{name} = {v!r} must be an integer")
     if not 0 <= order <= 5:
         raise InputError(f"order = {order} must be an interpolation order from 0 to 5")
     pitch = float(np.mean(grid.pitch_px))
@@ -218,7 +243,7 @@ def rectify(
     lg = np.broadcast_to(ll[None, None, :, :], shape4)
     rows, cols = grid.lenslet_to_sensor(kg, lg)
     vals = map_coordinates(
-        raw.astype(np.float64), [rows.ravel(), cols.ravel()], order=order, mode="constant", cval=0.0
+        raw.astype(np.float64), [rows.ravel(), cols.ravel()], order=order, mode="nearest"
     ).reshape(len(kr), n, len(lr), n)
     vals *= grid.pitch_px[0] * grid.pitch_px[1] / n**2  # photons per rectified pixel
     # mask: lenslets whose four corners are on the sensor

@@ -15,6 +15,8 @@ foreground the non-negative rest:
 
 from __future__ import annotations
 
+import numbers
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -46,8 +48,8 @@ def purify_svd(lf: LightField, rank: int = 1) -> tuple[LightField, LightField]:
     foreground, background : LightField
         ``foreground = max(L - background, 0)``; masked lenslets stay zero.
     """
-    if isinstance(rank, bool) or int(rank) != rank or rank < 1:
-        raise InputError(f"rank = {rank} must be a positive integer")
+    if isinstance(rank, bool) or not isinstance(rank, numbers.Integral) or rank < 1:
+        raise InputError(f"rank = {rank!r} must be a positive integer")
     v = view_matrix(lf)
     if rank >= min(v.shape):
         raise InputError(f"rank = {rank} must be below the {min(v.shape)} views or lenslets")
@@ -81,6 +83,10 @@ def purify_rpca(
     foreground, background : LightField
         ``foreground = max(S, 0)``, ``background = B``.
     """
+    if isinstance(max_iter, bool) or not isinstance(max_iter, numbers.Integral) or max_iter < 1:
+        raise InputError(f"max_iter = {max_iter!r} must be a positive integer")
+    if not (np.isfinite(tol) and tol > 0):
+        raise InputError(f"tol = {tol} must be > 0")
     v = view_matrix(lf)
     m, n = v.shape
     lam = 1.0 / np.sqrt(max(m, n)) if lam is None else float(lam)
@@ -109,4 +115,11 @@ def purify_rpca(
         mu = min(mu * rho, mu_max)
         if np.linalg.norm(r) <= tol * norm_v:
             break
+    else:
+        warnings.warn(
+            f"robust PCA did not converge in {max_iter} iterations (relative residual "
+            f"{np.linalg.norm(r) / norm_v:.1e} > tol {tol:g})",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     return _to_lightfield(lf, np.clip(s, 0, None)), _to_lightfield(lf, b)
