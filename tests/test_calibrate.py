@@ -85,6 +85,14 @@ def test_cli_calibrate(optics, tmp_path, capsys):
     capsys.readouterr()
     assert main(["calibrate", str(tmp_path / "white.tif"), "--out", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
+    # --from-data with a stack (its mean is used); neither or both inputs are refused
+    lio.write_tiff(tmp_path / "stack.tif", np.stack([white, white]), 6.5)
+    out3 = tmp_path / "g3.json"
+    assert main(["calibrate", "--from-data", str(tmp_path / "stack.tif"), "--out", str(out3)]) == 0
+    assert json.loads(out3.read_text())["from_data"] is True
+    capsys.readouterr()
+    assert main(["calibrate", "--out", str(tmp_path / "g4.json")]) == 2
+    assert "either a white image" in capsys.readouterr().err
     noise = np.random.default_rng(0).poisson(50, SHAPE).astype(np.uint16)
     lio.write_tiff(tmp_path / "noise.tif", noise)
     assert main(["calibrate", str(tmp_path / "noise.tif"), "--out", str(tmp_path / "g2.json")]) == 2
@@ -111,3 +119,26 @@ def test_wrong_optics_by_a_factor_two_is_refused(optics):
     white = sim.white_image(binned, LensletGrid.from_optics(binned, 1.0), vignetting=0.1)
     with pytest.raises(InputError, match="does not fit|no lenslet pattern"):
         calibrate_grid(white, optics)
+
+
+@pytest.mark.parametrize("seed, background", [(0, 5.0), (1, 20.0), (2, 5.0)])
+def test_from_data_without_white_image(optics, seed, background):
+    rng = np.random.default_rng(seed)
+    rot = rng.uniform(-5, 5)
+    truth = LensletGrid.from_optics(optics, rot, tuple(rng.uniform(-9, 9, 2)))
+    scene = sim.random_scene(optics, rng, 8, depth_range_um=(-30, 30), min_separation_um=10)
+    frame = sim.simulate(
+        optics,
+        scene,
+        rng,
+        grid=truth,
+        camera=sim.Camera(),
+        scattering=sim.Scattering(background_photons_per_px=background),
+    ).raw.astype(float)
+    est, _ = calibrate_grid(frame, optics, from_data=True)
+    err = _centre_errors(truth, est, SHAPE)
+    # measured on such 448 x 448 frames: <= 0.55 px, 0.03 px pitch, 0.01 deg; the
+    # centroid step alone (no templates) is off by up to 1.8 px
+    assert err.max() < 0.7
+    assert max(abs(p - truth.pitch_px[0]) for p in est.pitch_px) < 0.04
+    assert abs(est.rotation_deg - rot) < 0.03

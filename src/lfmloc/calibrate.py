@@ -17,10 +17,14 @@ The estimate has three steps:
    micro-images at the border, hot pixels, dust), giving the pitch along each
    axis, the rotation and the centre of the lenslet nearest the sensor centre.
 
-Status: white images only. Calibrating from a data frame (no white image)
-is not done yet: its micro-images are not symmetric discs, and the centroids
-used here are biased by several tenths of a pixel there (measured: 0.06 deg
-and 0.7 % pitch error on a simulated scattering frame).
+Without a white image (``from_data=True``: a frame, or the mean of a stack),
+the micro-images are not symmetric discs, and step 2's centroids are biased by
+the cells' light. The grid from steps 1 to 3 is then refined with templates:
+the sensor is split into tiles, the mean micro-image of each tile is sampled
+(sub-pixel) at the current lattice, the centroid of its *support* (the
+pupil's disc, above half its plateau, which the diffuse light fills whatever
+the cells do) gives the tile's offset, and an affine lattice through the tile
+offsets updates the grid (three rounds).
 """
 
 from __future__ import annotations
@@ -147,19 +151,76 @@ def _refine_centres(
     return cur, np.where(ok, mass, 0.0)
 
 
+def _refine_with_templates(
+    flat: np.ndarray, grid: LensletGrid, tiles: int = 4, n_iter: int = 3, sub: int = 4
+) -> LensletGrid:
+    """Refine ``grid`` from the support of tile-averaged micro-images (see module doc)."""
+    rows, cols = flat.shape
+    g = grid
+    for _ in range(n_iter):
+        kr, lr = g.lenslet_range(flat.shape, whole=True)
+        kk, ll = np.meshgrid(np.array(kr), np.array(lr), indexing="ij")
+        pitch = float(np.mean(g.pitch_px))
+        h = int(math.ceil(0.6 * pitch))
+        off = np.arange(-h * sub, h * sub + 1) / sub
+        oy, ox = np.meshgrid(off, off, indexing="ij")
+        rc, cc = g.lenslet_to_sensor(kk, ll)
+        ok = (rc - h > 0) & (rc + h < rows - 1) & (cc - h > 0) & (cc + h < cols - 1)
+        er, ec = np.linspace(0, rows, tiles + 1), np.linspace(0, cols, tiles + 1)
+        idx, obs = [], []
+        for a in range(tiles):
+            for b in range(tiles):
+                sel = ok & (rc >= er[a]) & (rc < er[a + 1]) & (cc >= ec[b]) & (cc < ec[b + 1])
+                if sel.sum() < 4:
+                    continue
+                rr = rc[sel][:, None, None] + oy[None]
+                ccs = cc[sel][:, None, None] + ox[None]
+                vals = ndimage.map_coordinates(flat, [rr.ravel(), ccs.ravel()], order=1)
+                tmpl = vals.reshape(rr.shape).mean(axis=0)
+                lab, _ = ndimage.label(tmpl > 0.5 * np.percentile(tmpl, 90))
+                mid = lab[lab.shape[0] // 2, lab.shape[1] // 2]
+                if mid == 0:
+                    continue
+                supp = lab == mid
+                dy, dx = oy[supp].mean(), ox[supp].mean()
+                km, lm = kk[sel].mean(), ll[sel].mean()
+                r0, c0 = g.lenslet_to_sensor(km, lm)
+                idx.append((km, lm))
+                obs.append((float(r0) + dy, float(c0) + dx))
+        if len(obs) < 3:
+            break
+        design = np.c_[np.ones(len(obs)), np.array(idx)]
+        coef, *_ = np.linalg.lstsq(design, np.array(obs), rcond=None)
+        g = _grid_from_affine(coef[0], coef[1], coef[2]).recentred(flat.shape)
+    return g
+
+
+def _grid_from_affine(o: np.ndarray, u: np.ndarray, v: np.ndarray) -> LensletGrid:
+    """LensletGrid of the lattice ``o + k u + l v`` (rotation: mean of both axes')."""
+    r1 = math.atan2(u[1], u[0])
+    r2 = math.atan2(-v[0], v[1])
+    rot = math.degrees(math.atan2(math.sin(r1) + math.sin(r2), math.cos(r1) + math.cos(r2)))
+    return LensletGrid((float(np.hypot(*u)), float(np.hypot(*v))), rot, (float(o[0]), float(o[1])))
+
+
 def calibrate_grid(
     image: np.ndarray,
     optics: Microscope,
     *,
+    from_data: bool = False,
     reject_sigma: float = 4.0,
 ) -> tuple[LensletGrid, CalibrationReport]:
-    """Estimate the lenslet grid of a white (flat-field) image.
+    """Estimate the lenslet grid of a white (flat-field) image, or of data.
 
     Parameters
     ----------
     image : ndarray, shape (rows, cols)
         White (flat-field) image, camera counts (offset, vignetting, hot
-        pixels are handled).
+        pixels are handled); with ``from_data`` a frame or the mean of a stack.
+    from_data : bool
+        No white image: refine with tile templates (module docstring). Less
+        precise than a white image (simulated frames: centres within 0.25 px
+        on 1024 x 1024, 0.55 px on 448 x 448).
     optics : Microscope
         Gives the expected pixels per lenslet (used as a starting point and
         checked: a measured pitch more than 2 % away warns).
@@ -271,22 +332,17 @@ def calibrate_grid(
     coef, *_ = np.linalg.lstsq(design[keep], found[keep], rcond=None)
     res = found - design @ coef
     rms = float(np.sqrt(np.mean(np.sum(res[keep] ** 2, axis=1))))
-    if rms > 0.1 * pitch0 or keep.sum() < 0.5 * len(idx):
+    if rms > (0.25 if from_data else 0.1) * pitch0 or keep.sum() < 0.5 * len(idx):
         raise InputError(
             f"the lenslet lattice does not fit this image (residual {rms:.2f} px rms, "
             f"{int(keep.sum())} of {len(idx)} lenslets); check that the optics' "
             f"{pitch0:.3f} pixels per lenslet (pixel size, relay, binning) match the camera"
         )
-    o, u, v = coef[0], coef[1], coef[2]
-    row_pitch = float(np.hypot(*u))
-    col_pitch = float(np.hypot(*v))
     # rotation: k-step = rp (cos r, sin r), l-step = cp (-sin r, cos r); average both
-    r1 = math.atan2(u[1], u[0])
-    r2 = math.atan2(-v[0], v[1])
-    rot = math.degrees(math.atan2(math.sin(r1) + math.sin(r2), math.cos(r1) + math.cos(r2)))
-    grid = LensletGrid((row_pitch, col_pitch), rot, (float(o[0]), float(o[1])))
-    grid = grid.recentred(img.shape)
-    for p in (row_pitch, col_pitch):
+    grid = _grid_from_affine(coef[0], coef[1], coef[2]).recentred(img.shape)
+    if from_data:
+        grid = _refine_with_templates(flat, grid)
+    for p in grid.pitch_px:
         if abs(p - pitch0) > 0.02 * pitch0:
             warnings.warn(
                 f"measured lenslet pitch {p:.3f} px differs from the optics' "

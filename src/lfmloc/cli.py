@@ -218,14 +218,27 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibrate import calibrate_grid
 
     scope = _load_optics(args)
+    if (args.white is None) == (args.from_data is None):
+        raise LfmlocError("give either a white image or --from-data RAW.tif (one of the two)")
     out = lio.check_writable(args.out, args.force)
-    image, info = lio.read_image(args.white)
+    source = args.white or args.from_data
+    if args.white is not None:
+        image, _ = lio.read_image(source)
+    else:  # a frame or the mean of a stack, read one frame at a time
+        image, n = None, 0
+        for frame in lio.iter_frames(source):
+            image = frame if image is None else image + frame
+            n += 1
+        if image is None:
+            raise LfmlocError(f"{source} holds no frames")
+        image = image / n
     sized = scope.replace(sensor_shape_px=image.shape)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        grid, report = calibrate_grid(image, sized)
+        grid, report = calibrate_grid(image, sized, from_data=args.white is None)
     d = grid.to_dict()
-    d["source"] = str(args.white)
+    d["source"] = str(source)
+    d["from_data"] = args.white is None
     d["fit"] = {
         "lenslets_fitted": report.n_lenslets_fitted,
         "rejected": report.n_rejected,
@@ -290,8 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     _simulate_args(p)
     p.set_defaults(func=cmd_simulate)
 
-    p = sub.add_parser("calibrate", help="estimate the lenslet grid from a white image")
-    p.add_argument("white", metavar="WHITE.tif", help="white (flat-field) image")
+    p = sub.add_parser("calibrate", help="estimate the lenslet grid from a white image or data")
+    p.add_argument("white", metavar="WHITE.tif", nargs="?", help="white (flat-field) image")
+    p.add_argument("--from-data", metavar="RAW.tif", help="no white image: use a frame or a stack")
     _optics_args(p)
     p.add_argument("--out", required=True, help="grid.json to write")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
