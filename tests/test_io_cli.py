@@ -125,3 +125,12 @@ def test_cli_simulate(tmp_path, capsys):
     assert main(args) == 2  # refuses to overwrite
     assert "exists" in capsys.readouterr().err
     assert (out / "raw.tif").read_bytes() == before
+
+
+def test_ome_tiff_pixel_size(tmp_path, rng):
+    p = tmp_path / "frame.ome.tif"
+    frame = rng.integers(0, 1000, (32, 48)).astype(np.uint16)
+    tifffile.imwrite(p, frame, ome=True, metadata={"PhysicalSizeX": 6.5, "PhysicalSizeY": 6.5})
+    arr, info = lio.read_image(p)
+    assert np.array_equal(arr, frame)
+    assert info.pixel_size_um == pytest.approx(6.5)
