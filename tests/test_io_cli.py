@@ -134,3 +134,28 @@ def test_ome_tiff_pixel_size(tmp_path, rng):
     arr, info = lio.read_image(p)
     assert np.array_equal(arr, frame)
     assert info.pixel_size_um == pytest.approx(6.5)
+
+
+def test_cli_demo_small(tmp_path, capsys):
+    out = tmp_path / "demo"
+    args = [
+        "demo",
+        "--out",
+        str(out),
+        "--sensor-px",
+        "320",
+        "--n-cells",
+        "2",
+        "--depth-range",
+        "-3",
+        "3",
+        "--min-separation-um",
+        "5",
+        "--quiet",
+    ]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "calibration from the white image" in text
+    err = float(text.split("lenslet centres within ")[1].split(" px")[0])
+    assert err < 0.25  # a small sensor; accuracy itself is tested in test_calibrate
+    assert (out / "views.png").exists() and (out / "raw.tif").exists()

@@ -210,6 +210,37 @@ def cmd_demo(args: argparse.Namespace) -> int:
     names = _simulate_to_dir(args, scope)
     for k in ("raw", "white", "truth", "grid", "sidecar"):
         print(f"{k:>8}: {names[k]}")
+    # decode what was simulated: calibrate from the white image, rectify, purify
+    from .calibrate import calibrate_grid
+    from .figures import views_figure
+    from .grid import LensletGrid
+    from .lightfield import rectify
+    from .purify import purify_svd
+
+    white, _ = lio.read_image(names["white"])
+    raw, _ = lio.read_image(names["raw"])
+    sized = scope.replace(sensor_shape_px=raw.shape)
+    truth = LensletGrid.from_dict(lio.read_json(names["grid"]))
+    est, report = calibrate_grid(white, sized)
+    kk, ll = np.meshgrid(np.arange(-40, 41), np.arange(-40, 41), indexing="ij")
+    a = np.array(truth.lenslet_to_sensor(kk, ll))
+    b = np.array(est.lenslet_to_sensor(kk, ll))
+    inside = (a[0] > 0) & (a[0] < raw.shape[0] - 1) & (a[1] > 0) & (a[1] < raw.shape[1] - 1)
+    err = np.hypot(*(a - b))[inside]
+    print(
+        f"calibration from the white image: pitch {est.pitch_px[0]:.4f} px "
+        f"(true {truth.pitch_px[0]:.4f}), rotation {est.rotation_deg:+.4f} deg "
+        f"(true {truth.rotation_deg:+.4f}), lenslet centres within {err.max():.3f} px of the truth"
+    )
+    from .simulate import Camera
+
+    offset = 0.0 if args.no_noise else Camera().offset_adu
+    lf = rectify(np.clip(raw - offset, 0, None), sized, est)
+    fg, _ = purify_svd(lf, 1)
+    out = Path(args.out) / "views.png"
+    if not out.exists() or args.force:
+        views_figure(fg, out)
+        print(f"   views: {out} (purified light field {' x '.join(map(str, lf.shape))})")
     print("localization is not implemented yet (see docs/status.md); these files are its input")
     return 0
 
