@@ -68,16 +68,19 @@ def test_in_focus_bead_fills_one_micro_image(optics, grid):
     assert lit.sum() == pytest.approx(disc, rel=0.2)
 
 
+@pytest.mark.parametrize("direction", ["horizontal", "vertical"])
 @pytest.mark.parametrize("z", [-20.0, 20.0])
-def test_parallax_between_views(optics, grid, z):
+def test_parallax_between_views(optics, grid, z, direction):
     lf = rectify(_bead(optics, grid, 0, 0, z), optics, grid)
     c = lf.n_angular // 2
-    js = np.arange(-4, 5)
-    xs = []
-    for j in js:
-        v = lf.view(c, c + j)
-        xs.append((v * np.arange(v.shape[1])[None, :]).sum() / v.sum())
-    slope = np.polyfit(js, xs, 1)[0]  # lenslets per angular pixel
+    steps = np.arange(-4, 5)
+    axis = 1 if direction == "horizontal" else 0  # lenslet col l or row k
+    centroids = []
+    for t in steps:
+        v = lf.view(c, c + t) if direction == "horizontal" else lf.view(c + t, c)
+        w = v.sum(axis=1 - axis)
+        centroids.append((w * np.arange(len(w))).sum() / w.sum())
+    slope = np.polyfit(steps, centroids, 1)[0]  # lenslets per angular pixel
     # a ray at micro-image offset u has sin(theta) = (NA / n) u / R, R the pupil radius
     r_px = optics.micro_image_fill * 19 / 2
     pred = z * math.tan(math.asin(optics.numerical_aperture / optics.medium_index / r_px))
@@ -156,19 +159,6 @@ def test_cli_views(optics, grid, tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert "another camera" in err and "\n" not in err.strip()
-
-
-@pytest.mark.parametrize("z", [-20.0, 20.0])
-def test_vertical_parallax(optics, grid, z):
-    lf = rectify(_bead(optics, grid, 0, 0, z), optics, grid)
-    c = lf.n_angular // 2
-    iis = np.arange(-4, 5)
-    ks = []
-    for i in iis:
-        v = lf.view(c + i, c)
-        ks.append((v * np.arange(v.shape[0])[:, None]).sum() / v.sum())
-    slope = np.polyfit(iis, ks, 1)[0]
-    assert np.sign(slope) == np.sign(z) and abs(slope) > 0.3
 
 
 def test_pitch_above_n_has_no_empty_masked_in_pixels(optics):
