@@ -1,4 +1,5 @@
-"""Command-line interface: ``lfmloc optics | simulate | calibrate | views | demo``.
+"""Command-line interface: ``lfmloc optics | simulate | calibrate | views | dictionary | localize |
+evaluate | demo``.
 
 Errors a user can cause are printed as one line (``lfmloc: error: ...``)
 with exit status 2; nothing a user wrote is overwritten without ``--force``.
@@ -138,6 +139,8 @@ def _simulate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument(
         "--out", required=not demo, default="demo_output" if demo else None, help="output directory"
     )
+    if demo:
+        p.add_argument("--grid", default=None, help=argparse.SUPPRESS)
     p.add_argument("--n-cells", type=int, default=20)
     p.add_argument("--n-beads", type=int, default=0)
     p.add_argument(
@@ -159,7 +162,12 @@ def _simulate_args(p: argparse.ArgumentParser, demo: bool = False) -> None:
     )
     p.add_argument("--min-separation-um", type=float, default=15.0)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--sensor-px", type=int, default=None, help="square sensor of this many pixels")
+    p.add_argument(
+        "--sensor-px",
+        type=int,
+        default=1024 if demo else None,
+        help="square sensor of this many pixels" + (" (demo: 1024)" if demo else ""),
+    )
     p.add_argument(
         "--rotation-deg",
         type=float,
@@ -232,6 +240,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"(true {truth.pitch_px[0]:.4f}), rotation {est.rotation_deg:+.4f} deg "
         f"(true {truth.rotation_deg:+.4f}), lenslet centres within {err.max():.3f} px of the truth"
     )
+    from .evaluate import evaluate
+    from .localize import Settings, localize, prepare
     from .simulate import Camera
 
     offset = 0.0 if args.no_noise else Camera().offset_adu
@@ -241,7 +251,33 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if not out.exists() or args.force:
         views_figure(fg, out)
         print(f"   views: {out} (purified light field {' x '.join(map(str, lf.shape))})")
-    print("localization is not implemented yet (see docs/status.md); these files are its input")
+    lo, hi = args.depth_range
+    settings = Settings(
+        depth_min_um=min(-50.0, float(np.floor(lo)) - 10.0),
+        depth_max_um=max(50.0, float(np.ceil(hi)) + 10.0),
+        offset_adu=offset,
+    )
+    t0 = time.perf_counter()
+    models = prepare(sized, settings, progress=not args.quiet)
+    t_models = time.perf_counter() - t0
+    res = localize(raw, sized, est, settings, models=models, progress=not args.quiet)
+    cells = Path(args.out) / "cells.csv"
+    lio.write_table(cells, res.table(), overwrite=True)
+    tru = lio.read_table(names["truth"])
+    ev = evaluate(res.positions, np.column_stack([tru["x_um"], tru["y_um"], tru["z_um"]]))
+    print(f"   cells: {cells}")
+    t = res.timings_s
+    print(
+        f"localized {len(res)} cells in {t['total']:.1f} s (rectify {t['rectify']:.2f}, purify "
+        f"{t['purify']:.2f}, CSC {t['csc']:.2f}, detection {t['detect']:.2f}, refinement "
+        f"{t['refine']:.2f} s) after {t_models:.1f} s for the dictionary and patterns"
+    )
+    print("\nagainst the truth (matching gate 10 um):")
+    print(ev.table())
+    print(
+        "\nSong et al. 2020, multiple cells in scattering tissue: RMSE x, y, z = 2.23, 2.11, "
+        "1.69 um"
+    )
     return 0
 
 
@@ -314,6 +350,237 @@ def cmd_views(args: argparse.Namespace) -> int:
     return 0
 
 
+def _depth_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--kind", choices=("ball", "point", "ray"), default="ball", help="atoms")
+    p.add_argument("--radius-um", type=float, default=5.0, help="ball radius r* of the atoms (um)")
+    p.add_argument(
+        "--depths",
+        type=float,
+        nargs=3,
+        default=[-60.0, 60.0, 1.0],
+        metavar=("LOW", "HIGH", "STEP"),
+        help="depth grid of the atoms (um)",
+    )
+
+
+def _check_depth_grid(depths: list[float]) -> None:
+    lo, hi, step = depths
+    if not (lo < hi and step > 0):
+        raise LfmlocError(f"--depths {lo:g} {hi:g} {step:g}: need LOW < HIGH and STEP > 0")
+    if abs((hi - lo) / step - round((hi - lo) / step)) > 1e-6:
+        raise LfmlocError(f"--depths: {hi:g} - {lo:g} is not a whole number of {step:g} um steps")
+
+
+def cmd_dictionary(args: argparse.Namespace) -> int:
+    from .dictionary import build_dictionary
+
+    scope = _load_optics(args)
+    _check_depth_grid(args.depths)
+    out = lio.check_writable(args.out, args.force)
+    png = lio.check_writable(args.png, args.force) if args.png else None
+    lo, hi, step = args.depths
+    depths = lo + np.arange(int(round((hi - lo) / step)) + 1) * step
+    t0 = time.perf_counter()
+    d = build_dictionary(
+        scope, depths, kind=args.kind, radius_um=args.radius_um, progress=not args.quiet
+    )
+    if not str(out).endswith(".npz"):
+        raise LfmlocError(f"--out {out}: the dictionary is written as .npz; name it *.npz")
+    d.save(out)
+    print(
+        f"{d.kind} dictionary: {d.n_atoms} atoms at {lo:g}..{hi:g} um every {step:g} um, "
+        f"{d.atoms.shape[1]} angular samples x {d.atoms.shape[2]} lenslets, "
+        f"{time.perf_counter() - t0:.1f} s; wrote {out}"
+    )
+    if png is not None:
+        from .figures import atoms_figure
+
+        atoms_figure(d, png)
+        print(f"wrote {png}")
+    return 0
+
+
+def _grid_for(args: argparse.Namespace, scope: Microscope, shape: tuple[int, int]):
+    from .grid import LensletGrid
+
+    if (args.white is None) == (args.grid is None):
+        raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
+    sized = scope.replace(sensor_shape_px=tuple(shape))
+    if args.white is not None:
+        from .calibrate import calibrate_grid
+
+        white, _ = lio.read_image(args.white)
+        if white.shape != tuple(shape):
+            raise LfmlocError(
+                f"the white image is {white.shape[0]} x {white.shape[1]} px but the data "
+                f"{shape[0]} x {shape[1]}; use a white image from the same camera set-up"
+            )
+        grid, _ = calibrate_grid(white, sized)
+        return grid, str(args.white)
+    grid = LensletGrid.from_dict(lio.read_json(args.grid))
+    expected = grid.recentred(tuple(shape)).lenslets
+    if grid.lenslets != (0, 0) and tuple(grid.lenslets) != tuple(expected):
+        raise LfmlocError(
+            f"{args.grid} describes {grid.lenslets[0]} x {grid.lenslets[1]} lenslets but the "
+            f"data ({shape[0]} x {shape[1]} px) holds {expected[0]} x {expected[1]}; "
+            "was the grid made for another camera or binning?"
+        )
+    return grid, str(args.grid)
+
+
+def _settings_from(args: argparse.Namespace):
+    from .localize import Settings, paper_settings
+
+    _check_depth_grid(args.depths)
+    lo, hi, step = args.depths
+    changes = dict(
+        kind=args.kind,
+        radius_um=args.radius_um,
+        depth_min_um=lo,
+        depth_max_um=hi,
+        depth_step_um=step,
+        offset_adu=args.offset_adu,
+        gain_e_per_adu=args.gain,
+    )
+    if args.paper:
+        return paper_settings(**changes)
+    if args.purify is not None:
+        changes["purify"] = args.purify
+    if args.horizontal_only:
+        changes["epis"] = "horizontal"
+    if args.no_refine:
+        changes["refine"] = False
+    if args.threshold is not None:
+        changes["threshold"] = args.threshold
+    return Settings(**changes)
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from .localize import localize, prepare
+
+    scope = _load_optics(args)
+    out = lio.check_writable(args.out, args.force)
+    side = out.with_suffix(".json")
+    lio.check_writable(side, args.force)
+    if args.report:
+        rep = Path(args.report)
+        if rep.exists() and not rep.is_dir():
+            raise LfmlocError(f"--report {rep} is a file; give a directory for the figures")
+    settings = _settings_from(args)
+    info = lio.image_info(args.raw)
+    shape = tuple(info.shape[-2:])
+    grid, grid_source = _grid_for(args, scope, shape)
+    t0 = time.perf_counter()
+    models = prepare(scope.replace(sensor_shape_px=shape), settings, progress=not args.quiet)
+    t_models = time.perf_counter() - t0
+    n_frames = info.n_frames
+    saturation = float(np.iinfo(info.dtype).max) if np.issubdtype(info.dtype, np.integer) else None
+    keys = ("frame", "x_um", "y_um", "z_um", "brightness", "score")
+    rows: dict[str, list] = {k: [] for k in keys}
+    frames = lio.iter_frames(args.raw)
+    if n_frames > 1 and not args.quiet:
+        frames = tqdm(frames, total=n_frames, desc="frames", unit="frame")
+    timings = []
+    first = None
+    for f, frame in enumerate(frames):
+        res = localize(
+            frame, scope, grid, settings, models=models, progress=not args.quiet and n_frames == 1,
+            keep_intermediate=f == 0 and bool(args.report), saturation_adu=saturation,
+        )  # fmt: skip
+        if f == 0:
+            first = res
+        timings.append(res.timings_s)
+        for k, v in res.table().items():
+            rows[k].extend(np.asarray(v).tolist())
+        rows["frame"].extend([f] * len(res))
+    if n_frames == 1:
+        rows.pop("frame")
+    table = {k: np.asarray(v, dtype=float if k != "frame" else int) for k, v in rows.items()}
+    lio.write_table(out, table, overwrite=args.force)
+    elapsed = time.perf_counter() - t0
+    sidecar = {
+        "lfmloc_version": __version__,
+        "command": "localize",
+        "raw": str(args.raw),
+        "frames": n_frames,
+        "grid_source": grid_source,
+        "grid": grid.to_dict(),
+        "optics": scope.replace(sensor_shape_px=shape).to_dict(),
+        "settings": settings.to_dict(),
+        "dictionary": {
+            "kind": models.dictionary.kind,
+            "radius_um": models.dictionary.radius_um,
+            "depths_um": [float(models.dictionary.depths_um[0]),
+                          float(models.dictionary.depths_um[-1]),
+                          models.dictionary.depth_step_um],
+            "atoms": list(models.dictionary.atoms.shape),
+        },
+        "solver": first.csc_info if first is not None else {},
+        "elapsed_s": round(elapsed, 3),
+        "dictionary_s": round(t_models, 3),
+        "timings_s": [{k: round(v, 3) for k, v in t.items()} for t in timings],
+    }  # fmt: skip
+    lio.write_json(side, sidecar, overwrite=args.force)
+    n = len(table["x_um"])
+    print(
+        f"{n} cells in {n_frames} frame{'s' if n_frames > 1 else ''} "
+        f"({elapsed:.1f} s, of which {t_models:.1f} s dictionary); wrote {out} and {side}"
+    )
+    if args.report and first is not None:
+        from .figures import report_figures
+
+        for p in report_figures(first, Path(args.report), overwrite=args.force):
+            print(f"wrote {p}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from .evaluate import evaluate
+
+    cols = ("x_um", "y_um", "z_um")
+    est = lio.read_table(args.estimate, required=cols)
+    tru = lio.read_table(args.truth, required=cols)
+    if "frame" in est and len(np.unique(est["frame"])) > 1 and "frame" not in tru:
+        raise LfmlocError(
+            f"{args.estimate} holds several frames but {args.truth} has no frame column; "
+            "evaluate one frame at a time"
+        )
+    ev = evaluate(
+        np.column_stack([est[c] for c in cols]),
+        np.column_stack([tru[c] for c in cols]),
+        args.max_dist_um,
+    )
+    if args.json:
+        print(json.dumps(ev.to_dict(), indent=2))
+    else:
+        print(ev.table())
+    return 0
+
+
+def _localize_args(p: argparse.ArgumentParser) -> None:
+    _depth_args(p)
+    p.add_argument(
+        "--purify",
+        choices=("highpass", "svd", "rpca", "svd+highpass", "none"),
+        default=None,
+        help="background removal before coding (default highpass)",
+    )
+    p.add_argument("--horizontal-only", action="store_true", help="code horizontal EPIs only")
+    p.add_argument("--no-refine", action="store_true", help="positions from the coefficients")
+    p.add_argument("--threshold", type=float, default=None, help="detection threshold (0..1)")
+    p.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's configuration: rank-1 SVD, horizontal EPIs, no refinement",
+    )
+    p.add_argument("--offset-adu", type=float, default=100.0, help="camera offset (ADU)")
+    p.add_argument("--gain", type=float, default=1.0, help="camera gain (photo-electrons per ADU)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="lfmloc", description="3D localization of cells in light-field microscopy."
@@ -349,6 +616,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="PNG to write")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=cmd_views)
+
+    p = sub.add_parser("dictionary", help="build the depth dictionary of EPI atoms")
+    _optics_args(p)
+    _depth_args(p)
+    p.add_argument("--out", required=True, help="dictionary file to write (.npz)")
+    p.add_argument("--png", default=None, help="also draw the atoms into this PNG")
+    p.add_argument("--force", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_dictionary)
+
+    p = sub.add_parser("localize", help="find the cells in a raw image (or every frame of a stack)")
+    p.add_argument("raw", metavar="RAW.tif")
+    p.add_argument("--white", default=None, help="white image to calibrate the grid from")
+    p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
+    _optics_args(p)
+    _localize_args(p)
+    p.add_argument("--out", required=True, help="cells.csv to write (and cells.json beside it)")
+    p.add_argument("--report", default=None, metavar="DIR", help="write figures into DIR")
+    p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_localize)
+
+    p = sub.add_parser("evaluate", help="match estimated cells to the truth; detection and errors")
+    p.add_argument("estimate", metavar="EST.csv")
+    p.add_argument("truth", metavar="TRUTH.csv")
+    p.add_argument("--max-dist-um", type=float, default=10.0, help="matching gate (um)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the main job on the built-in default")
     _simulate_args(p, demo=True)

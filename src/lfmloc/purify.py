@@ -24,7 +24,7 @@ import numpy as np
 from .errors import InputError
 from .lightfield import LightField
 
-__all__ = ["view_matrix", "purify_svd", "purify_rpca"]
+__all__ = ["view_matrix", "purify_svd", "purify_rpca", "purify_highpass"]
 
 
 def view_matrix(lf: LightField) -> np.ndarray:
@@ -123,3 +123,35 @@ def purify_rpca(
             stacklevel=2,
         )
     return _to_lightfield(lf, np.clip(s, 0, None)), _to_lightfield(lf, b)
+
+
+def purify_highpass(lf: LightField, sigma_um: float = 10.0) -> tuple[LightField, LightField]:
+    """Remove what is smooth across the lenslets in every view.
+
+    Each view (sub-aperture image) shows a cell, at any depth, as a compact
+    spot about its own size (shifted by the parallax, not spread by it), while
+    diffuse background varies over tens of um. The background is each view
+    smoothed by a Gaussian of ``sigma_um`` over the lenslets (normalised over
+    the lenslets on the sensor); unlike the low-rank split it keeps cells in
+    the native object plane, which look the same in every view.
+
+    Returns
+    -------
+    foreground, background : LightField
+        ``foreground = max(L - background, 0)``.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    if not (np.isfinite(sigma_um) and sigma_um > 0):
+        raise InputError(f"sigma_um = {sigma_um} must be > 0")
+    s = sigma_um / lf.um_per_lenslet
+    m = lf.mask.astype(np.float64)
+    norm = gaussian_filter(m, s, mode="constant")
+    norm = np.where(lf.mask, norm, 1.0)
+    bg = gaussian_filter(lf.data.astype(np.float64), (0, 0, s, s), mode="constant")
+    bg = (bg / norm[None, None]) * lf.mask[None, None]
+    fg = np.clip(lf.data - bg, 0, None) * lf.mask[None, None]
+    return (
+        replace(lf, data=fg.astype(np.float32)),
+        replace(lf, data=bg.astype(np.float32)),
+    )

@@ -1,0 +1,618 @@
+"""Depth-aware EPI dictionaries (method.md section 4).
+
+An atom is the epipolar image (EPI) of one source at the centre of a lenslet
+and at one depth: the light field ``L[i, j, k, l]`` of the source on its own
+lenslet row ``k``, summed over the angular rows ``i``, as a function of the
+angular column ``j`` (the channel) and the lenslet column ``l`` (the
+convolution axis). Lateral position is handled by shifting the atom along
+``l`` (convolution), so only depth needs atoms. The same atoms serve the
+vertical EPIs (``j`` and ``l`` swapped for ``i`` and ``k``): a source at a
+lenslet centre is symmetric under that transpose for square lenslets.
+
+Kinds of atoms:
+
+``"ball"``
+    A uniform ball of radius ``r*`` (the paper's, default 5 um), from the
+    wave-optics patterns of :mod:`lfmloc.psf`.
+``"point"``
+    The wave-optics pattern of a point source.
+``"ray"``
+    Straight sheared lines: the ray of each angular sample crosses the native
+    object plane ``z tan(theta_j)`` from the source (the phase-space-style
+    baseline), one lenslet wide.
+
+Light fields of sources (:func:`ball_light_field`) come out in photons per
+rectified pixel per emitted photon, the unit of :func:`lfmloc.lightfield.rectify`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import psf
+from .errors import InputError
+from .optics import Microscope
+
+__all__ = [
+    "Dictionary",
+    "build_dictionary",
+    "ball_light_field",
+    "image_to_lightfield",
+    "ray_shift_lenslets",
+    "stack_depths",
+    "KINDS",
+    "source_stack",
+    "source_light_field",
+]
+
+KINDS = ("ball", "point", "ray")
+_DICT_VERSION = 1
+
+
+def image_to_lightfield(image: np.ndarray, n_angular: int) -> np.ndarray:
+    """Lenslet-aligned image ``(K q, L q)`` to ``L[i, j, k, l]``, shape ``(q, q, K, L)``."""
+    q = int(n_angular)
+    h, w = image.shape
+    if h % q or w % q:
+        raise InputError(f"image shape {image.shape} is not a whole number of {q}-pixel lenslets")
+    return image.reshape(h // q, q, w // q, q).transpose(1, 3, 0, 2)
+
+
+def stack_depths(depths_um: np.ndarray, radius_um: float, step_um: float = 1.0) -> np.ndarray:
+    """Depth lattice (``step_um`` apart, on multiples of it) that holds balls at ``depths_um``."""
+    lo = math.floor((float(np.min(depths_um)) - radius_um) / step_um) - 1
+    hi = math.ceil((float(np.max(depths_um)) + radius_um) / step_um) + 1
+    return np.arange(lo, hi + 1) * step_um
+
+
+def ball_light_field(
+    stack: psf.PatternStack,
+    x_um: float,
+    y_um: float,
+    z_um: float,
+    radius_um: float,
+    n_lenslets: int,
+    centre_lenslet: tuple[int, int] | None = None,
+    *,
+    rectification_blur: bool = True,
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Light field of a uniform ball (radius 0: a point), per emitted photon.
+
+    Parameters
+    ----------
+    stack : PatternStack
+        Pixel-level point patterns (``level="pixel"``) whose depths cover
+        ``z +- radius``.
+    x_um, y_um, z_um : float
+        Centre in the lenslet frame (um): lenslet ``(k, l)`` is centred at
+        ``(x, y) = (l p, k p)``.
+    radius_um : float
+    n_lenslets : int
+        Odd window width in lenslets.
+    centre_lenslet : (int, int), optional
+        Lenslet at the middle of the window; default the nearest to the centre.
+    rectification_blur : bool
+        Blur by the kernel ``[1/12, 5/6, 1/12]`` along rows and columns of the
+        rectified image: the mean spread that :func:`lfmloc.lightfield.rectify`'s
+        bilinear resampling of camera pixels adds (a uniformly distributed
+        sub-pixel phase ``f`` spreads by ``E[f (1 - f)] = 1/6`` px^2). On the
+        paper's optics it halves the model's mismatch to a rectified
+        simulation (10 % -> 5 % relative L2 for a 10 um cell at 15 um).
+
+    Returns
+    -------
+    lf : ndarray, float64, shape (N, N, n_lenslets, n_lenslets)
+        ``L[i, j, k, l]`` in photons per rectified pixel per emitted photon.
+    centre_lenslet : (int, int)
+    """
+    if stack.level != "pixel":
+        raise InputError("ball_light_field needs a pixel-level pattern stack")
+    if n_lenslets < 1 or n_lenslets % 2 == 0:
+        raise InputError(f"n_lenslets = {n_lenslets} must be a positive odd integer")
+    p = stack.optics.lenslet_pitch_specimen_um
+    if centre_lenslet is None:
+        centre_lenslet = (int(np.round(y_um / p)), int(np.round(x_um / p)))
+    weights = psf.ball_weights(
+        stack.optics, stack.depths_um, len(stack.offsets_um), x_um, y_um, z_um, radius_um
+    )
+    q = stack.samples_per_lenslet
+    image = np.zeros((n_lenslets * q, n_lenslets * q))
+    half = n_lenslets // 2
+    psf.render_weights(
+        stack, weights, image, (centre_lenslet[0] - half, centre_lenslet[1] - half)
+    )
+    if rectification_blur:
+        image = _blur(image)
+    return image_to_lightfield(image, q), centre_lenslet
+
+
+_BLUR = 1.0 / 12.0
+
+
+def _blur(image: np.ndarray) -> np.ndarray:
+    out = image * (1.0 - 2.0 * _BLUR)
+    out[1:] += _BLUR * image[:-1]
+    out[:-1] += _BLUR * image[1:]
+    res = out * (1.0 - 2.0 * _BLUR)
+    res[:, 1:] += _BLUR * out[:, :-1]
+    res[:, :-1] += _BLUR * out[:, 1:]
+    return res
+
+
+def ray_shift_lenslets(optics: Microscope, n_angular: int, z_um: float) -> np.ndarray:
+    """Lenslet shift of each angular sample's ray at depth ``z_um`` (ray atoms).
+
+    Angular pixel ``j`` samples the pupil at ``rho = (j - c) / R`` with ``R``
+    the pupil's radius in rectified pixels; its ray leaves the source at
+    ``sin(theta) = rho NA / n`` and crosses the native object plane
+    ``z tan(theta)`` away, i.e. ``z tan(theta) / p`` lenslets. Samples outside
+    the pupil get NaN.
+    """
+    c = (n_angular - 1) / 2.0
+    radius_px = optics.micro_image_fill * n_angular / 2.0
+    rho = (np.arange(n_angular) - c) / radius_px
+    s = rho * optics.numerical_aperture / optics.medium_index
+    out = np.full(n_angular, np.nan)
+    inside = np.abs(rho) <= 1.0
+    t = s[inside] / np.sqrt(1.0 - s[inside] ** 2)
+    out[inside] = z_um * t / optics.lenslet_pitch_specimen_um
+    return out
+
+
+def _source_key(optics: Microscope, sampling: psf.Sampling, radius_um: float, n_offsets: int,
+                z: float) -> str:
+    return _cache_key(
+        optics,
+        {
+            "what": "source-stack",
+            "radius_um": round(float(radius_um), 6),
+            "n_offsets": n_offsets,
+            "sampling": sampling.to_dict(),
+            "z_um": round(float(z), 6),
+            "blur": _BLUR,
+        },
+    )
+
+
+def source_stack(
+    optics: Microscope,
+    depths_um: np.ndarray,
+    radius_um: float,
+    n_offsets: int = 5,
+    *,
+    sampling: psf.Sampling | None = None,
+    points: psf.PatternStack | None = None,
+    cache: bool = True,
+    progress: bool = False,
+) -> psf.PatternStack:
+    """Light fields of balls of radius ``radius_um`` centred on a source lattice.
+
+    Like :func:`lfmloc.psf.pattern_stack` at the pixel level (the rectified
+    grid), with rectification blur, but every lattice node holds a whole ball
+    (radius 0: a point). A ball anywhere is then the trilinear interpolation
+    of its 8 nearest nodes (:func:`source_light_field`): 8 pattern additions
+    instead of one per lattice point inside the ball (about 500 for 5 um),
+    which is what makes the continuous fit of :mod:`lfmloc.localize` fast.
+    Cached on disk per depth, as the point patterns are.
+
+    Parameters
+    ----------
+    optics : Microscope
+    depths_um : array of shape (M,)
+        Evenly spaced depths of the lattice (um).
+    radius_um : float
+    n_offsets : int
+        Lattice nodes per lenslet along x and y.
+    sampling : psf.Sampling, optional
+    points : psf.PatternStack, optional
+        Pixel-level point patterns covering ``depths +- radius`` in 1 um steps
+        (computed if needed).
+    cache, progress : bool
+
+    Returns
+    -------
+    psf.PatternStack
+        ``level == "pixel"``; ``pattern(m, a, b)`` is the ball at depth
+        ``depths_um[m]`` and offsets ``(offsets_um[a], offsets_um[b])`` (y, x).
+    """
+    depths = np.asarray(depths_um, dtype=float).ravel()
+    _check_depths(depths)
+    if not (np.isfinite(radius_um) and radius_um >= 0):
+        raise InputError(f"radius_um = {radius_um} must be finite and >= 0")
+    if sampling is None:
+        sampling = psf.choose_sampling(optics)
+    pairs = psf._unique_pairs(n_offsets)
+    q = sampling.pixels_per_lenslet
+    offsets = psf.lattice_offsets_um(optics, n_offsets)
+    step = optics.lenslet_pitch_specimen_um / n_offsets
+    unique: list[np.ndarray | None] = [None] * len(depths)
+    radii = np.zeros(len(depths), dtype=int)
+    todo = []
+    for m, z in enumerate(depths):
+        key = _source_key(optics, sampling, radius_um, n_offsets, float(z))
+        path = psf.cache_dir() / "sources" / f"{key}.npz"
+        if cache and path.exists():
+            try:
+                with np.load(path, allow_pickle=False) as f:
+                    if str(f["key"]) == key:
+                        arr = f["patterns"]
+                        if arr.dtype == np.float32 and arr.shape[0] == len(pairs) and (
+                            arr.shape[1] == arr.shape[2] and arr.shape[1] % q == 0
+                        ):
+                            unique[m] = arr
+                            radii[m] = arr.shape[1] // q // 2
+                            continue
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+                pass
+        todo.append(m)
+    if todo:
+        if radius_um > 0:
+            need = stack_depths(depths[todo], radius_um, 1.0)
+        else:
+            need = depths[todo]
+        if points is None or not np.all(
+            [np.any(np.abs(points.depths_um - z) < 1e-6) for z in need]
+        ):
+            points = psf.PatternComputer(optics, sampling).stack(
+                need, n_offsets, level="pixel", cache=cache, progress=progress
+            )
+        iterator = todo
+        if progress:
+            from tqdm import tqdm
+
+            iterator = tqdm(todo, desc="ball light fields", unit="depth")
+        for m in iterator:
+            z = float(depths[m])
+            ws = [
+                psf.ball_weights(
+                    optics, points.depths_um, n_offsets, ub * step, ua * step, z, radius_um
+                )
+                for ua, ub in pairs
+            ]
+            reach = max(
+                int(points.radius_lenslets[w[0]]) + max(abs(w[3]), abs(w[4]))
+                for wl in ws
+                for w in wl
+            )
+            nl = 2 * reach + 1
+            arr = np.zeros((len(pairs), nl * q, nl * q), dtype=np.float32)
+            for i, wl in enumerate(ws):
+                img = np.zeros((nl * q, nl * q))
+                psf.render_weights(points, wl, img, (-reach, -reach))
+                arr[i] = _blur(img)
+            arr, reach = _trim(arr, q, reach)
+            unique[m] = arr
+            radii[m] = reach
+            if cache:
+                key = _source_key(optics, sampling, radius_um, n_offsets, z)
+                psf._cache_save(psf.cache_dir() / "sources" / f"{key}.npz", key, arr)
+    return psf.PatternStack(
+        optics, sampling, "pixel", depths, offsets, radii, [u for u in unique]  # type: ignore
+    )
+
+
+def _trim(arr: np.ndarray, q: int, reach: int, rel: float = 5e-4) -> tuple[np.ndarray, int]:
+    """Drop the outer rings of lenslets that together hold less than ``rel`` of the light."""
+    n = 2 * reach + 1
+    per = arr.reshape(arr.shape[0], n, q, n, q).sum(axis=(2, 4)).max(axis=0)
+    kk, ll = np.meshgrid(np.arange(n) - reach, np.arange(n) - reach, indexing="ij")
+    ring = np.maximum(np.abs(kk), np.abs(ll))
+    energy = np.bincount(ring.ravel(), weights=per.ravel(), minlength=reach + 1)
+    outside = np.cumsum(energy[::-1])[::-1]  # outside[r]: light in rings >= r
+    total = max(float(outside[0]), 1e-30)
+    keep = reach
+    while keep > 1 and outside[keep] < rel * total:
+        keep -= 1
+    cut = (reach - keep) * q
+    if cut == 0:
+        return arr, reach
+    return np.ascontiguousarray(arr[:, cut:-cut, cut:-cut]), keep
+
+
+def source_light_field(
+    stack: psf.PatternStack,
+    x_um: float,
+    y_um: float,
+    z_um: float,
+    n_lenslets: int,
+    centre_lenslet: tuple[int, int],
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """Light field of the source of a :func:`source_stack` at any position.
+
+    Trilinear interpolation between the 8 lattice nodes around
+    ``(x, y, z)`` (lenslet frame, um).
+
+    Returns
+    -------
+    ndarray, shape (N, N, n_lenslets, n_lenslets)
+        ``L[i, j, k, l]`` per emitted photon, the window centred on lenslet
+        ``centre_lenslet``.
+    """
+    weights = psf.ball_weights(
+        stack.optics, stack.depths_um, len(stack.offsets_um), x_um, y_um, z_um, 0.0
+    )
+    q = stack.samples_per_lenslet
+    if out is None:
+        out = np.zeros((n_lenslets * q, n_lenslets * q))
+    else:
+        out[:] = 0.0
+    half = n_lenslets // 2
+    psf.render_weights(stack, weights, out, (centre_lenslet[0] - half, centre_lenslet[1] - half))
+    return image_to_lightfield(out, q)
+
+
+@dataclass(frozen=True, eq=False)
+class Dictionary:
+    """EPI atoms over depth.
+
+    Attributes
+    ----------
+    atoms : ndarray, float32, shape (M, N, W)
+        ``atoms[m, j, w]``: channel ``j`` (angular sample), lenslet
+        ``w - W // 2`` from the source's lenslet; unit L2 norm.
+    depths_um : ndarray, shape (M,)
+    norms : ndarray, shape (M,)
+        L2 norm of each atom before normalisation, for a source emitting one
+        detected photon (``0`` marks a unit-less kind, ``ray``): a coefficient
+        ``c`` is ``c / norms[m]`` detected photons.
+    kind : str
+    radius_um : float
+    optics : Microscope
+    """
+
+    atoms: np.ndarray
+    depths_um: np.ndarray
+    norms: np.ndarray
+    kind: str
+    radius_um: float
+    optics: Microscope
+
+    def __post_init__(self) -> None:
+        a = self.atoms
+        if a.ndim != 3 or a.shape[2] % 2 == 0:
+            raise InputError(f"atoms have shape {a.shape}; expected (M, N, W) with W odd")
+        if len(self.depths_um) != a.shape[0] or len(self.norms) != a.shape[0]:
+            raise InputError("a dictionary needs one depth and one norm per atom")
+        if self.kind not in KINDS:
+            raise InputError(f"kind = {self.kind!r} must be one of {', '.join(KINDS)}")
+
+    @property
+    def centre(self) -> int:
+        """Index along ``W`` of the source's lenslet."""
+        return self.atoms.shape[2] // 2
+
+    @property
+    def n_atoms(self) -> int:
+        return int(self.atoms.shape[0])
+
+    @property
+    def depth_step_um(self) -> float:
+        d = self.depths_um
+        return float(d[1] - d[0]) if len(d) > 1 else 0.0
+
+    def check_depths(self, low_um: float, high_um: float) -> None:
+        """Refuse a requested depth range the atoms do not cover."""
+        d0, d1 = float(self.depths_um[0]), float(self.depths_um[-1])
+        if low_um < d0 - 1e-9 or high_um > d1 + 1e-9:
+            raise InputError(
+                f"depth range [{low_um:g}, {high_um:g}] um is outside the dictionary's "
+                f"[{d0:g}, {d1:g}] um; build a dictionary with --depths covering it"
+            )
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write an ``.npz`` file (atoms, depths, norms, kind, radius, optics TOML)."""
+        np.savez(
+            path,
+            atoms=self.atoms,
+            depths_um=self.depths_um,
+            norms=self.norms,
+            kind=np.array(self.kind),
+            radius_um=np.array(self.radius_um),
+            optics=np.array(self.optics.to_toml()),
+            version=np.array(_DICT_VERSION),
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Dictionary:
+        """Read a file written by :meth:`save`."""
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                optics = Microscope.from_toml_string(str(f["optics"]))
+                return cls(
+                    f["atoms"].astype(np.float32),
+                    f["depths_um"].astype(float),
+                    f["norms"].astype(float),
+                    str(f["kind"]),
+                    float(f["radius_um"]),
+                    optics,
+                )
+        except FileNotFoundError:
+            raise InputError(f"{path}: no such dictionary file") from None
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            raise InputError(
+                f"{path}: not an lfmloc dictionary ({type(exc).__name__}); "
+                "make one with `lfmloc dictionary`"
+            ) from None
+
+
+def _half_width(optics: Microscope, depths: np.ndarray, radius_um: float) -> int:
+    reach = float(np.max(psf.footprint_radius_lenslets(optics, np.abs(depths) + radius_um)))
+    return int(math.ceil(reach + radius_um / optics.lenslet_pitch_specimen_um + 0.5)) + 1
+
+
+def _cache_key(optics: Microscope, payload: dict) -> str:
+    from . import __version__
+
+    payload = dict(payload)
+    payload.update(
+        {
+            "version": _DICT_VERSION,
+            "lfmloc": __version__,
+            "optics": {f: getattr(optics, f) for f in psf._PSF_FIELDS},
+        }
+    )
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def _check_depths(depths: np.ndarray) -> None:
+    if depths.ndim != 1 or len(depths) == 0 or not np.all(np.isfinite(depths)):
+        raise InputError("depths_um must be a non-empty 1-D array of finite depths (um)")
+    if len(depths) > 1:
+        st = np.diff(depths)
+        if np.any(st <= 0) or np.ptp(st) > 1e-6 * abs(st[0]):
+            raise InputError("depths_um must be strictly increasing and evenly spaced")
+
+
+def build_dictionary(
+    optics: Microscope,
+    depths_um: np.ndarray | None = None,
+    *,
+    kind: str = "ball",
+    radius_um: float = 5.0,
+    half_width_lenslets: int | None = None,
+    n_offsets: int = 5,
+    sampling: psf.Sampling | None = None,
+    stack: psf.PatternStack | None = None,
+    cache: bool = True,
+    progress: bool = False,
+) -> Dictionary:
+    """Atoms for every depth in ``depths_um``.
+
+    Parameters
+    ----------
+    optics : Microscope
+    depths_um : array of shape (M,), optional
+        Evenly spaced depths (um); default -60 to 60 um in 1 um steps.
+    kind : {"ball", "point", "ray"}
+    radius_um : float
+        Ball radius ``r*`` (um); ignored by the other kinds.
+    half_width_lenslets : int, optional
+        Atoms span ``2 h + 1`` lenslets; default the largest footprint plus
+        the ball plus one lenslet.
+    n_offsets : int
+        Source lattice of the ball (offsets per lenslet; :func:`lfmloc.psf.ball_weights`).
+    sampling : psf.Sampling, optional
+    stack : psf.PatternStack, optional
+        The :func:`source_stack` to take the atoms from (its depths must be
+        ``depths_um``, with an odd ``n_offsets``); default computed (and
+        cached) here.
+    cache : bool
+        Read and write the on-disk caches (patterns and atoms).
+    progress : bool
+
+    Returns
+    -------
+    Dictionary
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lfmloc.optics import Microscope
+    >>> from lfmloc.dictionary import build_dictionary
+    >>> d = build_dictionary(Microscope.preset("song2020"), np.arange(-20.0, 21.0, 10.0),
+    ...                      kind="ray")
+    >>> d.atoms.shape                  # 5 depths, 19 angular samples, 11 lenslets
+    (5, 19, 11)
+    >>> bool(np.allclose(np.linalg.norm(d.atoms.reshape(5, -1), axis=1), 1.0))
+    True
+    """
+    if kind not in KINDS:
+        raise InputError(f"kind = {kind!r} must be one of {', '.join(KINDS)}")
+    depths = np.arange(-60.0, 61.0, 1.0) if depths_um is None else np.asarray(depths_um, float)
+    _check_depths(depths)
+    if not (np.isfinite(radius_um) and radius_um >= 0):
+        raise InputError(f"radius_um = {radius_um} must be finite and >= 0")
+    if kind == "ball" and radius_um == 0:
+        raise InputError("a ball dictionary needs radius_um > 0 (use kind='point' for points)")
+    r = radius_um if kind == "ball" else 0.0
+    h = _half_width(optics, depths, r) if half_width_lenslets is None else int(half_width_lenslets)
+    if h < 1:
+        raise InputError(f"half_width_lenslets = {h} must be >= 1")
+    nw = 2 * h + 1
+    if sampling is None:
+        sampling = psf.choose_sampling(optics)
+    n = sampling.pixels_per_lenslet
+    key = _cache_key(
+        optics,
+        {
+            "kind": kind,
+            "radius_um": r,
+            "depths": [round(float(z), 6) for z in depths],
+            "h": h,
+            "n_offsets": n_offsets,
+            "sampling": sampling.to_dict(),
+        },
+    )
+    path = psf.cache_dir() / "dictionary" / f"{key}.npz"
+    if cache and stack is None and path.exists():
+        try:
+            d = Dictionary.load(path)
+            if d.atoms.shape == (len(depths), n, nw) and d.kind == kind:
+                return d
+        except InputError:
+            pass  # recompute
+    atoms = np.zeros((len(depths), n, nw))
+    norms = np.zeros(len(depths))
+    if kind == "ray":
+        for m, z in enumerate(depths):
+            shift = ray_shift_lenslets(optics, n, float(z))
+            for j in np.nonzero(np.isfinite(shift))[0]:
+                pos = h + shift[j]
+                i0 = math.floor(pos)
+                f = pos - i0
+                for idx, wt in ((i0, 1.0 - f), (i0 + 1, f)):
+                    if 0 <= idx < nw:
+                        atoms[m, j, idx] += wt
+            norms[m] = 0.0
+    else:
+        if stack is None:
+            stack = source_stack(
+                optics, depths, r, n_offsets, sampling=sampling, cache=cache, progress=progress
+            )
+        eff = optics.collection_efficiency
+        c = (n_offsets - 1) // 2
+        for m in range(len(depths)):
+            pat = stack.pattern(m, c, c)
+            rm = int(stack.radius_lenslets[m])
+            lf = image_to_lightfield(pat, n)  # (N, N, 2 rm + 1, 2 rm + 1), source at rm
+            row = lf[:, :, rm, :].sum(axis=0)  # (N, 2 rm + 1)
+            lo, hi = max(rm - h, 0), min(rm + h + 1, 2 * rm + 1)
+            atoms[m, :, lo - (rm - h) : hi - (rm - h)] = row[:, lo:hi] / eff
+    nrm = np.linalg.norm(atoms.reshape(len(depths), -1), axis=1)
+    if np.any(nrm == 0):
+        raise InputError("an atom is empty; widen half_width_lenslets")
+    if kind != "ray":
+        norms = nrm
+    d = Dictionary(
+        (atoms / nrm[:, None, None]).astype(np.float32), depths, norms, kind, r, optics
+    )
+    if cache:
+        _save_cached(d, path)
+    return d
+
+
+def _save_cached(d: Dictionary, path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+        os.close(fd)
+    except OSError:
+        return
+    try:
+        d.save(tmp)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)

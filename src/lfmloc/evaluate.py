@@ -1,0 +1,149 @@
+"""Matching estimated cells to the truth and the usual detection and error metrics."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from .errors import InputError
+
+__all__ = ["Evaluation", "evaluate", "match"]
+
+
+def _points(a: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 1 and a.size == 0:
+        a = a.reshape(0, 3)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise InputError(f"{name} has shape {a.shape}; expected (n, 3) positions x, y, z (um)")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{name} has NaN or infinite positions")
+    return a
+
+
+def match(
+    estimate: np.ndarray, truth: np.ndarray, max_dist_um: float = 10.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum-total-distance one-to-one matching with a distance gate.
+
+    Parameters
+    ----------
+    estimate : ndarray, shape (n_est, 3)
+    truth : ndarray, shape (n_true, 3)
+        Positions (x, y, z) in um.
+    max_dist_um : float
+        Pairs farther apart than this (3D Euclidean) are never matched.
+
+    Returns
+    -------
+    est_index, true_index : ndarray of int
+        The matched pairs.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> match(np.array([[0.0, 0, 0], [20, 0, 0]]), np.array([[19.0, 0, 0], [1, 0, 0]]))
+    (array([0, 1]), array([1, 0]))
+    """
+    e = _points(estimate, "estimate")
+    t = _points(truth, "truth")
+    if not (np.isfinite(max_dist_um) and max_dist_um > 0):
+        raise InputError(f"max_dist_um = {max_dist_um} must be > 0")
+    if len(e) == 0 or len(t) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    d = np.linalg.norm(e[:, None, :] - t[None, :, :], axis=2)
+    big = 1e6 * (max_dist_um + d.max() + 1.0)
+    cost = np.where(d <= max_dist_um, d, big)  # gated pairs: never worth taking
+    r, c = linear_sum_assignment(cost)
+    keep = d[r, c] <= max_dist_um
+    return r[keep], c[keep]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Detection counts, rates and position errors (um) over matched pairs."""
+
+    n_estimated: int
+    n_true: int
+    tp: int
+    fp: int
+    fn: int
+    precision: float
+    recall: float
+    f1: float
+    jaccard: float
+    rmse_x_um: float
+    rmse_y_um: float
+    rmse_z_um: float
+    rmse_3d_um: float
+    bias_x_um: float
+    bias_y_um: float
+    bias_z_um: float
+    max_dist_um: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def table(self) -> str:
+        """A plain-text table, one metric per line."""
+        rows = [
+            ("estimated / true", f"{self.n_estimated} / {self.n_true}"),
+            ("TP / FP / FN", f"{self.tp} / {self.fp} / {self.fn}"),
+            ("precision", f"{self.precision:.3f}"),
+            ("recall", f"{self.recall:.3f}"),
+            ("F1", f"{self.f1:.3f}"),
+            ("Jaccard", f"{self.jaccard:.3f}"),
+            (
+                "RMSE x, y, z (um)",
+                f"{self.rmse_x_um:.2f}, {self.rmse_y_um:.2f}, {self.rmse_z_um:.2f}",
+            ),
+            ("RMSE 3D (um)", f"{self.rmse_3d_um:.2f}"),
+            (
+                "bias x, y, z (um)",
+                f"{self.bias_x_um:+.2f}, {self.bias_y_um:+.2f}, {self.bias_z_um:+.2f}",
+            ),
+            ("match gate (um)", f"{self.max_dist_um:g}"),
+        ]
+        w = max(len(r[0]) for r in rows)
+        return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
+
+
+def evaluate(estimate: np.ndarray, truth: np.ndarray, max_dist_um: float = 10.0) -> Evaluation:
+    """Match ``estimate`` to ``truth`` (:func:`match`) and compute the metrics.
+
+    RMSE and bias (estimate minus truth) are over matched pairs; NaN when
+    nothing matched. Precision is 1 and recall 1 by convention when there is
+    nothing to find and nothing was found.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ev = evaluate(np.array([[1.0, 0, 0], [50, 0, 0]]), np.array([[0.0, 0, 0]]))
+    >>> ev.tp, ev.fp, ev.fn, ev.precision, ev.rmse_x_um
+    (1, 1, 0, 0.5, 1.0)
+    """
+    e = _points(estimate, "estimate")
+    t = _points(truth, "truth")
+    ie, it = match(e, t, max_dist_um)
+    tp = len(ie)
+    fp = len(e) - tp
+    fn = len(t) - tp
+    precision = tp / len(e) if len(e) else (1.0 if len(t) == 0 else 0.0)
+    recall = tp / len(t) if len(t) else 1.0
+    f1 = 2 * tp / (2 * tp + fp + fn) if (tp + fp + fn) else 1.0
+    jac = tp / (tp + fp + fn) if (tp + fp + fn) else 1.0
+    if tp:
+        diff = e[ie] - t[it]
+        rmse = np.sqrt(np.mean(diff**2, axis=0))
+        r3 = float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+        bias = diff.mean(axis=0)
+    else:
+        rmse = bias = np.full(3, np.nan)
+        r3 = float("nan")
+    return Evaluation(
+        len(e), len(t), tp, fp, fn, precision, recall, f1, jac,
+        float(rmse[0]), float(rmse[1]), float(rmse[2]), r3,
+        float(bias[0]), float(bias[1]), float(bias[2]), float(max_dist_um),
+    )  # fmt: skip

@@ -1,0 +1,684 @@
+"""From a raw light-field frame to one 3D position per cell (method.md sections 4 to 6).
+
+The pipeline:
+
+1. ``photons = (raw - offset_adu) * gain_e_per_adu``, rectified into
+   ``L[i, j, k, l]`` on the calibrated lenslet grid (:mod:`lfmloc.lightfield`).
+2. Purification (default rank-1 SVD of the views, :mod:`lfmloc.purify`)
+   removes the scattered background that is the same in every view.
+3. Horizontal EPIs ``E_k[j, l] = sum_i L[i, j, k, l]`` (one per lenslet row)
+   and vertical EPIs ``E_l[i, k] = sum_j L[i, j, k, l]`` (one per lenslet
+   column) are coded against the depth dictionary by non-negative
+   convolutional basis pursuit (:mod:`lfmloc.csc`), all rows of a frame as
+   one batch.
+4. Coefficients, converted to photons, become two volumes over
+   ``(k, l, depth)``; their geometric mean, smoothed over one lenslet and
+   +- 2 um, is the detection score. Its local maxima above ``threshold``
+   times the strongest are the candidates (the clustering of method.md
+   section 6), each placed at the score-weighted centroid of its
+   neighbourhood.
+5. Refinement: each candidate's ``(x, y, z)`` is fitted continuously to the
+   decoded (not purified) light field, with the brightness and a local
+   background (the frame's mean micro-image times a plane over the
+   lenslets) solved linearly at every step; the other cells' fitted light is
+   subtracted first, brightest first, twice over. The model is the
+   wave-optics light field of a ball of radius ``r*``
+   (:func:`lfmloc.dictionary.source_stack`), so positions are not tied to
+   the lenslet grid (5 um) or the depth grid. Candidates whose fitted
+   brightness is not significant (``min_snr``) or that converge onto a
+   brighter cell are dropped.
+
+Positions are returned in the sensor frame of the conventions (x along
+columns, y along rows, origin at the sensor centre, um; z > 0 deeper).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+from scipy import ndimage
+
+from . import csc, dictionary, purify
+from .errors import InputError
+from .grid import LensletGrid, sensor_px_to_specimen
+from .lightfield import LightField, rectify
+from .optics import Microscope
+
+__all__ = [
+    "Settings",
+    "Localization",
+    "localize",
+    "localize_lightfield",
+    "paper_settings",
+    "prepare",
+]
+
+PURIFY = ("svd", "rpca", "highpass", "svd+highpass", "none")
+EPIS = ("both", "horizontal")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Every choice of the pipeline, with the defaults of lfmloc.
+
+    :func:`paper_settings` gives the paper's own configuration.
+    """
+
+    kind: str = "ball"
+    radius_um: float = 5.0
+    depth_min_um: float = -60.0
+    depth_max_um: float = 60.0
+    depth_step_um: float = 1.0
+    purify: str = "highpass"
+    purify_rank: int = 1
+    highpass_sigma_um: float = 10.0
+    epis: str = "both"
+    lam_rel: float = 0.05
+    csc_tol: float = 1e-3
+    csc_max_iter: int = 300
+    threshold: float = 0.05
+    refine: bool = True
+    refine_passes: int = 2
+    min_snr: float = 8.0
+    min_explained: float = 0.1
+    merge_um: float = 6.0
+    offset_adu: float = 100.0
+    gain_e_per_adu: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in dictionary.KINDS:
+            raise InputError(f"kind = {self.kind!r} must be one of {', '.join(dictionary.KINDS)}")
+        if self.purify not in PURIFY:
+            raise InputError(f"purify = {self.purify!r} must be one of {', '.join(PURIFY)}")
+        if self.epis not in EPIS:
+            raise InputError(f"epis = {self.epis!r} must be one of {', '.join(EPIS)}")
+        if not self.depth_min_um < self.depth_max_um:
+            raise InputError(
+                f"depth range [{self.depth_min_um}, {self.depth_max_um}] um must have min < max"
+            )
+        if not (self.depth_step_um > 0 and np.isfinite(self.depth_step_um)):
+            raise InputError(f"depth_step_um = {self.depth_step_um} must be > 0")
+        if not self.radius_um > 0:
+            raise InputError(f"radius_um = {self.radius_um} must be > 0")
+        if not 0 < self.lam_rel < 1:
+            raise InputError(f"lam_rel = {self.lam_rel} must be in (0, 1)")
+        if not 0 < self.threshold < 1:
+            raise InputError(f"threshold = {self.threshold} must be in (0, 1)")
+        if not self.gain_e_per_adu > 0:
+            raise InputError(f"gain_e_per_adu = {self.gain_e_per_adu} must be > 0")
+
+    @property
+    def depths_um(self) -> np.ndarray:
+        n = int(round((self.depth_max_um - self.depth_min_um) / self.depth_step_um))
+        return self.depth_min_um + np.arange(n + 1) * self.depth_step_um
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def paper_settings(**changes) -> Settings:
+    """Song et al. 2020: ball atoms, rank-1 SVD, horizontal EPIs, positions on the grids."""
+    base = Settings(kind="ball", purify="svd", epis="horizontal", refine=False, threshold=0.25)
+    return replace(base, **changes)
+
+
+@dataclass(eq=False)
+class Localization:
+    """Cells found in one frame.
+
+    Attributes
+    ----------
+    x_um, y_um, z_um : ndarray, shape (n,)
+        Sensor frame positions (um).
+    brightness : ndarray, shape (n,)
+        Detected (ballistic) photons of each cell.
+    score : ndarray, shape (n,)
+        Significance of the cell: fitted brightness over its standard error
+        (with refinement), or the detection score relative to the strongest
+        (without).
+    settings : Settings
+    timings_s : dict
+        Seconds per stage.
+    lightfield, foreground : LightField
+        The decoded and the purified light field.
+    coef_h, coef_v : ndarray or None, shape (K, L, M)
+        Coefficient volumes (photons) from the horizontal and vertical EPIs.
+    candidates : ndarray, shape (n_c, 5)
+        Detection candidates: lenslet row, lenslet col (fractional LF
+        indices), depth (um), relative score, brightness estimate (photons).
+    explained : ndarray or None, shape (n,)
+        Fraction of the light field's variation around each cell (after the
+        background plane) that the fitted cell explains (with refinement).
+    """
+
+    x_um: np.ndarray
+    y_um: np.ndarray
+    z_um: np.ndarray
+    brightness: np.ndarray
+    score: np.ndarray
+    settings: Settings
+    timings_s: dict = field(default_factory=dict)
+    lightfield: LightField | None = None
+    foreground: LightField | None = None
+    coef_h: np.ndarray | None = None
+    coef_v: np.ndarray | None = None
+    candidates: np.ndarray | None = None
+    csc_info: dict = field(default_factory=dict)
+    explained: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.x_um)
+
+    @property
+    def positions(self) -> np.ndarray:
+        """(n, 3) array of (x, y, z) in um."""
+        return np.column_stack([self.x_um, self.y_um, self.z_um])
+
+    def table(self) -> dict[str, np.ndarray]:
+        return {
+            "x_um": self.x_um,
+            "y_um": self.y_um,
+            "z_um": self.z_um,
+            "brightness": self.brightness,
+            "score": self.score,
+        }
+
+
+# ----------------------------------------------------------------------------- input checks
+def check_frame(
+    raw: np.ndarray, settings: Settings, saturation_adu: float | None = None
+) -> np.ndarray:
+    """Refuse frames no localization can use; return photons (float32).
+
+    ``saturation_adu`` is the camera's largest value (default: the integer
+    dtype's maximum); more than 1 % of pixels there is refused.
+    """
+    raw = np.asarray(raw)
+    if raw.ndim != 2:
+        raise InputError(f"the frame has shape {raw.shape}; expected one 2-D frame (rows, cols)")
+    if not (np.issubdtype(raw.dtype, np.integer) or np.issubdtype(raw.dtype, np.floating)):
+        raise InputError(f"the frame has dtype {raw.dtype}; expected integer or real pixels")
+    if np.issubdtype(raw.dtype, np.floating) and not np.all(np.isfinite(raw)):
+        raise InputError("the frame contains NaN or infinite pixels; fix or drop the frame")
+    lo, hi = float(raw.min()), float(raw.max())
+    if hi <= 0:
+        raise InputError("the frame is all zero; nothing to localize")
+    if hi == lo:
+        raise InputError(f"the frame is uniform ({hi:g} everywhere); nothing to localize")
+    sat = saturation_adu
+    if sat is None and np.issubdtype(raw.dtype, np.integer):
+        sat = float(np.iinfo(raw.dtype).max)
+    if sat is not None:
+        if hi >= sat and np.mean(raw >= sat) > 0.01:
+            raise InputError(
+                f"{100 * np.mean(raw >= sat):.1f} % of the pixels are saturated ({sat:g}); "
+                "lower the exposure or the excitation"
+            )
+    if lo < 0 and np.mean(raw < 0) > 0.01 and settings.offset_adu > 0:
+        raise InputError(
+            "the frame has negative pixels although a camera offset is subtracted; "
+            "pass offset_adu=0 (--offset-adu 0) for offset-corrected frames"
+        )
+    photons = (raw.astype(np.float32) - np.float32(settings.offset_adu)) * np.float32(
+        settings.gain_e_per_adu
+    )
+    return photons
+
+
+# ----------------------------------------------------------------------------- EPIs and CSC
+def epi_signals(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal ``(K, N, L)`` and vertical ``(L, N, K)`` EPIs, summed over the other angle."""
+    h = np.ascontiguousarray(data.sum(axis=0).transpose(1, 0, 2))  # (K, N_j, L)
+    v = np.ascontiguousarray(data.sum(axis=1).transpose(2, 0, 1))  # (L, N_i, K)
+    return h, v
+
+
+def _fast_length(n: int) -> int:
+    m = n
+    while True:
+        r = m
+        for p in (2, 3, 5):
+            while r % p == 0:
+                r //= p
+        if r == 1:
+            return m
+        m += 1
+
+
+def code_epis(
+    signals: list[np.ndarray], dic: dictionary.Dictionary, settings: Settings
+) -> tuple[list[np.ndarray], dict]:
+    """CSC of each batch of EPIs (shared ``lam``); coefficients in photons ``(B, L, M)``."""
+    h = dic.centre
+    atoms = dic.atoms.astype(np.float32)
+    padded = []
+    for s in signals:
+        n = s.shape[2]
+        p = _fast_length(n + 2 * h)
+        buf = np.zeros((s.shape[0], s.shape[1], p), dtype=np.float32)
+        buf[:, :, h : h + n] = s
+        padded.append(buf)
+    lmax = max(csc.lambda_max(p, atoms) for p in padded)
+    if not lmax > 0:
+        raise InputError(
+            "no EPI correlates positively with any atom: the frame holds no light-field "
+            "signal (check the grid, the offset and the optics)"
+        )
+    lam = settings.lam_rel * lmax
+    out, info = [], {"lam": lam, "iterations": [], "converged": []}
+    scale = np.where(dic.norms > 0, dic.norms, 1.0)
+    for p, s in zip(padded, signals, strict=True):
+        res = csc.cbpdn(p, atoms, lam, tol=settings.csc_tol, max_iter=settings.csc_max_iter)
+        coef = np.asarray(res.coef)[:, :, h : h + s.shape[2]]  # (B, M, L)
+        out.append(np.ascontiguousarray(coef.transpose(0, 2, 1)) / scale[None, None, :])
+        info["iterations"].append(res.iterations)
+        info["converged"].append(bool(res.converged))
+    return out, info
+
+
+# ----------------------------------------------------------------------------- detection
+def detect(
+    coef_h: np.ndarray, coef_v: np.ndarray | None, depths_um: np.ndarray, threshold: float
+) -> np.ndarray:
+    """Candidates from the coefficient volumes ``(K, L, M)``.
+
+    Returns
+    -------
+    ndarray, shape (n, 5)
+        Fractional lenslet row, column (LF indices), depth (um), score
+        (relative to the strongest) and a brightness estimate (photons).
+    """
+    step = float(depths_um[1] - depths_um[0]) if len(depths_um) > 1 else 1.0
+    dz = max(1, int(round(2.0 / step)))
+    size = (3, 3, 2 * dz + 1)
+    sh = ndimage.uniform_filter(coef_h, size=size, mode="constant")
+    if coef_v is None:
+        score = sh
+    else:
+        sv = ndimage.uniform_filter(coef_v, size=size, mode="constant")
+        score = np.sqrt(np.clip(sh, 0, None) * np.clip(sv, 0, None))
+    top = float(score.max())
+    if top <= 0:
+        return np.zeros((0, 5))
+    wz = max(1, int(round(6.0 / step)))
+    peaks = (score == ndimage.maximum_filter(score, size=(3, 3, 2 * wz + 1), mode="constant")) & (
+        score > threshold * top
+    )
+    idx = np.argwhere(peaks)
+    kk, ll, mm = score.shape
+    out = []
+    for k, l, m in idx:
+        k0, k1 = max(k - 1, 0), min(k + 2, kk)
+        l0, l1 = max(l - 1, 0), min(l + 2, ll)
+        m0, m1 = max(m - 2 * dz, 0), min(m + 2 * dz + 1, mm)
+        w = score[k0:k1, l0:l1, m0:m1]
+        tot = w.sum()
+        gk, gl, gm = np.meshgrid(
+            np.arange(k0, k1), np.arange(l0, l1), np.arange(m0, m1), indexing="ij"
+        )
+        kc = float((w * gk).sum() / tot)
+        lc = float((w * gl).sum() / tot)
+        zc = float(np.interp((w * gm).sum() / tot, np.arange(mm), depths_um))
+        # photons: the coefficients of one cell spread over neighbouring depths
+        b = float(coef_h[k0:k1, l0:l1, m0:m1].sum())
+        if coef_v is not None:
+            b = 0.5 * (b + float(coef_v[k0:k1, l0:l1, m0:m1].sum()))
+        out.append((kc, lc, zc, float(score[k, l, m]) / top, b))
+    out = np.array(out, dtype=float).reshape(-1, 5)
+    return out[np.argsort(-out[:, 3])]
+
+
+# ----------------------------------------------------------------------------- refinement
+class _Fitter:
+    """Continuous fit of cells to a decoded light field (see the module docstring)."""
+
+    def __init__(self, lf: LightField, stack, read_var: float = 3.0) -> None:
+        self.lf = lf
+        self.stack = stack
+        self.data = lf.data.astype(np.float64)
+        self.mask = lf.mask
+        self.eff = lf.optics.collection_efficiency
+        self.p = lf.optics.lenslet_pitch_specimen_um
+        self.n = lf.n_angular
+        prof = self.data[:, :, self.mask].mean(axis=2)
+        self.profile = prof / max(float(prof.max()), 1e-12)  # mean micro-image
+        self.weight = 1.0 / (np.clip(self.data, 0, None) + read_var)
+        self.model = np.zeros_like(self.data)
+        self.z_lo = float(stack.depths_um[0])
+        self.z_hi = float(stack.depths_um[-1])
+
+    def _window(self, z: float, k: int, l: int):
+        reach = int(self.stack.radius_lenslets[int(np.argmin(np.abs(self.stack.depths_um - z)))])
+        reach = max(reach, 2)
+        kk, ll = self.mask.shape
+        k0, k1 = max(k - reach, 0), min(k + reach + 1, kk)
+        l0, l1 = max(l - reach, 0), min(l + reach + 1, ll)
+        return reach, (k0, k1, l0, l1)
+
+    def _render(self, x_l: float, y_l: float, z: float, kc: int, lc: int, reach: int, box):
+        k0, k1, l0, l1 = box
+        first = self.lf.first_lenslet
+        full = dictionary.source_light_field(
+            self.stack, x_l, y_l, z, 2 * reach + 1, (kc + first[0], lc + first[1])
+        )
+        return full[
+            :, :, k0 - (kc - reach) : k1 - (kc - reach), l0 - (lc - reach) : l1 - (lc - reach)
+        ]
+
+    def fit(self, x_l: float, y_l: float, z: float, own: np.ndarray | None, own_box, iters=8):
+        """Fit one cell; returns (x_l, y_l, z, brightness, snr, box, own_model)."""
+        first = self.lf.first_lenslet
+        kc = int(round(y_l / self.p)) - first[0]
+        lc = int(round(x_l / self.p)) - first[1]
+        kk, ll = self.mask.shape
+        kc = min(max(kc, 0), kk - 1)
+        lc = min(max(lc, 0), ll - 1)
+        reach, box = self._window(z, kc, lc)
+        k0, k1, l0, l1 = box
+        d = self.data[:, :, k0:k1, l0:l1].copy()
+        others = self.model[:, :, k0:k1, l0:l1].copy()
+        if own is not None:
+            ok0, ok1, ol0, ol1 = own_box
+            # remove this cell's own previous model from "others" where the boxes overlap
+            a0, a1 = max(k0, ok0), min(k1, ok1)
+            b0, b1 = max(l0, ol0), min(l1, ol1)
+            if a1 > a0 and b1 > b0:
+                others[:, :, a0 - k0 : a1 - k0, b0 - l0 : b1 - l0] -= own[
+                    :, :, a0 - ok0 : a1 - ok0, b0 - ol0 : b1 - ol0
+                ]
+        d -= others
+        valid = np.broadcast_to(self.mask[k0:k1, l0:l1], d.shape)
+        sw = (np.sqrt(self.weight[:, :, k0:k1, l0:l1]) * valid).ravel()
+        dv = d.ravel() * sw
+        gk, gl = np.meshgrid(np.arange(k0, k1) - kc, np.arange(l0, l1) - lc, indexing="ij")
+        prof = self.profile[:, :, None, None]
+        cols = np.empty((4, dv.size))
+        cols[1] = np.broadcast_to(prof, d.shape).ravel() * sw
+        cols[2] = (prof * gk[None, None]).ravel() * sw
+        cols[3] = (prof * gl[None, None]).ravel() * sw
+        lo = np.array([x_l - 1.5 * self.p, y_l - 1.5 * self.p, self.z_lo])
+        hi = np.array([x_l + 1.5 * self.p, y_l + 1.5 * self.p, self.z_hi])
+        n_valid = int(valid.sum())
+
+        def solve(theta):
+            src = self._render(theta[0], theta[1], theta[2], kc, lc, reach, box)
+            a = cols.copy()
+            a[0] = src.ravel() * sw
+            gram = a @ a.T
+            rhs = a @ dv
+            sc = np.sqrt(np.clip(np.diag(gram), 1e-300, None))  # equilibrate the columns
+            g = gram / np.outer(sc, sc)
+            coef = np.linalg.lstsq(g, rhs / sc, rcond=1e-10)[0] / sc
+            r = dv - coef @ a
+            return r, coef, src, gram
+
+        theta = np.clip(np.array([x_l, y_l, z], float), lo, hi)
+        r0, c0, src0, a0 = solve(theta)
+        cost = float(r0 @ r0)
+        mu = 1e-3
+        hstep = np.array([0.25, 0.25, 0.5])
+        for _ in range(iters):
+            jac = np.empty((r0.size, 3))
+            for i in range(3):
+                t = theta.copy()
+                t[i] = t[i] + hstep[i] if t[i] + hstep[i] <= hi[i] else t[i] - hstep[i]
+                ri, *_ = solve(t)
+                jac[:, i] = (ri - r0) / (t[i] - theta[i])
+            g = jac.T @ r0
+            hmat = jac.T @ jac
+            improved = False
+            for _try in range(4):
+                delta = -np.linalg.solve(hmat + mu * np.diag(np.diag(hmat) + 1e-12), g)
+                tn = np.clip(theta + delta, lo, hi)
+                rn, cn, srcn, an = solve(tn)
+                cn_cost = float(rn @ rn)
+                if cn_cost < cost:
+                    step = np.abs(tn - theta)
+                    theta, r0, c0, src0, a0, cost = tn, rn, cn, srcn, an, cn_cost
+                    mu = max(mu / 3.0, 1e-6)
+                    improved = True
+                    break
+                mu *= 4.0
+            if not improved or np.all(step < 0.02):
+                break
+        # brightness and its standard error (weighted least squares)
+        try:
+            cov = np.linalg.inv(a0) * max(cost / max(n_valid - 7, 1), 1.0)
+            se = math.sqrt(max(cov[0, 0], 1e-30))
+        except np.linalg.LinAlgError:
+            se = float("inf")
+        beta = float(c0[0])
+        own_model = beta * src0
+        bgc = cols[1:]
+        cb = np.linalg.lstsq(bgc @ bgc.T, bgc @ dv, rcond=None)[0]
+        rb = dv - cb @ bgc
+        explained = 1.0 - cost / max(float(rb @ rb), 1e-30)
+        return theta[0], theta[1], theta[2], beta * self.eff, beta / se, box, own_model, explained
+
+    def add(self, model: np.ndarray, box, sign: float = 1.0) -> None:
+        k0, k1, l0, l1 = box
+        self.model[:, :, k0:k1, l0:l1] += sign * model
+
+
+def _lf_to_lenslet_um(lf: LightField, k: np.ndarray, l: np.ndarray, p: float):
+    return (np.asarray(l) + lf.first_lenslet[1]) * p, (np.asarray(k) + lf.first_lenslet[0]) * p
+
+
+def _lenslet_um_to_sensor(lf: LightField, x_l: np.ndarray, y_l: np.ndarray):
+    p = lf.optics.lenslet_pitch_specimen_um
+    r, c = lf.grid.lenslet_to_sensor(np.asarray(y_l) / p, np.asarray(x_l) / p)
+    return sensor_px_to_specimen(lf.optics, r, c)
+
+
+def refine(
+    lf: LightField,
+    candidates: np.ndarray,
+    stack,
+    settings: Settings,
+    progress: bool = False,
+) -> np.ndarray:
+    """Fit the candidates; returns rows (x_l, y_l, z, brightness, snr) in the lenslet frame."""
+    fitter = _Fitter(lf, stack)
+    p = lf.optics.lenslet_pitch_specimen_um
+    x0, y0 = _lf_to_lenslet_um(lf, candidates[:, 0], candidates[:, 1], p)
+    state = [
+        [float(x0[i]), float(y0[i]), float(candidates[i, 2]), None, None, 0.0, 0.0, 0.0]
+        for i in range(len(candidates))
+    ]
+    order = np.argsort(-candidates[:, 4]) if len(candidates) else np.zeros(0, int)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(order) * settings.refine_passes, desc="refining cells", unit="cell")
+    for _pass in range(settings.refine_passes):
+        for i in order:
+            x, y, z, own, box = state[i][:5]
+            xn, yn, zn, b, snr, nbox, model, expl = fitter.fit(x, y, z, own, box)
+            if own is not None:
+                fitter.add(own, box, -1.0)
+            fitter.add(model, nbox, 1.0)
+            state[i] = [xn, yn, zn, model, nbox, b, snr, expl]
+            if bar is not None:
+                bar.update(1)
+        order = np.argsort([-s[5] for s in state]) if state else order
+    if bar is not None:
+        bar.close()
+    rows = np.array([[s[0], s[1], s[2], s[5], s[6], s[7]] for s in state], dtype=float)
+    rows = rows.reshape(-1, 6)
+    return rows
+
+
+def _prune(rows: np.ndarray, min_snr: float, min_explained: float, merge_um: float) -> np.ndarray:
+    """Drop insignificant or poorly explained fits and fits that landed on a brighter cell."""
+    keep = (rows[:, 4] >= min_snr) & (rows[:, 3] > 0) & (rows[:, 5] >= min_explained)
+    rows = rows[keep]
+    rows = rows[np.argsort(-rows[:, 3])]
+    out: list[np.ndarray] = []
+    for r in rows:
+        if out and np.min(np.linalg.norm(np.array(out)[:, :3] - r[:3], axis=1)) < merge_um:
+            continue
+        out.append(r)
+    return np.array(out).reshape(-1, rows.shape[1])
+
+
+# ----------------------------------------------------------------------------- the pipeline
+class _Models:
+    """Dictionary and source stack, built once per settings and optics."""
+
+    def __init__(self, optics: Microscope, settings: Settings, progress: bool = False) -> None:
+        depths = settings.depths_um
+        r = settings.radius_um if settings.kind == "ball" else 0.0
+        self.dictionary = None
+        self.stack = None
+        t = time.perf_counter()
+        if settings.kind != "ray":
+            self.stack_dict = dictionary.source_stack(optics, depths, r, progress=progress)
+        else:
+            self.stack_dict = None
+        self.dictionary = dictionary.build_dictionary(
+            optics, depths, kind=settings.kind, radius_um=settings.radius_um,
+            stack=self.stack_dict, progress=progress,
+        )  # fmt: skip
+        if settings.refine:
+            if settings.kind == "ball":
+                self.stack = self.stack_dict
+            else:  # the fit always uses balls of r*, whatever the atoms
+                self.stack = dictionary.source_stack(
+                    optics, depths, settings.radius_um, progress=progress
+                )
+        self.seconds = time.perf_counter() - t
+
+
+def localize_lightfield(
+    lf: LightField,
+    settings: Settings | None = None,
+    *,
+    models: _Models | None = None,
+    progress: bool = False,
+    keep_intermediate: bool = True,
+) -> Localization:
+    """Localize cells in a decoded light field (steps 2 to 5 of the module docstring)."""
+    settings = Settings() if settings is None else settings
+    timings: dict[str, float] = {}
+    if models is None:
+        models = _Models(lf.optics, settings, progress)
+        timings["dictionary"] = models.seconds
+    dic = models.dictionary
+    if dic.atoms.shape[1] != lf.n_angular:
+        raise InputError(
+            f"the dictionary has {dic.atoms.shape[1]} angular samples but the light field "
+            f"{lf.n_angular}; build the dictionary for these optics"
+        )
+    t = time.perf_counter()
+    if settings.purify == "svd":
+        fg, _bg = purify.purify_svd(lf, rank=settings.purify_rank)
+    elif settings.purify == "rpca":
+        fg, _bg = purify.purify_rpca(lf)
+    elif settings.purify == "highpass":
+        fg, _bg = purify.purify_highpass(lf, settings.highpass_sigma_um)
+    elif settings.purify == "svd+highpass":
+        fg, _bg = purify.purify_svd(lf, rank=settings.purify_rank)
+        fg, _bg = purify.purify_highpass(fg, settings.highpass_sigma_um)
+    else:
+        fg = lf
+    timings["purify"] = time.perf_counter() - t
+    t = time.perf_counter()
+    sh, sv = epi_signals(fg.data)
+    batches = [sh] if settings.epis == "horizontal" else [sh, sv]
+    coefs, info = code_epis(batches, dic, settings)
+    coef_h = coefs[0]  # (K, L, M)
+    coef_v = coefs[1].transpose(1, 0, 2) if len(coefs) > 1 else None  # (L, K, M) -> (K, L, M)
+    timings["csc"] = time.perf_counter() - t
+    t = time.perf_counter()
+    cands = detect(coef_h, coef_v, dic.depths_um, settings.threshold)
+    timings["detect"] = time.perf_counter() - t
+    t = time.perf_counter()
+    p = lf.optics.lenslet_pitch_specimen_um
+    if settings.refine and len(cands):
+        rows = refine(lf, cands, models.stack, settings, progress=progress)
+        rows = _prune(rows, settings.min_snr, settings.min_explained, settings.merge_um)
+        x, y = _lenslet_um_to_sensor(lf, rows[:, 0], rows[:, 1])
+        z, bright, score = rows[:, 2], rows[:, 3], rows[:, 4]
+        explained = rows[:, 5]
+    else:
+        # the paper's positions: coefficient-weighted centroids on the lenslet and depth grids
+        xl, yl = _lf_to_lenslet_um(lf, cands[:, 0], cands[:, 1], p)
+        x, y = _lenslet_um_to_sensor(lf, xl, yl)
+        z, bright, score = cands[:, 2], cands[:, 4], cands[:, 3]
+        order = np.argsort(-bright)
+        x, y, z, bright, score = x[order], y[order], z[order], bright[order], score[order]
+    timings["refine"] = time.perf_counter() - t
+    res = Localization(
+        np.asarray(x, float), np.asarray(y, float), np.asarray(z, float),
+        np.asarray(bright, float), np.asarray(score, float), settings, timings,
+    )  # fmt: skip
+    res.csc_info = info
+    if settings.refine and len(cands):
+        res.explained = explained
+    if keep_intermediate:
+        res.lightfield, res.foreground = lf, fg
+        res.coef_h, res.coef_v, res.candidates = coef_h, coef_v, cands
+    return res
+
+
+def localize(
+    raw: np.ndarray,
+    optics: Microscope,
+    grid: LensletGrid,
+    settings: Settings | None = None,
+    *,
+    models: _Models | None = None,
+    progress: bool = False,
+    keep_intermediate: bool = True,
+    saturation_adu: float | None = None,
+) -> Localization:
+    """Localize the cells in one raw frame.
+
+    Parameters
+    ----------
+    raw : ndarray, shape (rows, cols)
+        Camera frame in ADU (``settings.offset_adu`` and
+        ``settings.gain_e_per_adu`` turn it into photons).
+    optics : Microscope
+        The sensor shape is taken from the frame.
+    grid : LensletGrid
+        From :func:`lfmloc.calibrate.calibrate_grid`.
+    settings : Settings, optional
+        Default :class:`Settings` (lfmloc's pipeline); :func:`paper_settings`
+        for the paper's.
+    models : optional
+        Dictionary and patterns from an earlier call with the same optics and
+        settings (:func:`prepare`), to skip rebuilding them per frame.
+    progress : bool
+        Progress bars.
+    keep_intermediate : bool
+        Keep the light fields and coefficients in the result (for figures).
+    saturation_adu : float, optional
+        The camera's saturation level (:func:`check_frame`).
+
+    Returns
+    -------
+    Localization
+    """
+    settings = Settings() if settings is None else settings
+    t0 = time.perf_counter()
+    photons = check_frame(raw, settings, saturation_adu)
+    sized = optics.replace(sensor_shape_px=tuple(photons.shape))
+    t = time.perf_counter()
+    lf = rectify(photons, sized, grid)
+    t_rect = time.perf_counter() - t
+    res = localize_lightfield(
+        lf, settings, models=models, progress=progress, keep_intermediate=keep_intermediate
+    )
+    res.timings_s = {"rectify": t_rect, **res.timings_s}
+    res.timings_s["total"] = time.perf_counter() - t0
+    return res
+
+
+def prepare(optics: Microscope, settings: Settings | None = None, progress: bool = False):
+    """Build (or load from the cache) the dictionary and the fit's patterns once."""
+    return _Models(optics, Settings() if settings is None else settings, progress)
