@@ -19,3 +19,37 @@ def scope():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def session_cache(tmp_path_factory):
+    """The session's pattern cache, for session-scoped fixtures (same dir as _isolated_cache)."""
+    d = tmp_path_factory.getbasetemp() / "lfmloc-cache"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("LFMLOC_CACHE_DIR", str(d))
+        yield d
+
+
+@pytest.fixture(scope="session")
+def small_case(session_cache, scope):
+    """A small simulated frame (3 cells, depths within -15..15 um, rotated grid, noise)
+    and the models for depths -20..20 um, shared by the localization tests."""
+    from lfmloc import localize as lz
+    from lfmloc.grid import LensletGrid
+    from lfmloc.simulate import Camera, Scene, simulate
+
+    shape = (384, 384)
+    sized = scope.replace(sensor_shape_px=shape)
+    grid = LensletGrid.from_optics(sized, rotation_deg=-1.1, offset_px=(0.27, -0.35))
+    scene = Scene(
+        x_um=[-22.3, 14.1, 27.6],
+        y_um=[-18.7, -9.4, 24.2],
+        z_um=[-12.4, 3.7, 13.2],
+        radius_um=[5.0, 5.0, 5.0],
+        brightness=[5e4, 3.5e4, 6e4],
+    )
+    sim = simulate(sized, scene, 7, grid=grid, camera=Camera())
+    settings = lz.Settings(depth_min_um=-20.0, depth_max_um=20.0)
+    models = lz.prepare(sized, settings)
+    return {"optics": sized, "grid": grid, "scene": scene, "sim": sim,
+            "settings": settings, "models": models}  # fmt: skip

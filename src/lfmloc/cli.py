@@ -252,9 +252,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         views_figure(fg, out)
         print(f"   views: {out} (purified light field {' x '.join(map(str, lf.shape))})")
     lo, hi = args.depth_range
-    settings = Settings(
-        depth_min_um=min(-50.0, float(np.floor(lo)) - 10.0),
-        depth_max_um=max(50.0, float(np.ceil(hi)) + 10.0),
+    settings = Settings(  # the atoms reach 10 um beyond the simulated depths
+        depth_min_um=float(np.floor(lo)) - 10.0,
+        depth_max_um=float(np.ceil(hi)) + 10.0,
         offset_adu=offset,
     )
     t0 = time.perf_counter()

@@ -83,7 +83,7 @@ class Settings:
     refine: bool = True
     refine_passes: int = 2
     min_snr: float = 8.0
-    min_explained: float = 0.1
+    min_explained: float = 0.7
     merge_um: float = 6.0
     offset_adu: float = 100.0
     gain_e_per_adu: float = 1.0
@@ -228,6 +228,35 @@ def check_frame(
     return photons
 
 
+def check_structure(lf: LightField, max_ratio: float = 0.5) -> None:
+    """Refuse a light field whose micro-images do not show the pupil.
+
+    On the right grid, light reaches a micro-image only inside the image of
+    the objective's pupil (a disc filling 80 % of the lenslet for the paper);
+    the corners outside it stay dark. With no lenslet structure, a grid that
+    does not fit the image, or an unsubtracted camera offset, the mean
+    micro-image's corners are about as bright as its centre.
+    """
+    n = lf.n_angular
+    prof = lf.data[:, :, lf.mask].mean(axis=2)
+    c = (n - 1) / 2.0
+    ii, jj = np.meshgrid(np.arange(n) - c, np.arange(n) - c, indexing="ij")
+    rad = np.hypot(ii, jj) / (n / 2.0)
+    fill = lf.optics.micro_image_fill
+    inner = prof[rad <= 0.6 * fill].mean()
+    outer = prof[rad >= min(fill + 0.25, 1.3)].mean()
+    if not inner > 0:
+        raise InputError(
+            "the micro-images hold no light inside the pupil; check the grid, the camera "
+            "offset and the optics"
+        )
+    if outer > max_ratio * inner:
+        raise InputError(
+            f"the frame shows no micro-images on this grid (corners {outer / inner:.0%} as "
+            "bright as the pupil); check the grid or white image, and the camera offset"
+        )
+
+
 # ----------------------------------------------------------------------------- EPIs and CSC
 def epi_signals(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Horizontal ``(K, N, L)`` and vertical ``(L, N, K)`` EPIs, summed over the other angle."""
@@ -281,9 +310,18 @@ def code_epis(
 
 # ----------------------------------------------------------------------------- detection
 def detect(
-    coef_h: np.ndarray, coef_v: np.ndarray | None, depths_um: np.ndarray, threshold: float
+    coef_h: np.ndarray,
+    coef_v: np.ndarray | None,
+    depths_um: np.ndarray,
+    threshold: float,
+    merge_lenslets: float = 2.0,
+    merge_um: float = 8.0,
 ) -> np.ndarray:
     """Candidates from the coefficient volumes ``(K, L, M)``.
+
+    Local maxima of the score above ``threshold`` times the strongest; a
+    candidate within ``merge_lenslets`` laterally and ``merge_um`` in depth of
+    a stronger one is the same cell and is dropped.
 
     Returns
     -------
@@ -314,7 +352,8 @@ def detect(
         k0, k1 = max(k - 1, 0), min(k + 2, kk)
         l0, l1 = max(l - 1, 0), min(l + 2, ll)
         m0, m1 = max(m - 2 * dz, 0), min(m + 2 * dz + 1, mm)
-        w = score[k0:k1, l0:l1, m0:m1]
+        # centroid of the coefficients themselves (the smoothed score is only for finding)
+        w = coef_h[k0:k1, l0:l1, m0:m1] + (0.0 if coef_v is None else coef_v[k0:k1, l0:l1, m0:m1])
         tot = w.sum()
         gk, gl, gm = np.meshgrid(
             np.arange(k0, k1), np.arange(l0, l1), np.arange(m0, m1), indexing="ij"
@@ -328,7 +367,24 @@ def detect(
             b = 0.5 * (b + float(coef_v[k0:k1, l0:l1, m0:m1].sum()))
         out.append((kc, lc, zc, float(score[k, l, m]) / top, b))
     out = np.array(out, dtype=float).reshape(-1, 5)
-    return out[np.argsort(-out[:, 3])]
+    out = out[np.argsort(-out[:, 3])]
+    return _suppress(out, merge_lenslets, merge_um)
+
+
+def _suppress(cands: np.ndarray, lateral: float, axial: float) -> np.ndarray:
+    """Greedy non-maximum suppression: drop candidates near a stronger one (one cell
+    lights up the EPIs of several neighbouring rows and columns)."""
+    keep: list[int] = []
+    for i in range(len(cands)):
+        ok = True
+        for j in keep:
+            d_lat = math.hypot(cands[i, 0] - cands[j, 0], cands[i, 1] - cands[j, 1])
+            if d_lat <= lateral and abs(cands[i, 2] - cands[j, 2]) <= axial:
+                ok = False
+                break
+        if ok:
+            keep.append(i)
+    return cands[keep]
 
 
 # ----------------------------------------------------------------------------- refinement
@@ -452,10 +508,17 @@ class _Fitter:
             se = float("inf")
         beta = float(c0[0])
         own_model = beta * src0
-        bgc = cols[1:]
-        cb = np.linalg.lstsq(bgc @ bgc.T, bgc @ dv, rcond=None)[0]
-        rb = dv - cb @ bgc
-        explained = 1.0 - cost / max(float(rb @ rb), 1e-30)
+        # how well the cell explains the light where it should be: over the pixels that
+        # hold its brightest 80 % of light, the fraction of the weighted variation around the
+        # background that the fitted cell accounts for
+        sv = src0.ravel()
+        order = np.argsort(sv)[::-1]
+        csum = np.cumsum(sv[order])
+        sel = order[: int(np.searchsorted(csum, 0.8 * csum[-1])) + 1]
+        bgfit = c0[1:] @ cols[1:, sel]
+        rb = dv[sel] - bgfit
+        rr = r0[sel]
+        explained = 1.0 - float(rr @ rr) / max(float(rb @ rb), 1e-30)
         return theta[0], theta[1], theta[2], beta * self.eff, beta / se, box, own_model, explained
 
     def add(self, model: np.ndarray, box, sign: float = 1.0) -> None:
@@ -568,6 +631,8 @@ def localize_lightfield(
         models = _Models(lf.optics, settings, progress)
         timings["dictionary"] = models.seconds
     dic = models.dictionary
+    dic.check_depths(settings.depth_min_um, settings.depth_max_um)
+    check_structure(lf)
     if dic.atoms.shape[1] != lf.n_angular:
         raise InputError(
             f"the dictionary has {dic.atoms.shape[1]} angular samples but the light field "
@@ -667,6 +732,14 @@ def localize(
     settings = Settings() if settings is None else settings
     t0 = time.perf_counter()
     photons = check_frame(raw, settings, saturation_adu)
+    if tuple(grid.lenslets) != (0, 0):
+        expected = grid.recentred(tuple(photons.shape)).lenslets
+        if tuple(expected) != tuple(grid.lenslets):
+            raise InputError(
+                f"the grid describes {grid.lenslets[0]} x {grid.lenslets[1]} lenslets but the "
+                f"{photons.shape[0]} x {photons.shape[1]} px frame holds {expected[0]} x "
+                f"{expected[1]}; calibrate a grid for this sensor (or crop)"
+            )
     sized = optics.replace(sensor_shape_px=tuple(photons.shape))
     t = time.perf_counter()
     lf = rectify(photons, sized, grid)
