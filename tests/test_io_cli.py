@@ -159,3 +159,7 @@ def test_cli_demo_small(tmp_path, capsys):
     err = float(text.split("lenslet centres within ")[1].split(" px")[0])
     assert err < 0.25  # a small sensor; accuracy itself is tested in test_calibrate
     assert (out / "views.png").exists() and (out / "raw.tif").exists()
+    # the whole job: both cells found, positions against the truth
+    assert "recall             1.000" in text and "precision          1.000" in text
+    rmse = float(text.split("RMSE 3D (um)")[1].split()[0])
+    assert rmse < 1.0

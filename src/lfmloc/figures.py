@@ -116,7 +116,6 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     c = n // 2
     grid = lf.grid
     optics = lf.optics
-    p_um = lf.um_per_lenslet
     # lenslet-index coordinates of the cells (for drawing on views)
     rows, cols = specimen_to_sensor_px(optics, result.x_um, result.y_um)
     kf, lfc = grid.sensor_to_lenslet(rows, cols)
@@ -125,7 +124,7 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     # 1. central view with detections
     fig, ax = plt.subplots(1, 2, figsize=(13, 6))
     ax[0].imshow(lf.view(c, c), cmap="gray")
-    sc = ax[0].scatter(lfc, kf, c=result.z_um, cmap="coolwarm", s=60, facecolors="none",
+    sc = ax[0].scatter(lfc, kf, c=result.z_um, cmap="coolwarm", s=50, marker="x",
                        vmin=-60, vmax=60)  # fmt: skip
     ax[0].set_title(f"central view, {len(result)} cells (colour: z um)")
     ax[0].set_xlabel("lenslet column l")
@@ -146,13 +145,11 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     fig, ax = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
     ax[0].imshow(sh[kk], cmap="gray", aspect="auto")
     ax[0].set_title(f"horizontal EPI of lenslet row {kk} (purified), angle j x lenslet l")
-    z = result.csc_info.get("depths_um")
     ax[1].imshow(coef.T, cmap="magma", aspect="auto", origin="lower")
     ax[1].set_title("coefficients (photons): depth index x lenslet l")
     ax[2].plot(coef.max(axis=1))
     ax[2].set_title("strongest coefficient per lenslet")
     ax[2].set_xlabel("lenslet column l")
-    del z
     fig.tight_layout()
     fig.savefig(names["epis"], dpi=80)
     plt.close(fig)
@@ -183,5 +180,4 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     a3.set_title(f"{len(result)} cells")
     fig.savefig(names["cells3d"], dpi=80)
     plt.close(fig)
-    del p_um
     return list(names.values())

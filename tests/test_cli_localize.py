@@ -1,0 +1,100 @@
+"""The commands users run: dictionary, localize (single frame, stacks, report), evaluate."""
+
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+from lfmloc import io as lio
+from lfmloc.cli import main
+
+
+@pytest.fixture(scope="module")
+def simulated(tmp_path_factory, session_cache):
+    out = tmp_path_factory.mktemp("sim")
+    args = ["simulate", "--out", str(out), "--sensor-px", "384", "--n-cells", "2",
+            "--depth-range", "-12", "12", "--min-separation-um", "20", "--seed", "4",
+            "--rotation-deg", "0.7", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    return out
+
+
+def _localize(sim, out, *extra):
+    return main(
+        ["localize", str(sim / "raw.tif"), "--out", str(out), "--depths", "-20", "20", "1",
+         "--quiet", *extra]
+    )  # fmt: skip
+
+
+def test_localize_then_evaluate(simulated, tmp_path, capsys):
+    cells = tmp_path / "cells.csv"
+    assert _localize(simulated, cells, "--grid", str(simulated / "grid.json")) == 0
+    table = lio.read_table(cells, required=("x_um", "y_um", "z_um", "brightness", "score"))
+    assert "frame" not in table
+    side = json.loads((tmp_path / "cells.json").read_text())
+    assert side["settings"]["kind"] == "ball" and side["lfmloc_version"]
+    assert side["dictionary"]["depths_um"] == [-20.0, 20.0, 1.0]
+    capsys.readouterr()
+    assert main(["evaluate", str(cells), str(simulated / "truth.csv"), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["recall"] == 1.0 and ev["precision"] == 1.0
+    assert ev["rmse_3d_um"] < 1.0
+    # the same from the white image, and nothing is overwritten without --force
+    assert _localize(simulated, cells, "--white", str(simulated / "white.tif")) == 2
+    assert "exists" in capsys.readouterr().err
+    before = cells.read_bytes()
+    assert _localize(simulated, cells, "--white", str(simulated / "white.tif"), "--force") == 0
+    again = lio.read_table(cells)
+    assert np.allclose(np.sort(again["x_um"]), np.sort(table["x_um"]), atol=0.3)
+    assert len(before) > 0
+
+
+def test_stack_is_localized_frame_by_frame_with_a_report(simulated, tmp_path, capsys):
+    raw = tifffile.imread(simulated / "raw.tif")
+    stack = tmp_path / "stack.tif"
+    tifffile.imwrite(stack, np.stack([raw, raw, raw]), photometric="minisblack")
+    cells = tmp_path / "cells.csv"
+    rep = tmp_path / "report"
+    args = ["localize", str(stack), "--grid", str(simulated / "grid.json"), "--out", str(cells),
+            "--depths", "-20", "20", "1", "--quiet", "--report", str(rep)]  # fmt: skip
+    assert main(args) == 0
+    t = lio.read_table(cells)
+    assert sorted(set(t["frame"].astype(int))) == [0, 1, 2]
+    per = [t["x_um"][t["frame"] == f] for f in range(3)]
+    assert all(np.array_equal(per[0], p) for p in per)  # same frame, same answer
+    for name in ("detections", "epis", "coefficients", "cells3d"):
+        png = rep / f"{name}.png"
+        assert png.stat().st_size > 10_000  # a drawn figure, not an empty canvas
+    capsys.readouterr()
+    # evaluating several frames against one truth is refused
+    assert main(["evaluate", str(cells), str(simulated / "truth.csv")]) == 2
+    assert "frame" in capsys.readouterr().err
+
+
+def test_cli_errors_are_one_line(simulated, tmp_path, capsys):
+    cells = tmp_path / "c.csv"
+    assert _localize(simulated, cells) == 2  # neither --grid nor --white
+    assert _localize(simulated, cells, "--grid", str(simulated / "grid.json"),
+                     "--depths", "-20", "20", "0") == 2  # fmt: skip
+    noise = tmp_path / "noise.tif"
+    tifffile.imwrite(noise, np.random.default_rng(0).poisson(200, (384, 384)).astype(np.uint16))
+    assert main(["localize", str(noise), "--grid", str(simulated / "grid.json"), "--out",
+                 str(cells), "--depths", "-20", "20", "1", "--quiet"]) == 2  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert all(line.startswith("lfmloc: error:") for line in err) and len(err) == 3
+    assert "no micro-images" in err[-1]
+
+
+def test_dictionary_command(tmp_path, capsys):
+    out = tmp_path / "d.npz"
+    png = tmp_path / "d.png"
+    args = ["dictionary", "--kind", "ray", "--depths", "-30", "30", "5", "--out", str(out),
+            "--png", str(png), "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    from lfmloc.dictionary import Dictionary
+
+    d = Dictionary.load(out)
+    assert d.n_atoms == 13 and d.kind == "ray"
+    assert png.stat().st_size > 5_000
+    assert main(args) == 2  # no overwrite
