@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 from scipy import ndimage
 
-from . import csc, dictionary, purify
+from . import csc, dictionary, psf, purify
 from .errors import InputError
 from .grid import LensletGrid, sensor_px_to_specimen
 from .lightfield import LightField, rectify
@@ -389,19 +389,27 @@ def _suppress(cands: np.ndarray, lateral: float, axial: float) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- refinement
 class _Fitter:
-    """Continuous fit of cells to a decoded light field (see the module docstring)."""
+    """Continuous fit of cells to a decoded light field (see the module docstring).
+
+    Works on the rectified image (``[k q + i, l q + j]``, the layout the
+    patterns are rendered in), so windows are plain 2-D slices.
+    """
 
     def __init__(self, lf: LightField, stack, read_var: float = 3.0) -> None:
         self.lf = lf
         self.stack = stack
-        self.data = lf.data.astype(np.float64)
-        self.mask = lf.mask
+        n = lf.n_angular
+        self.q = n
+        kk, ll = lf.mask.shape
+        self.shape_kl = (kk, ll)
+        self.data = lf.data.transpose(2, 0, 3, 1).reshape(kk * n, ll * n).astype(np.float64)
+        mask_img = np.repeat(np.repeat(lf.mask, n, axis=0), n, axis=1)
         self.eff = lf.optics.collection_efficiency
         self.p = lf.optics.lenslet_pitch_specimen_um
-        self.n = lf.n_angular
-        prof = self.data[:, :, self.mask].mean(axis=2)
-        self.profile = prof / max(float(prof.max()), 1e-12)  # mean micro-image
-        self.weight = 1.0 / (np.clip(self.data, 0, None) + read_var)
+        prof = lf.data[:, :, lf.mask].mean(axis=2).astype(np.float64)
+        self.profile = prof / max(float(prof.max()), 1e-12)  # mean micro-image (i, j)
+        self.sqrt_w = np.sqrt(1.0 / (np.clip(self.data, 0, None) + read_var)) * mask_img
+        self.valid = mask_img
         self.model = np.zeros_like(self.data)
         self.z_lo = float(stack.depths_um[0])
         self.z_hi = float(stack.depths_um[-1])
@@ -409,66 +417,73 @@ class _Fitter:
     def _window(self, z: float, k: int, l: int):
         reach = int(self.stack.radius_lenslets[int(np.argmin(np.abs(self.stack.depths_um - z)))])
         reach = max(reach, 2)
-        kk, ll = self.mask.shape
+        kk, ll = self.shape_kl
         k0, k1 = max(k - reach, 0), min(k + reach + 1, kk)
         l0, l1 = max(l - reach, 0), min(l + reach + 1, ll)
         return reach, (k0, k1, l0, l1)
 
-    def _render(self, x_l: float, y_l: float, z: float, kc: int, lc: int, reach: int, box):
+    def _render(self, x_l, y_l, z, kc: int, lc: int, reach: int, box, buf):
         k0, k1, l0, l1 = box
+        q = self.q
         first = self.lf.first_lenslet
-        full = dictionary.source_light_field(
-            self.stack, x_l, y_l, z, 2 * reach + 1, (kc + first[0], lc + first[1])
+        weights = psf.ball_weights(
+            self.stack.optics, self.stack.depths_um, len(self.stack.offsets_um), x_l, y_l, z, 0.0
         )
-        return full[
-            :, :, k0 - (kc - reach) : k1 - (kc - reach), l0 - (lc - reach) : l1 - (lc - reach)
-        ]
+        buf[:] = 0.0
+        psf.render_weights(
+            self.stack, weights, buf, (kc + first[0] - reach, lc + first[1] - reach)
+        )
+        r0, c0 = (k0 - (kc - reach)) * q, (l0 - (lc - reach)) * q
+        return buf[r0 : r0 + (k1 - k0) * q, c0 : c0 + (l1 - l0) * q]
 
-    def fit(self, x_l: float, y_l: float, z: float, own: np.ndarray | None, own_box, iters=8):
-        """Fit one cell; returns (x_l, y_l, z, brightness, snr, box, own_model)."""
+    def fit(self, x_l: float, y_l: float, z: float, own: np.ndarray | None, own_box, iters=6):
+        """Fit one cell; returns (x_l, y_l, z, brightness, snr, box, own_model, explained)."""
         first = self.lf.first_lenslet
+        q = self.q
         kc = int(round(y_l / self.p)) - first[0]
         lc = int(round(x_l / self.p)) - first[1]
-        kk, ll = self.mask.shape
+        kk, ll = self.shape_kl
         kc = min(max(kc, 0), kk - 1)
         lc = min(max(lc, 0), ll - 1)
         reach, box = self._window(z, kc, lc)
         k0, k1, l0, l1 = box
-        d = self.data[:, :, k0:k1, l0:l1].copy()
-        others = self.model[:, :, k0:k1, l0:l1].copy()
-        if own is not None:
+        rows, cols_ = slice(k0 * q, k1 * q), slice(l0 * q, l1 * q)
+        d = self.data[rows, cols_] - self.model[rows, cols_]
+        if own is not None:  # add back this cell's own previous model where the boxes overlap
             ok0, ok1, ol0, ol1 = own_box
-            # remove this cell's own previous model from "others" where the boxes overlap
             a0, a1 = max(k0, ok0), min(k1, ok1)
             b0, b1 = max(l0, ol0), min(l1, ol1)
             if a1 > a0 and b1 > b0:
-                others[:, :, a0 - k0 : a1 - k0, b0 - l0 : b1 - l0] -= own[
-                    :, :, a0 - ok0 : a1 - ok0, b0 - ol0 : b1 - ol0
+                d[(a0 - k0) * q : (a1 - k0) * q, (b0 - l0) * q : (b1 - l0) * q] += own[
+                    (a0 - ok0) * q : (a1 - ok0) * q, (b0 - ol0) * q : (b1 - ol0) * q
                 ]
-        d -= others
-        valid = np.broadcast_to(self.mask[k0:k1, l0:l1], d.shape)
-        sw = (np.sqrt(self.weight[:, :, k0:k1, l0:l1]) * valid).ravel()
+        sw = self.sqrt_w[rows, cols_].ravel()
         dv = d.ravel() * sw
-        gk, gl = np.meshgrid(np.arange(k0, k1) - kc, np.arange(l0, l1) - lc, indexing="ij")
-        prof = self.profile[:, :, None, None]
-        cols = np.empty((4, dv.size))
-        cols[1] = np.broadcast_to(prof, d.shape).ravel() * sw
-        cols[2] = (prof * gk[None, None]).ravel() * sw
-        cols[3] = (prof * gl[None, None]).ravel() * sw
+        prof = np.tile(self.profile, (k1 - k0, l1 - l0))
+        gk = np.repeat(np.arange(k0, k1) - kc, q).astype(float)[:, None]
+        gl = np.repeat(np.arange(l0, l1) - lc, q).astype(float)[None, :]
+        bgm = np.empty((3, dv.size))
+        bgm[0] = prof.ravel() * sw
+        bgm[1] = (prof * gk).ravel() * sw
+        bgm[2] = (prof * gl).ravel() * sw
+        g_bb = bgm @ bgm.T
+        b_d = bgm @ dv
         lo = np.array([x_l - 1.5 * self.p, y_l - 1.5 * self.p, self.z_lo])
         hi = np.array([x_l + 1.5 * self.p, y_l + 1.5 * self.p, self.z_hi])
-        n_valid = int(valid.sum())
+        n_valid = int(self.valid[rows, cols_].sum())
+        buf = np.zeros(((2 * reach + 1) * q, (2 * reach + 1) * q))
 
         def solve(theta):
-            src = self._render(theta[0], theta[1], theta[2], kc, lc, reach, box)
-            a = cols.copy()
-            a[0] = src.ravel() * sw
-            gram = a @ a.T
-            rhs = a @ dv
+            src = self._render(theta[0], theta[1], theta[2], kc, lc, reach, box, buf)
+            sv = src.ravel() * sw
+            gram = np.empty((4, 4))
+            gram[0, 0] = sv @ sv
+            gram[0, 1:] = gram[1:, 0] = bgm @ sv
+            gram[1:, 1:] = g_bb
+            rhs = np.r_[sv @ dv, b_d]
             sc = np.sqrt(np.clip(np.diag(gram), 1e-300, None))  # equilibrate the columns
-            g = gram / np.outer(sc, sc)
-            coef = np.linalg.lstsq(g, rhs / sc, rcond=1e-10)[0] / sc
-            r = dv - coef @ a
+            coef = np.linalg.lstsq(gram / np.outer(sc, sc), rhs / sc, rcond=1e-10)[0] / sc
+            r = dv - coef[0] * sv - coef[1:] @ bgm
             return r, coef, src, gram
 
         theta = np.clip(np.array([x_l, y_l, z], float), lo, hi)
@@ -500,6 +515,8 @@ class _Fitter:
                 mu *= 4.0
             if not improved or np.all(step < 0.02):
                 break
+        r0, c0, src0, a0 = solve(theta)  # the render buffer holds the last trial: redo the best
+        cost = float(r0 @ r0)
         # brightness and its standard error (weighted least squares)
         try:
             cov = np.linalg.inv(a0) * max(cost / max(n_valid - 7, 1), 1.0)
@@ -507,7 +524,7 @@ class _Fitter:
         except np.linalg.LinAlgError:
             se = float("inf")
         beta = float(c0[0])
-        own_model = beta * src0
+        own_model = beta * np.array(src0)
         # how well the cell explains the light where it should be: over the pixels that
         # hold its brightest 80 % of light, the fraction of the weighted variation around the
         # background that the fitted cell accounts for
@@ -515,7 +532,7 @@ class _Fitter:
         order = np.argsort(sv)[::-1]
         csum = np.cumsum(sv[order])
         sel = order[: int(np.searchsorted(csum, 0.8 * csum[-1])) + 1]
-        bgfit = c0[1:] @ cols[1:, sel]
+        bgfit = c0[1:] @ bgm[:, sel]
         rb = dv[sel] - bgfit
         rr = r0[sel]
         explained = 1.0 - float(rr @ rr) / max(float(rb @ rb), 1e-30)
@@ -523,7 +540,8 @@ class _Fitter:
 
     def add(self, model: np.ndarray, box, sign: float = 1.0) -> None:
         k0, k1, l0, l1 = box
-        self.model[:, :, k0:k1, l0:l1] += sign * model
+        q = self.q
+        self.model[k0 * q : k1 * q, l0 * q : l1 * q] += sign * model
 
 
 def _lf_to_lenslet_um(lf: LightField, k: np.ndarray, l: np.ndarray, p: float):
@@ -557,7 +575,16 @@ def refine(
         from tqdm import tqdm
 
         bar = tqdm(total=len(order) * settings.refine_passes, desc="refining cells", unit="cell")
-    for _pass in range(settings.refine_passes):
+    for npass in range(settings.refine_passes):
+        if npass:  # later passes: only cells whose windows overlap another's
+            boxes = [st[4] for st in state]
+            crowded = [
+                i for i in order
+                if any(j != i and _overlap(boxes[i], boxes[j]) for j in range(len(state)))
+            ]  # fmt: skip
+            if bar is not None:
+                bar.update(len(order) - len(crowded))
+            order = np.array(crowded, dtype=int)
         for i in order:
             x, y, z, own, box = state[i][:5]
             xn, yn, zn, b, snr, nbox, model, expl = fitter.fit(x, y, z, own, box)
@@ -573,6 +600,10 @@ def refine(
     rows = np.array([[s[0], s[1], s[2], s[5], s[6], s[7]] for s in state], dtype=float)
     rows = rows.reshape(-1, 6)
     return rows
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]
 
 
 def _prune(rows: np.ndarray, min_snr: float, min_explained: float, merge_um: float) -> np.ndarray:
