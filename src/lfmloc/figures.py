@@ -136,19 +136,28 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     fig.tight_layout()
     fig.savefig(names["detections"], dpi=80)
     plt.close(fig)
-    # 2. EPIs through the brightest cell, data and fitted atoms
+    # 2. EPIs through the brightest cell: data, coefficients, and the fitted atoms
+    from .csc import reconstruct
     from .localize import epi_signals
 
     sh, _ = epi_signals(fg.data)
     kk = int(np.clip(np.round(kf[0]), 0, sh.shape[0] - 1)) if len(result) else sh.shape[0] // 2
-    coef = result.coef_h[kk]  # (L, M)
-    fig, ax = plt.subplots(3, 1, figsize=(12, 8), sharex=True)
+    coef = result.coef_h[kk]  # (L, M), photons
+    depths = result.settings.depths_um
+    fig, ax = plt.subplots(3, 1, figsize=(12, 9), sharex=True)
     ax[0].imshow(sh[kk], cmap="gray", aspect="auto")
-    ax[0].set_title(f"horizontal EPI of lenslet row {kk} (purified), angle j x lenslet l")
-    ax[1].imshow(coef.T, cmap="magma", aspect="auto", origin="lower")
-    ax[1].set_title("coefficients (photons): depth index x lenslet l")
-    ax[2].plot(coef.max(axis=1))
-    ax[2].set_title("strongest coefficient per lenslet")
+    ax[0].set_title(f"horizontal EPI of lenslet row {kk} (purified): angle j x lenslet l")
+    ax[1].imshow(coef.T, cmap="magma", aspect="auto", origin="lower",
+                 extent=[-0.5, coef.shape[0] - 0.5, depths[0], depths[-1]])  # fmt: skip
+    ax[1].set_title("coefficients (photons)")
+    ax[1].set_ylabel("depth (um)")
+    if result.dictionary is not None:
+        d = result.dictionary
+        scale = np.where(d.norms > 0, d.norms, 1.0)
+        x = (coef * scale[None, :]).T[None].astype(np.float32)  # (1, M, L) unit-atom coefficients
+        fit = reconstruct(d.atoms, x)[0]
+        ax[2].imshow(fit, cmap="gray", aspect="auto", vmin=0, vmax=float(sh[kk].max()))
+        ax[2].set_title("the fitted atoms: sum of atoms x coefficients")
     ax[2].set_xlabel("lenslet column l")
     fig.tight_layout()
     fig.savefig(names["epis"], dpi=80)

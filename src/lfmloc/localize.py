@@ -76,7 +76,7 @@ class Settings:
     purify_rank: int = 1
     highpass_sigma_um: float = 10.0
     epis: str = "both"
-    lam_rel: float = 0.05
+    lam_rel: float = 0.03
     csc_tol: float = 1e-3
     csc_max_iter: int = 300
     threshold: float = 0.05
@@ -168,6 +168,7 @@ class Localization:
     candidates: np.ndarray | None = None
     csc_info: dict = field(default_factory=dict)
     explained: np.ndarray | None = None
+    dictionary: dictionary.Dictionary | None = None
 
     def __len__(self) -> int:
         return len(self.x_um)
@@ -647,6 +648,18 @@ class _Models:
         self.seconds = time.perf_counter() - t
 
 
+def _one_blas_thread():
+    """The CSC and the fit make thousands of small matrix products: BLAS threads only add
+    synchronisation, and on a loaded machine they make those products 30-60 x slower."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a declared dependency
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def localize_lightfield(
     lf: LightField,
     settings: Settings | None = None,
@@ -656,6 +669,11 @@ def localize_lightfield(
     keep_intermediate: bool = True,
 ) -> Localization:
     """Localize cells in a decoded light field (steps 2 to 5 of the module docstring)."""
+    with _one_blas_thread():
+        return _localize_lightfield(lf, settings, models, progress, keep_intermediate)
+
+
+def _localize_lightfield(lf, settings, models, progress, keep_intermediate) -> Localization:
     settings = Settings() if settings is None else settings
     timings: dict[str, float] = {}
     if models is None:
@@ -718,6 +736,7 @@ def localize_lightfield(
     if keep_intermediate:
         res.lightfield, res.foreground = lf, fg
         res.coef_h, res.coef_v, res.candidates = coef_h, coef_v, cands
+        res.dictionary = dic
     return res
 
 
