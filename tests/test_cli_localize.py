@@ -98,3 +98,20 @@ def test_dictionary_command(tmp_path, capsys):
     assert d.n_atoms == 13 and d.kind == "ray"
     assert png.stat().st_size > 5_000
     assert main(args) == 2  # no overwrite
+
+
+def test_localize_with_a_saved_dictionary(simulated, tmp_path, capsys):
+    d = tmp_path / "ball.npz"
+    assert main(["dictionary", "--depths", "-20", "20", "1", "--out", str(d), "--quiet"]) == 0
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    grid = ["--grid", str(simulated / "grid.json")]
+    assert _localize(simulated, a, *grid) == 0
+    assert main(["localize", str(simulated / "raw.tif"), *grid, "--dictionary", str(d),
+                 "--out", str(b), "--quiet"]) == 0  # fmt: skip
+    ta, tb = lio.read_table(a), lio.read_table(b)
+    assert np.allclose(np.sort(ta["z_um"]), np.sort(tb["z_um"]), atol=1e-3)
+    capsys.readouterr()
+    assert main(["localize", str(simulated / "raw.tif"), *grid, "--dictionary", str(d),
+                 "--depths", "-30", "30", "1", "--out", str(tmp_path / "c.csv"),
+                 "--quiet"]) == 2  # fmt: skip
+    assert "outside the dictionary" in capsys.readouterr().err

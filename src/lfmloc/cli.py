@@ -350,16 +350,16 @@ def cmd_views(args: argparse.Namespace) -> int:
     return 0
 
 
-def _depth_args(p: argparse.ArgumentParser) -> None:
+def _depth_args(p: argparse.ArgumentParser, default_depths=(-60.0, 60.0, 1.0)) -> None:
     p.add_argument("--kind", choices=("ball", "point", "ray"), default="ball", help="atoms")
     p.add_argument("--radius-um", type=float, default=5.0, help="ball radius r* of the atoms (um)")
     p.add_argument(
         "--depths",
         type=float,
         nargs=3,
-        default=[-60.0, 60.0, 1.0],
+        default=None if default_depths is None else list(default_depths),
         metavar=("LOW", "HIGH", "STEP"),
-        help="depth grid of the atoms (um)",
+        help="depth grid of the atoms (um; default -60 60 1)",
     )
 
 
@@ -431,8 +431,9 @@ def _grid_for(args: argparse.Namespace, scope: Microscope, shape: tuple[int, int
 def _settings_from(args: argparse.Namespace):
     from .localize import Settings, paper_settings
 
-    _check_depth_grid(args.depths)
-    lo, hi, step = args.depths
+    depths = args.depths if args.depths is not None else [-60.0, 60.0, 1.0]
+    _check_depth_grid(depths)
+    lo, hi, step = depths
     changes = dict(
         kind=args.kind,
         radius_um=args.radius_um,
@@ -472,8 +473,22 @@ def cmd_localize(args: argparse.Namespace) -> int:
     info = lio.image_info(args.raw)
     shape = tuple(info.shape[-2:])
     grid, grid_source = _grid_for(args, scope, shape)
+    dic = None
+    if args.dictionary:
+        from dataclasses import replace
+
+        from .dictionary import Dictionary
+
+        dic = Dictionary.load(args.dictionary)
+        if args.depths is None:  # the dictionary's own grid
+            d = dic.depths_um
+            settings = replace(settings, depth_min_um=float(d[0]), depth_max_um=float(d[-1]),
+                               depth_step_um=dic.depth_step_um or 1.0)  # fmt: skip
+        settings = replace(settings, kind=dic.kind, radius_um=dic.radius_um or settings.radius_um)
     t0 = time.perf_counter()
-    models = prepare(scope.replace(sensor_shape_px=shape), settings, progress=not args.quiet)
+    models = prepare(
+        scope.replace(sensor_shape_px=shape), settings, progress=not args.quiet, dictionary=dic
+    )
     t_models = time.perf_counter() - t0
     n_frames = info.n_frames
     saturation = float(np.iinfo(info.dtype).max) if np.issubdtype(info.dtype, np.integer) else None
@@ -516,6 +531,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
                           float(models.dictionary.depths_um[-1]),
                           models.dictionary.depth_step_um],
             "atoms": list(models.dictionary.atoms.shape),
+            "file": args.dictionary,
         },
         "solver": first.csc_info if first is not None else {},
         "elapsed_s": round(elapsed, 3),
@@ -562,7 +578,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _localize_args(p: argparse.ArgumentParser) -> None:
-    _depth_args(p)
+    _depth_args(p, default_depths=None)
+    p.add_argument("--dictionary", default=None, help="a dictionary file from lfmloc dictionary")
     p.add_argument(
         "--purify",
         choices=("highpass", "svd", "rpca", "svd+highpass", "none"),

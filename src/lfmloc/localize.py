@@ -624,28 +624,56 @@ def _prune(rows: np.ndarray, min_snr: float, min_explained: float, merge_um: flo
 class _Models:
     """Dictionary and source stack, built once per settings and optics."""
 
-    def __init__(self, optics: Microscope, settings: Settings, progress: bool = False) -> None:
+    def __init__(
+        self,
+        optics: Microscope,
+        settings: Settings,
+        progress: bool = False,
+        dic: dictionary.Dictionary | None = None,
+    ) -> None:
         depths = settings.depths_um
         r = settings.radius_um if settings.kind == "ball" else 0.0
-        self.dictionary = None
         self.stack = None
+        self.stack_dict = None
         t = time.perf_counter()
-        if settings.kind != "ray":
-            self.stack_dict = dictionary.source_stack(optics, depths, r, progress=progress)
+        if dic is not None:
+            self.dictionary = _checked_dictionary(dic, optics, settings)
         else:
-            self.stack_dict = None
-        self.dictionary = dictionary.build_dictionary(
-            optics, depths, kind=settings.kind, radius_um=settings.radius_um,
-            stack=self.stack_dict, progress=progress,
-        )  # fmt: skip
+            if settings.kind != "ray":
+                self.stack_dict = dictionary.source_stack(optics, depths, r, progress=progress)
+            self.dictionary = dictionary.build_dictionary(
+                optics, depths, kind=settings.kind, radius_um=settings.radius_um,
+                stack=self.stack_dict, progress=progress,
+            )  # fmt: skip
         if settings.refine:
-            if settings.kind == "ball":
+            if settings.kind == "ball" and self.stack_dict is not None:
                 self.stack = self.stack_dict
             else:  # the fit always uses balls of r*, whatever the atoms
                 self.stack = dictionary.source_stack(
                     optics, depths, settings.radius_um, progress=progress
                 )
         self.seconds = time.perf_counter() - t
+
+
+def _checked_dictionary(
+    dic: dictionary.Dictionary, optics: Microscope, settings: Settings
+) -> dictionary.Dictionary:
+    """A user's dictionary: the same optics, covering the depths; its atoms in that range."""
+    from .psf import _PSF_FIELDS
+
+    diff = [f for f in _PSF_FIELDS if getattr(dic.optics, f) != getattr(optics, f)]
+    if diff:
+        raise InputError(
+            f"the dictionary was built for other optics ({', '.join(diff)} differ); "
+            "build one for this microscope with `lfmloc dictionary`"
+        )
+    dic.check_depths(settings.depth_min_um, settings.depth_max_um)
+    keep = (dic.depths_um >= settings.depth_min_um - 1e-9) & (
+        dic.depths_um <= settings.depth_max_um + 1e-9
+    )
+    return dictionary.Dictionary(
+        dic.atoms[keep], dic.depths_um[keep], dic.norms[keep], dic.kind, dic.radius_um, dic.optics
+    )
 
 
 def _one_blas_thread():
@@ -802,6 +830,16 @@ def localize(
     return res
 
 
-def prepare(optics: Microscope, settings: Settings | None = None, progress: bool = False):
-    """Build (or load from the cache) the dictionary and the fit's patterns once."""
-    return _Models(optics, Settings() if settings is None else settings, progress)
+def prepare(
+    optics: Microscope,
+    settings: Settings | None = None,
+    progress: bool = False,
+    dictionary: dictionary.Dictionary | None = None,
+):
+    """Build (or load from the cache) the dictionary and the fit's patterns once.
+
+    ``dictionary``: use this one (from :func:`lfmloc.dictionary.build_dictionary`
+    or ``lfmloc dictionary``) instead; it must be for the same optics and
+    cover the settings' depth range (its atoms outside the range are dropped).
+    """
+    return _Models(optics, Settings() if settings is None else settings, progress, dictionary)
