@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass, field, replace
 import numpy as np
 from scipy import ndimage
 
-from . import csc, dictionary, psf, purify
+from . import csc, dictionary, purify
 from .errors import InputError
 from .grid import LensletGrid, sensor_px_to_specimen
 from .lightfield import LightField, rectify
@@ -76,14 +76,14 @@ class Settings:
     purify_rank: int = 1
     highpass_sigma_um: float = 10.0
     epis: str = "both"
-    lam_rel: float = 0.03
+    lam_rel: float = 0.02
     csc_tol: float = 1e-3
     csc_max_iter: int = 300
     threshold: float = 0.05
     refine: bool = True
     refine_passes: int = 2
-    min_snr: float = 8.0
-    min_explained: float = 0.7
+    min_snr: float = 25.0
+    min_explained: float = 0.75
     merge_um: float = 6.0
     offset_adu: float = 100.0
     gain_e_per_adu: float = 1.0
@@ -423,19 +423,51 @@ class _Fitter:
         l0, l1 = max(l - reach, 0), min(l + reach + 1, ll)
         return reach, (k0, k1, l0, l1)
 
-    def _render(self, x_l, y_l, z, kc: int, lc: int, reach: int, box, buf):
+    def _nodes(self, theta, box, out):
+        """The 8 lattice-node patterns around ``theta`` cropped to the window, their
+        trilinear weights ``w`` (8,) and the weights' derivatives ``dw`` (3, 8) in x, y, z."""
+        st = self.stack
+        n = len(st.offsets_um)
+        h = self.p / n
+        c = (n - 1) / 2.0
+        d = st.depths_um
+        dz = float(d[1] - d[0])
+        gx, gy = theta[0] / h + c, theta[1] / h + c
+        mz = (theta[2] - d[0]) / dz
+        ix0, iy0 = math.floor(gx), math.floor(gy)
+        iz0 = min(max(math.floor(mz), 0), len(d) - 2)
+        fx, fy, fz = gx - ix0, gy - iy0, mz - iz0
         k0, k1, l0, l1 = box
         q = self.q
         first = self.lf.first_lenslet
-        weights = psf.ball_weights(
-            self.stack.optics, self.stack.depths_um, len(self.stack.offsets_um), x_l, y_l, z, 0.0
-        )
-        buf[:] = 0.0
-        psf.render_weights(
-            self.stack, weights, buf, (kc + first[0] - reach, lc + first[1] - reach)
-        )
-        r0, c0 = (k0 - (kc - reach)) * q, (l0 - (lc - reach)) * q
-        return buf[r0 : r0 + (k1 - k0) * q, c0 : c0 + (l1 - l0) * q]
+        ok, ol = k0 + first[0], l0 + first[1]  # frame lenslet of the window's corner
+        hh, ww = (k1 - k0) * q, (l1 - l0) * q
+        out[:] = 0.0
+        w = np.empty(8)
+        dw = np.empty((3, 8))
+        i = 0
+        for ddz in (0, 1):
+            wz, dwz = (1.0 - fz, -1.0 / dz) if ddz == 0 else (fz, 1.0 / dz)
+            for ddy in (0, 1):
+                wy, dwy = (1.0 - fy, -1.0 / h) if ddy == 0 else (fy, 1.0 / h)
+                for ddx in (0, 1):
+                    wx, dwx = (1.0 - fx, -1.0 / h) if ddx == 0 else (fx, 1.0 / h)
+                    w[i] = wz * wy * wx
+                    dw[:, i] = (dwx * wy * wz, wx * dwy * wz, wx * wy * dwz)
+                    m, ly, lx = iz0 + ddz, iy0 + ddy, ix0 + ddx
+                    pat = st.pattern(m, ly % n, lx % n)
+                    r = int(st.radius_lenslets[m])
+                    top = (ly // n - ok - r) * q
+                    left = (lx // n - ol - r) * q
+                    ph, pw = pat.shape
+                    r0, c0 = max(top, 0), max(left, 0)
+                    r1, c1 = min(top + ph, hh), min(left + pw, ww)
+                    if r1 > r0 and c1 > c0:
+                        out[i].reshape(hh, ww)[r0:r1, c0:c1] = pat[
+                            r0 - top : r1 - top, c0 - left : c1 - left
+                        ]
+                    i += 1
+        return w, dw
 
     def fit(self, x_l: float, y_l: float, z: float, own: np.ndarray | None, own_box, iters=6):
         """Fit one cell; returns (x_l, y_l, z, brightness, snr, box, own_model, explained)."""
@@ -472,52 +504,58 @@ class _Fitter:
         lo = np.array([x_l - 1.5 * self.p, y_l - 1.5 * self.p, self.z_lo])
         hi = np.array([x_l + 1.5 * self.p, y_l + 1.5 * self.p, self.z_hi])
         n_valid = int(self.valid[rows, cols_].sum())
-        buf = np.zeros(((2 * reach + 1) * q, (2 * reach + 1) * q))
+        nodes = np.empty((8, dv.size))
+        z_hi = min(hi[2], float(self.stack.depths_um[-1]) - 1e-9)
+        hi[2] = z_hi
 
-        def solve(theta):
-            src = self._render(theta[0], theta[1], theta[2], kc, lc, reach, box, buf)
-            sv = src.ravel() * sw
+        def solve(theta, derivatives=False):
+            w, dw = self._nodes(theta, box, nodes)
+            sv = (w @ nodes) * sw
             gram = np.empty((4, 4))
             gram[0, 0] = sv @ sv
             gram[0, 1:] = gram[1:, 0] = bgm @ sv
             gram[1:, 1:] = g_bb
             rhs = np.r_[sv @ dv, b_d]
             sc = np.sqrt(np.clip(np.diag(gram), 1e-300, None))  # equilibrate the columns
-            coef = np.linalg.lstsq(gram / np.outer(sc, sc), rhs / sc, rcond=1e-10)[0] / sc
+            ginv = np.linalg.pinv(gram / np.outer(sc, sc), rcond=1e-10) / np.outer(sc, sc)
+            coef = ginv @ rhs
             r = dv - coef[0] * sv - coef[1:] @ bgm
-            return r, coef, src, gram
+            if not derivatives:
+                return r, coef, sv, gram, None
+            # Kaufman's variable-projection Jacobian: the derivative of the model,
+            # projected off the linear columns [sv, background]
+            g = coef[0] * ((dw @ nodes) * sw[None, :])  # (3, n)
+            amat = np.vstack([sv[None, :], bgm])  # (4, n)
+            jac = g - (g @ amat.T) @ ginv @ amat  # d(model)/d(theta), projected
+            return r, coef, sv, gram, jac
 
         theta = np.clip(np.array([x_l, y_l, z], float), lo, hi)
-        r0, c0, src0, a0 = solve(theta)
+        r0, c0, _, a0, jac = solve(theta, True)
         cost = float(r0 @ r0)
         mu = 1e-3
-        hstep = np.array([0.25, 0.25, 0.5])
         for _ in range(iters):
-            jac = np.empty((r0.size, 3))
-            for i in range(3):
-                t = theta.copy()
-                t[i] = t[i] + hstep[i] if t[i] + hstep[i] <= hi[i] else t[i] - hstep[i]
-                ri, *_ = solve(t)
-                jac[:, i] = (ri - r0) / (t[i] - theta[i])
-            g = jac.T @ r0
-            hmat = jac.T @ jac
+            gvec = -(jac @ r0)  # gradient of cost/2 is -J r (r = data - model)
+            hmat = jac @ jac.T
             improved = False
             for _try in range(4):
-                delta = -np.linalg.solve(hmat + mu * np.diag(np.diag(hmat) + 1e-12), g)
+                try:
+                    delta = -np.linalg.solve(hmat + mu * np.diag(np.diag(hmat) + 1e-12), gvec)
+                except np.linalg.LinAlgError:
+                    break
                 tn = np.clip(theta + delta, lo, hi)
-                rn, cn, srcn, an = solve(tn)
+                rn, cn, _, an, jn = solve(tn, True)
                 cn_cost = float(rn @ rn)
                 if cn_cost < cost:
                     step = np.abs(tn - theta)
-                    theta, r0, c0, src0, a0, cost = tn, rn, cn, srcn, an, cn_cost
+                    theta, r0, c0, a0, jac, cost = tn, rn, cn, an, jn, cn_cost
                     mu = max(mu / 3.0, 1e-6)
                     improved = True
                     break
                 mu *= 4.0
             if not improved or np.all(step < 0.02):
                 break
-        r0, c0, src0, a0 = solve(theta)  # the render buffer holds the last trial: redo the best
-        cost = float(r0 @ r0)
+        w0, _ = self._nodes(theta, box, nodes)
+        src0 = (w0 @ nodes).reshape((k1 - k0) * q, (l1 - l0) * q)
         # brightness and its standard error (weighted least squares)
         try:
             cov = np.linalg.inv(a0) * max(cost / max(n_valid - 7, 1), 1.0)
@@ -525,10 +563,10 @@ class _Fitter:
         except np.linalg.LinAlgError:
             se = float("inf")
         beta = float(c0[0])
-        own_model = beta * np.array(src0)
+        own_model = beta * src0
         # how well the cell explains the light where it should be: over the pixels that
         # hold its brightest 80 % of light, the fraction of the weighted variation around the
-        # background that the fitted cell accounts for
+        # background, beyond the noise, that the fitted cell accounts for
         sv = src0.ravel()
         order = np.argsort(sv)[::-1]
         csum = np.cumsum(sv[order])
@@ -536,7 +574,10 @@ class _Fitter:
         bgfit = c0[1:] @ bgm[:, sel]
         rb = dv[sel] - bgfit
         rr = r0[sel]
-        explained = 1.0 - float(rr @ rr) / max(float(rb @ rb), 1e-30)
+        # residuals are weighted to about unit variance: take the noise's share (one per
+        # pixel) out of both sums, so a dim cell is not penalised for its photon noise
+        ns = float(len(sel))
+        explained = 1.0 - max(float(rr @ rr) - ns, 0.0) / max(float(rb @ rb) - ns, 1e-30)
         return theta[0], theta[1], theta[2], beta * self.eff, beta / se, box, own_model, explained
 
     def add(self, model: np.ndarray, box, sign: float = 1.0) -> None:
