@@ -521,8 +521,8 @@ def build_dictionary(
     >>> from lfmloc.dictionary import build_dictionary
     >>> d = build_dictionary(Microscope.preset("song2020"), np.arange(-20.0, 21.0, 10.0),
     ...                      kind="ray")
-    >>> d.atoms.shape                  # 5 depths, 19 angular samples, 11 lenslets
-    (5, 19, 11)
+    >>> d.atoms.shape                  # 5 depths, 19 angular samples, 15 lenslets
+    (5, 19, 15)
     >>> bool(np.allclose(np.linalg.norm(d.atoms.reshape(5, -1), axis=1), 1.0))
     True
     """
