@@ -8,13 +8,16 @@ smooth random channel gains, unit norm); the signals are a sparse planted code
 
 Rows:
 
-* lfmloc float64 / float32 at the default ``tol`` (median of ``--repeats``), and
-  float64 at ``tol = 1e-3``; ``gap`` is the objective relative to the float64
-  default-``tol`` objective ``f_ref``.
-* SPORCO ``ConvBPDN`` (NonNegCoef, FastSolve, its own adaptive rho, started from
-  lfmloc's default rho), run in chunks of 10 iterations until its objective is
-  within 1e-3 of ``f_ref`` (time of the solve calls only; capped at
-  ``--sporco-cap-s``, a capped time gives a lower bound on the ratio).
+* lfmloc float32 / float64 at the default ``tol = 1e-4`` (``max_iter`` raised
+  to 5000; float64 one run, it gives the reference objective ``f_ref``), float32
+  with the default ``max_iter = 500``, float32 at ``tol = 1e-3``, and float64
+  with the fewest iterations (on a grid) that reach ``gap <= 1e-3``, where
+  ``gap = (f - f_ref) / f_ref``. Times are medians of ``--repeats`` unless noted.
+* SPORCO ``ConvBPDN`` float32 and float64 (NonNegCoef, FastSolve, its adaptive
+  rho with target ratio 1, started from lfmloc's default rho), run in chunks of
+  10 iterations until its objective is within 1e-3 of ``f_ref`` (time of the
+  solve calls only; capped at ``--sporco-cap-s``, a capped time gives a lower
+  bound on the ratio), compared with lfmloc at the same precision and gap.
 * alphacsc LGCD (``update_z_multi``, non-negative) when installed, on the first
   ``--alpha-signals`` signals, extrapolated linearly to the batch. It solves the
   same l1 problem with *valid* (not circular) boundaries, so its objective is
@@ -66,7 +69,13 @@ def make_batch(
 
 
 def run_sporco(
-    signals: np.ndarray, atoms: np.ndarray, lam: float, rho: float, target: float, cap_s: float
+    signals: np.ndarray,
+    atoms: np.ndarray,
+    lam: float,
+    rho: float,
+    target: float,
+    cap_s: float,
+    dtype: type = np.float64,
 ) -> tuple[float, int, float, bool]:
     """Time (s) of SPORCO's solve calls to reach ``objective <= target``; iterations, objective,
     reached."""
@@ -83,6 +92,7 @@ def run_sporco(
             "MaxMainIter": 10,
             "RelStopTol": 1e-12,
             "rho": rho,
+            "DataType": dtype,
             # Plain residual balancing: the default target ratio 1 + 18.3^(log10(lam) + 1)
             # is meant for normalised data and drives rho to ~1e-3 here (gap 0.4 after 180
             # iterations).
@@ -90,9 +100,9 @@ def run_sporco(
         }
     )
     t0 = time.perf_counter()
-    solver = sporco_cbpdn.ConvBPDN(
-        np.transpose(atoms, (2, 1, 0)), np.transpose(signals, (2, 1, 0)), lam, opt, dimK=1, dimN=1
-    )
+    d = np.transpose(atoms, (2, 1, 0)).astype(dtype)
+    s = np.transpose(signals, (2, 1, 0)).astype(dtype)
+    solver = sporco_cbpdn.ConvBPDN(d, s, lam, opt, dimK=1, dimN=1)
     elapsed = time.perf_counter() - t0
     f = np.inf
     while elapsed < cap_s:
@@ -100,7 +110,7 @@ def run_sporco(
         y = solver.solve()
         elapsed += time.perf_counter() - t0
         coef = np.roll(np.transpose(np.asarray(y).reshape(L, B, M), (1, 2, 0)), W // 2, axis=-1)
-        f = csc.objective(signals, atoms, coef, lam)
+        f = csc.objective(signals, atoms, coef.astype(np.float64), lam)
         if f <= target:
             return elapsed, solver.k, f, True
     return elapsed, solver.k, f, False
@@ -141,19 +151,31 @@ def main() -> None:
         its = f"{res.iterations}{'' if res.converged else ' (not conv.)'}"
         rows.append([name, f"{t:.2f}", f"{m:.0f}", its, f"{gap(res):+.1e}", note])
 
-    t64, m64, r64 = ours(np.float64)
+    # The float64 default-tol solve is the reference f_ref (one run: it is the longest).
+    t64, m64, r64 = ours(np.float64, repeats=1)
     f_ref = csc.objective(signals, atoms, r64.coef, lam)
     t32, m32, r32 = ours(np.float32)
     add("lfmloc float32, tol 1e-4", t32, m32, r32)
-    add("lfmloc float64, tol 1e-4", t64, m64, r64, "f_ref")
-    add("lfmloc float32, defaults (max_iter 500)", *ours(np.float32, repeats=1, max_iter=500))
-    add("lfmloc float32, tol 1e-3", *ours(np.float32, tol=1e-3, repeats=1))
-    # Fewest iterations (on a grid) that bring float64 within 1e-3 of f_ref.
-    for n in (50, 100, 150, 200, 300, 400, 600):
-        t_gap, m_gap, r_gap = ours(np.float64, tol=1e-12, repeats=1, max_iter=n)
-        if gap(r_gap) <= 1e-3:
-            break
-    add("lfmloc float64, to gap 1e-3", t_gap, m_gap, r_gap)
+    add("lfmloc float64, tol 1e-4 (1 run)", t64, m64, r64, "f_ref")
+    add(
+        "lfmloc float32, defaults (max_iter 500, 1 run)", *ours(np.float32, repeats=1, max_iter=500)
+    )
+    t32l, m32l, r32l = ours(np.float32, tol=1e-3)
+    add("lfmloc float32, tol 1e-3", t32l, m32l, r32l)
+
+    def to_gap(dtype, repeats):
+        """Fewest iterations (on a grid) within 1e-3 of f_ref; time of that run."""
+        for n in (100, 150, 200, 300, 400, 600):
+            t, m, r = ours(dtype, tol=1e-12, repeats=1, max_iter=n)
+            if gap(r) <= 1e-3:
+                break
+        return ours(dtype, tol=1e-12, repeats=repeats, max_iter=n) if repeats > 1 else (t, m, r)
+
+    t_gap = {}
+    for dtype, name, repeats in ((np.float32, "float32", args.repeats), (np.float64, "float64", 1)):
+        t, m, r = to_gap(dtype, repeats)
+        t_gap[name] = t
+        add(f"lfmloc {name}, to gap 1e-3" + ("" if repeats > 1 else " (1 run)"), t, m, r)
 
     rho0 = csc.RHO_REL_DEFAULT * float(np.mean(np.sum(atoms**2, axis=(1, 2))))
     try:
@@ -161,22 +183,24 @@ def main() -> None:
     except ImportError:
         rows.append(["SPORCO ConvBPDN", "not available", "", "", "", ""])
     else:
-        tracemalloc.start()
-        target = f_ref * (1 + 1e-3)
-        ts, its, fs, reached = run_sporco(signals, atoms, lam, rho0, target, args.sporco_cap_s)
-        m_s = tracemalloc.get_traced_memory()[1] / 1e6
-        tracemalloc.stop()
-        ge = "" if reached else ">= "
-        rows.append(
-            [
-                "SPORCO ConvBPDN float64, to gap 1e-3" + ("" if reached else " (capped)"),
-                f"{ge}{ts:.1f}",
-                f"{m_s:.0f}",
-                str(its),
-                f"{(fs - f_ref) / f_ref:+.1e}",
-                f"{ge}{ts / t_gap:.0f}x (same gap), {ge}{ts / t64:.0f}x f64 tol 1e-4",
-            ]
-        )
+        for dtype, name in ((np.float32, "float32"), (np.float64, "float64")):
+            tracemalloc.start()
+            ts, its, fs, reached = run_sporco(
+                signals, atoms, lam, rho0, f_ref * (1 + 1e-3), args.sporco_cap_s, dtype
+            )
+            m_s = tracemalloc.get_traced_memory()[1] / 1e6
+            tracemalloc.stop()
+            ge = "" if reached else ">= "
+            rows.append(
+                [
+                    f"SPORCO ConvBPDN {name}, to gap 1e-3" + ("" if reached else " (capped)"),
+                    f"{ge}{ts:.1f}",
+                    f"{m_s:.0f}",
+                    str(its),
+                    f"{(fs - f_ref) / f_ref:+.1e}",
+                    f"{ge}{ts / t_gap[name]:.1f}x lfmloc {name} to gap 1e-3",
+                ]
+            )
 
     try:
         from alphacsc.update_z_multi import update_z_multi
@@ -197,7 +221,7 @@ def main() -> None:
                 f"{m_a:.0f}",
                 "",
                 f"own obj {f_a:.4g}",
-                f"{t_batch / t_gap:.0f}x (another problem)",
+                f"{t_batch / t_gap['float64']:.0f}x lfmloc float64 to gap 1e-3 (other problem)",
             ]
         )
 
