@@ -10,9 +10,10 @@ Rows:
 
 * lfmloc float32 / float64 at the default ``tol = 1e-4`` (``max_iter`` raised
   to 5000; float64 one run, it gives the reference objective ``f_ref``), float32
-  with the default ``max_iter = 500``, float32 at ``tol = 1e-3``, and float64
-  with the fewest iterations (on a grid) that reach ``gap <= 1e-3``, where
-  ``gap = (f - f_ref) / f_ref``. Times are medians of ``--repeats`` unless noted.
+  with the default ``max_iter = 500``, float32 at ``tol = 1e-3``, and float32 /
+  float64 with the fewest iterations (steps of 10) that reach ``gap <= 1e-3``,
+  where ``gap = (f - f_ref) / f_ref``. Times are medians of ``--repeats`` unless
+  noted.
 * SPORCO ``ConvBPDN`` float32 and float64 (NonNegCoef, FastSolve, its adaptive
   rho with target ratio 1, started from lfmloc's default rho), run in chunks of
   10 iterations until its objective is within 1e-3 of ``f_ref`` (time of the
@@ -163,17 +164,19 @@ def main() -> None:
     t32l, m32l, r32l = ours(np.float32, tol=1e-3)
     add("lfmloc float32, tol 1e-3", t32l, m32l, r32l)
 
-    def to_gap(dtype, repeats):
-        """Fewest iterations (on a grid) within 1e-3 of f_ref; time of that run."""
-        for n in (100, 150, 200, 300, 400, 600):
+    def to_gap(dtype, repeats, start):
+        """Fewest iterations (steps of 10, as SPORCO's chunks) within 1e-3 of f_ref."""
+        for n in range(start, 5001, 10):
             t, m, r = ours(dtype, tol=1e-12, repeats=1, max_iter=n)
             if gap(r) <= 1e-3:
                 break
         return ours(dtype, tol=1e-12, repeats=repeats, max_iter=n) if repeats > 1 else (t, m, r)
 
     t_gap = {}
+    start = 80
     for dtype, name, repeats in ((np.float32, "float32", args.repeats), (np.float64, "float64", 1)):
-        t, m, r = to_gap(dtype, repeats)
+        t, m, r = to_gap(dtype, repeats, start)
+        start = r.iterations  # float64 needs about as many as float32
         t_gap[name] = t
         add(f"lfmloc {name}, to gap 1e-3" + ("" if repeats > 1 else " (1 run)"), t, m, r)
 
