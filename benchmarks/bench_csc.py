@@ -18,7 +18,9 @@ Rows:
   rho with target ratio 1, started from lfmloc's default rho), run in chunks of
   10 iterations until its objective is within 1e-3 of ``f_ref`` (time of the
   solve calls only; capped at ``--sporco-cap-s``, a capped time gives a lower
-  bound on the ratio), compared with lfmloc at the same precision and gap.
+  bound on the ratio), compared with lfmloc at the same precision and gap; and
+  float32 with SPORCO's own defaults (rho = 50 lam + 1, residual target ratio
+  from lam), capped at ``--sporco-default-cap-s``.
 * alphacsc LGCD (``update_z_multi``, non-negative) when installed, on the first
   ``--alpha-signals`` signals, extrapolated linearly to the batch. It solves the
   same l1 problem with *valid* (not circular) boundaries, so its objective is
@@ -77,29 +79,28 @@ def run_sporco(
     target: float,
     cap_s: float,
     dtype: type = np.float64,
+    tuned: bool = True,
 ) -> tuple[float, int, float, bool]:
     """Time (s) of SPORCO's solve calls to reach ``objective <= target``; iterations, objective,
-    reached."""
+    reached. ``tuned=False``: SPORCO's own rho (50 lam + 1) and residual target."""
     from sporco.admm import cbpdn as sporco_cbpdn
 
     W = atoms.shape[2]
     B, _, L = signals.shape
     M = atoms.shape[0]
-    opt = sporco_cbpdn.ConvBPDN.Options(
-        {
-            "Verbose": False,
-            "NonNegCoef": True,
-            "FastSolve": True,
-            "MaxMainIter": 10,
-            "RelStopTol": 1e-12,
-            "rho": rho,
-            "DataType": dtype,
-            # Plain residual balancing: the default target ratio 1 + 18.3^(log10(lam) + 1)
-            # is meant for normalised data and drives rho to ~1e-3 here (gap 0.4 after 180
-            # iterations).
-            "AutoRho": {"RsdlTarget": 1.0},
-        }
-    )
+    options = {
+        "Verbose": False,
+        "NonNegCoef": True,
+        "FastSolve": True,
+        "MaxMainIter": 10,
+        "RelStopTol": 1e-12,
+        "DataType": dtype,
+    }
+    if tuned:
+        # lfmloc's initial rho and plain residual balancing: the default target ratio
+        # 1 + 18.3^(log10(lam) + 1) is meant for normalised data and drives rho to ~1e-3 here.
+        options.update({"rho": rho, "AutoRho": {"RsdlTarget": 1.0}})
+    opt = sporco_cbpdn.ConvBPDN.Options(options)
     t0 = time.perf_counter()
     d = np.transpose(atoms, (2, 1, 0)).astype(dtype)
     s = np.transpose(signals, (2, 1, 0)).astype(dtype)
@@ -132,6 +133,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=106)
     ap.add_argument("--lam-rel", type=float, default=0.05)
     ap.add_argument("--sporco-cap-s", type=float, default=100.0)
+    ap.add_argument("--sporco-default-cap-s", type=float, default=30.0)
     ap.add_argument("--alpha-signals", type=int, default=8)
     args = ap.parse_args()
 
@@ -186,17 +188,23 @@ def main() -> None:
     except ImportError:
         rows.append(["SPORCO ConvBPDN", "not available", "", "", "", ""])
     else:
-        for dtype, name in ((np.float32, "float32"), (np.float64, "float64")):
+        for dtype, name, tuned, cap in (
+            (np.float32, "float32", True, args.sporco_cap_s),
+            (np.float64, "float64", True, args.sporco_cap_s),
+            (np.float32, "float32", False, args.sporco_default_cap_s),
+        ):
             tracemalloc.start()
             ts, its, fs, reached = run_sporco(
-                signals, atoms, lam, rho0, f_ref * (1 + 1e-3), args.sporco_cap_s, dtype
+                signals, atoms, lam, rho0, f_ref * (1 + 1e-3), cap, dtype, tuned
             )
             m_s = tracemalloc.get_traced_memory()[1] / 1e6
             tracemalloc.stop()
             ge = "" if reached else ">= "
+            label = "" if tuned else " (SPORCO's default rho)"
             rows.append(
                 [
-                    f"SPORCO ConvBPDN {name}, to gap 1e-3" + ("" if reached else " (capped)"),
+                    f"SPORCO ConvBPDN {name}{label}, to gap 1e-3"
+                    + ("" if reached else " (capped)"),
                     f"{ge}{ts:.1f}",
                     f"{m_s:.0f}",
                     str(its),

@@ -72,6 +72,9 @@ RHO_REL_DEFAULT = 3.0
 _RHO_PERIOD = 1
 _RHO_FACTOR = 2.0
 _RHO_RATIO = 1.2
+#: The residuals (stopping test, residual balancing) are evaluated every ``_CHECK_PERIOD``
+#: iterations (and at ``max_iter``): they cost ~10 % of an iteration.
+_CHECK_PERIOD = 2
 
 
 @dataclass(frozen=True)
@@ -426,7 +429,7 @@ def cbpdn(
         unit-norm atoms it is SPORCO's ``50 lam + 1`` at ``lam = 0.04``. On
         EPI-like data (121 coherent atoms, ``lam_rel`` 0.02-0.2) initial values
         1-3 needed the fewest iterations; 10 or more converged far slower.
-        It is then adapted by residual balancing after every iteration: when
+        It is then adapted by residual balancing at every residual test: when
         the relative primal residual ``r`` is more than 1.2 times the relative
         dual one ``s`` (or less than 1 / 1.2 times), rho is multiplied (divided)
         by ``sqrt(r / s)`` (at most 2) and ``u`` rescaled (SPORCO's scheme; it
@@ -437,7 +440,7 @@ def cbpdn(
     tol : float
         Stop when the relative primal residual ``||x - y|| / max(||x||, ||y||)``
         and the relative dual residual ``rho ||y - y_prev|| / ||rho u||`` are
-        both below ``tol``.
+        both below ``tol`` (tested every second iteration and at ``max_iter``).
     relax : float
         Over-relaxation parameter in (0, 2).
 
@@ -498,7 +501,7 @@ def _admm(
     dts_rho = dts / rho
     y = xp.zeros(dts.shape, dtype=p.dtype)
     u = xp.zeros(dts.shape, dtype=p.dtype)
-    zero = xp.zeros((), dtype=p.dtype)
+    thr = xp.asarray(lam / rho, dtype=p.dtype)
     r_rel = s_rel = math.inf
     converged = False
     it = 0
@@ -515,18 +518,20 @@ def _admm(
             z = op @ z
         x = p.to_space(z, scratch=True)
         del z
-        # Over-relaxation, then y-step and u-step with v = x_relaxed + u:
-        # y = max(v - lam / rho, 0), u = v - y.
+        # Over-relaxation, then y-step and u-step with v = x_relaxed + u.
         if relax != 1.0:
             v = x * relax
             v += (1.0 - relax) * y
         else:
             v = x + 0.0
         v += u
-        y_new = xp.maximum(v - lam / rho, zero)
-        v -= y_new
-        u = v
+        u = xp.minimum(v, thr)  # u = v - y = min(v, lam / rho)
+        v -= u  # y = max(v - lam / rho, 0), bit for bit
+        y_new = v
         del v
+        if it % _CHECK_PERIOD and it < max_iter:
+            y = y_new
+            continue
 
         nx, ny, nu = _norm(xp, x), _norm(xp, y_new), _norm(xp, u)
         x -= y_new
@@ -551,4 +556,5 @@ def _admm(
                 rho = new_rho
                 op = factor(rho)
                 dts_rho = dts / rho
+                thr = xp.asarray(lam / rho, dtype=p.dtype)
     return y, it, converged, float(r_rel), float(s_rel)
