@@ -59,7 +59,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -112,29 +111,11 @@ def _quiet():
 
 
 def pyolaf_camera(optics: Microscope) -> dict:
-    """pyolaf's Camera for ``optics`` (as :func:`lfmloc.reference.pyolaf_setup`)."""
-    yaml, geometry, _ = _import_pyolaf()
-    cfg = dict(
-        gridType="reg",
-        focus="single",
-        plenoptic=1,
-        M=optics.magnification,
-        NA=optics.numerical_aperture,
-        n=optics.medium_index,
-        ftl=optics.tube_focal_length_mm * 1000.0,
-        lensPitch=optics.lenslet_pitch_um,
-        pixelPitch=optics.pixel_size_um,
-        fm=optics.lenslet_focal_length_um,
-        uLensMask=1,
-        WaveLength=optics.wavelength_um,
-        tube2mla=0,
-        mla2sensor=0,
-    )
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "camera.yaml"
-        path.write_text(yaml.safe_dump(cfg))
-        with _quiet():
-            return geometry.LFM_setCameraParams(str(path), SPACING_PX)
+    """pyolaf's Camera for ``optics`` (:func:`lfmloc.reference.pyolaf_camera`), quietly."""
+    from lfmloc.reference import pyolaf_camera as camera
+
+    with _quiet():
+        return camera(optics, SPACING_PX)
 
 
 def pyolaf_geometry(

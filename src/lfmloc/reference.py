@@ -24,7 +24,7 @@ import numpy as np
 from .errors import LfmlocError
 from .optics import Microscope
 
-__all__ = ["pyolaf_setup", "pyolaf_point_pattern"]
+__all__ = ["pyolaf_camera", "pyolaf_setup", "pyolaf_point_pattern"]
 
 
 def _import_pyolaf():
@@ -38,14 +38,9 @@ def _import_pyolaf():
     return yaml, geometry, lf
 
 
-def pyolaf_setup(optics: Microscope, spacing_px: int, depths_pyolaf_um) -> tuple[dict, dict, int]:
-    """pyolaf ``Camera`` and ``Resolution`` for ``optics`` and the half-width of its grid.
-
-    ``depths_pyolaf_um`` are in pyolaf's convention (``-z``). The sampling grids
-    that ``LFM_computeLFMatrixOperators`` would set are filled in, so
-    ``LFM_calcPSF`` and ``LFM_mlaTransmittance`` can be called directly.
-    """
-    yaml, geometry, lf = _import_pyolaf()
+def pyolaf_camera(optics: Microscope, spacing_px: int) -> dict:
+    """pyolaf's ``Camera`` for ``optics`` at ``spacing_px`` samples per lenslet."""
+    yaml, geometry, _ = _import_pyolaf()
     cfg = dict(
         gridType="reg",
         focus="single",
@@ -65,7 +60,18 @@ def pyolaf_setup(optics: Microscope, spacing_px: int, depths_pyolaf_um) -> tuple
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "camera.yaml"
         path.write_text(yaml.safe_dump(cfg))
-        camera = geometry.LFM_setCameraParams(str(path), spacing_px)
+        return geometry.LFM_setCameraParams(str(path), spacing_px)
+
+
+def pyolaf_setup(optics: Microscope, spacing_px: int, depths_pyolaf_um) -> tuple[dict, dict, int]:
+    """pyolaf ``Camera`` and ``Resolution`` for ``optics`` and the half-width of its grid.
+
+    ``depths_pyolaf_um`` are in pyolaf's convention (``-z``). The sampling grids
+    that ``LFM_computeLFMatrixOperators`` would set are filled in, so
+    ``LFM_calcPSF`` and ``LFM_mlaTransmittance`` can be called directly.
+    """
+    _, geometry, lf = _import_pyolaf()
+    camera = pyolaf_camera(optics, spacing_px)
     depths = np.atleast_1d(np.asarray(depths_pyolaf_um, float))
     step = float(np.diff(np.sort(depths)).min()) if len(depths) > 1 else 1.0
     centres, res, _, _ = geometry.LFM_computeGeometryParameters(
