@@ -1,13 +1,14 @@
 # lfmloc: two commands on a fresh machine.
 #   make demo   simulate a sample with the paper's optics and write raw/white/truth
 #   make test   run the test suite
+#   make experiments   regenerate docs/results.md (the paper's experiments, peers, CRLB)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo_output
 
-.PHONY: install demo test test-all lint bench clean
+.PHONY: install demo test test-all lint bench experiments experiments-quick clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,14 +22,22 @@ demo: $(STAMP)
 	$(BIN)/lfmloc demo --out $(DEMO_OUT) --force
 
 test: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks experiments
 	$(BIN)/python -m pytest -q
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m "slow or not slow"
 
 lint: $(STAMP)
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks experiments
+
+# the paper's experiments, the peers and the Cramer-Rao bound: docs/results.md, docs/img/
+experiments: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python experiments/run_all.py
+
+# a reduced run (under 5 minutes) into experiments/out-quick/; CI runs it
+experiments-quick: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python experiments/run_all.py --quick
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_psf.py
