@@ -100,6 +100,23 @@ def test_scattering_background_does_not_make_cells(small_case):
     assert ev.rmse_3d_um < 1.0, ev.table()
 
 
+def test_small_cells_are_found_by_the_small_ball_hypothesis(small_case):
+    from lfmloc.simulate import Camera, Scene, simulate
+
+    scene = Scene([3.2], [-5.0], [3.4], [1.0], [5e4])  # a 2 um cell against r* = 5 um
+    sim = simulate(small_case["optics"], scene, 3, grid=small_case["grid"], camera=Camera())
+    res = _run(small_case, raw=sim.raw)
+    ev = evaluate(res.positions, _truth(scene))
+    assert ev.tp == 1 and ev.fp == 0, ev.table()
+    assert ev.rmse_3d_um < 0.5, ev.table()
+    assert res.model_radius_um[0] == small_case["settings"].small_radius_um
+    # the r* ball alone explains too little of it: the cell would be rejected
+    only_big = dataclasses.replace(small_case["settings"], small_radius_um=None)
+    models = lz.prepare(small_case["optics"], only_big)
+    assert len(lz.localize(sim.raw, small_case["optics"], small_case["grid"], only_big,
+                           models=models)) == 0  # fmt: skip
+
+
 def test_empty_field_gives_no_cells(small_case):
     from lfmloc.simulate import Camera, Scene, simulate
 
@@ -159,6 +176,8 @@ def test_settings_are_validated():
         lz.Settings(depth_min_um=10, depth_max_um=-10)
     with pytest.raises(InputError, match="threshold"):
         lz.Settings(threshold=1.5)
+    with pytest.raises(InputError, match="small_radius_um"):
+        lz.Settings(small_radius_um=6.0)
 
 
 def test_detect_finds_planted_peaks():

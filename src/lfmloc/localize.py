@@ -84,6 +84,7 @@ class Settings:
     refine_passes: int = 2
     min_snr: float = 25.0
     min_explained: float = 0.75
+    small_radius_um: float | None = 2.0
     merge_um: float = 6.0
     offset_adu: float = 100.0
     gain_e_per_adu: float = 1.0
@@ -103,6 +104,11 @@ class Settings:
             raise InputError(f"depth_step_um = {self.depth_step_um} must be > 0")
         if not self.radius_um > 0:
             raise InputError(f"radius_um = {self.radius_um} must be > 0")
+        if self.small_radius_um is not None and not 0 <= self.small_radius_um < self.radius_um:
+            raise InputError(
+                f"small_radius_um = {self.small_radius_um} must be >= 0 and below radius_um "
+                f"= {self.radius_um} (or None to fit r* only)"
+            )
         if not 0 < self.lam_rel < 1:
             raise InputError(f"lam_rel = {self.lam_rel} must be in (0, 1)")
         if not 0 < self.threshold < 1:
@@ -152,6 +158,10 @@ class Localization:
     explained : ndarray or None, shape (n,)
         Fraction of the light field's variation around each cell (after the
         background plane) that the fitted cell explains (with refinement).
+    model_radius_um : ndarray or None, shape (n,)
+        Radius of the ball model each cell was fitted with: ``radius_um``
+        (r*), or ``small_radius_um`` for a cell that the r* ball explained
+        poorly and the small ball better (with refinement).
     """
 
     x_um: np.ndarray
@@ -168,6 +178,7 @@ class Localization:
     candidates: np.ndarray | None = None
     csc_info: dict = field(default_factory=dict)
     explained: np.ndarray | None = None
+    model_radius_um: np.ndarray | None = None
     dictionary: dictionary.Dictionary | None = None
 
     def __len__(self) -> int:
@@ -602,8 +613,15 @@ def refine(
     stack,
     settings: Settings,
     progress: bool = False,
+    small_stack=None,
 ) -> np.ndarray:
-    """Fit the candidates; returns rows (x_l, y_l, z, brightness, snr) in the lenslet frame."""
+    """Fit the candidates.
+
+    Returns rows (x_l, y_l, z, brightness, snr, explained, radius) in the lenslet
+    frame. With ``small_stack`` (balls of ``settings.small_radius_um``), a
+    significant fit that the r* ball explains poorly is fitted again as a small
+    cell, and the better explained of the two is kept.
+    """
     fitter = _Fitter(lf, stack)
     p = lf.optics.lenslet_pitch_specimen_um
     x0, y0 = _lf_to_lenslet_um(lf, candidates[:, 0], candidates[:, 1], p)
@@ -639,9 +657,23 @@ def refine(
         order = np.argsort([-s[5] for s in state]) if state else order
     if bar is not None:
         bar.close()
+    radius = np.full(len(state), settings.radius_um)
+    if small_stack is not None:
+        big = fitter.stack
+        fitter.stack = small_stack
+        for i, st in enumerate(state):
+            if st[7] >= settings.min_explained or st[6] < settings.min_snr:
+                continue
+            x, y, z, own, box = st[:5]
+            xn, yn, zn, b, snr, nbox, model, expl = fitter.fit(x, y, z, own, box)
+            if expl > st[7]:
+                fitter.add(own, box, -1.0)
+                fitter.add(model, nbox, 1.0)
+                state[i] = [xn, yn, zn, model, nbox, b, snr, expl]
+                radius[i] = settings.small_radius_um
+        fitter.stack = big
     rows = np.array([[s[0], s[1], s[2], s[5], s[6], s[7]] for s in state], dtype=float)
-    rows = rows.reshape(-1, 6)
-    return rows
+    return np.column_stack([rows.reshape(-1, 6), radius])
 
 
 def _overlap(a, b) -> bool:
@@ -686,12 +718,17 @@ class _Models:
                 optics, depths, kind=settings.kind, radius_um=settings.radius_um,
                 stack=self.stack_dict, progress=progress,
             )  # fmt: skip
+        self.small_stack = None
         if settings.refine:
             if settings.kind == "ball" and self.stack_dict is not None:
                 self.stack = self.stack_dict
             else:  # the fit always uses balls of r*, whatever the atoms
                 self.stack = dictionary.source_stack(
                     optics, depths, settings.radius_um, progress=progress
+                )
+            if settings.small_radius_um is not None:
+                self.small_stack = dictionary.source_stack(
+                    optics, depths, settings.small_radius_um, progress=progress
                 )
         self.seconds = time.perf_counter() - t
 
@@ -782,11 +819,11 @@ def _localize_lightfield(lf, settings, models, progress, keep_intermediate) -> L
     t = time.perf_counter()
     p = lf.optics.lenslet_pitch_specimen_um
     if settings.refine and len(cands):
-        rows = refine(lf, cands, models.stack, settings, progress=progress)
+        rows = refine(lf, cands, models.stack, settings, progress, models.small_stack)
         rows = _prune(rows, settings.min_snr, settings.min_explained, settings.merge_um)
         x, y = _lenslet_um_to_sensor(lf, rows[:, 0], rows[:, 1])
         z, bright, score = rows[:, 2], rows[:, 3], rows[:, 4]
-        explained = rows[:, 5]
+        explained, model_radius = rows[:, 5], rows[:, 6]
     else:
         # the paper's positions: coefficient-weighted centroids on the lenslet and depth grids
         xl, yl = _lf_to_lenslet_um(lf, cands[:, 0], cands[:, 1], p)
@@ -802,6 +839,7 @@ def _localize_lightfield(lf, settings, models, progress, keep_intermediate) -> L
     res.csc_info = info
     if settings.refine and len(cands):
         res.explained = explained
+        res.model_radius_um = model_radius
     if keep_intermediate:
         res.lightfield, res.foreground = lf, fg
         res.coef_h, res.coef_v, res.candidates = coef_h, coef_v, cands
