@@ -79,18 +79,20 @@ def _key(side, scene: Scene, seed, scattering, extra) -> str:
 
 
 def make_frame(
-    side: int, scene: Scene, seed: int, *, scattering: bool = False, cache: bool = True
-) -> Frame:
+    side: int, scene: Scene, seed: int, *, scattering: bool = False, cache: bool = True,
+    cell_level: str = "fine",
+) -> Frame:  # fmt: skip
     """Simulate (or load) a frame of ``scene`` with camera noise drawn from ``seed``."""
     optics, grid = optics_for(side)
-    path = cache_dir() / "experiments" / f"{_key(side, scene, seed, scattering, 1)}.npz"
+    extra = 1 if cell_level == "fine" else cell_level
+    path = cache_dir() / "experiments" / f"{_key(side, scene, seed, scattering, extra)}.npz"
     truth = np.column_stack([getattr(scene, c) for c in Scene.columns()])
     if cache and path.exists():
         with np.load(path) as f:
             return Frame(f["raw"], truth, optics, grid, scattering, seed)
     sim = simulate(
         optics, scene, np.random.default_rng(seed), grid=grid, camera=Camera(),
-        scattering=Scattering() if scattering else None,
+        scattering=Scattering() if scattering else None, cell_level=cell_level,
     )  # fmt: skip
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -111,7 +113,9 @@ def expected_unit(side: int, scene: Scene) -> tuple[np.ndarray, Microscope, Lens
 
 
 # ----------------------------------------------------------------------------- methods
-def method_settings(depths: tuple[float, float] = (-60.0, 60.0)) -> dict[str, lz.Settings]:
+def method_settings(
+    depths: tuple[float, float] = (-60.0, 60.0), step_um: float = 1.0
+) -> dict[str, lz.Settings]:
     """The configurations compared (all on the same frames).
 
     ``lfmloc``: the default pipeline. ``paper``: Song et al. 2020 as published
@@ -121,7 +125,7 @@ def method_settings(depths: tuple[float, float] = (-60.0, 60.0)) -> dict[str, lz
     the paper's Fig. 18 f. ``point``: the same pipeline with point-PSF atoms.
     """
     lo, hi = depths
-    d = dict(depth_min_um=lo, depth_max_um=hi)
+    d = dict(depth_min_um=lo, depth_max_um=hi, depth_step_um=step_um)
     return {
         "lfmloc": lz.Settings(**d),
         "paper": lz.paper_settings(**d),

@@ -27,6 +27,9 @@ import numpy as np
 from lfmloc.simulate import random_scene
 
 NAMES = ["lfmloc", "paper", "phase-space", "point", "rl"]
+# pyolaf RL: depth planes (um) and iterations (experiments/rl_pyolaf.py)
+RL_FULL = (np.arange(-40.0, 40.1, 4.0), 4)
+RL_QUICK = (np.arange(-12.0, 12.1, 6.0), 2)
 LABEL = {
     "lfmloc": "lfmloc (default)",
     "paper": "paper-faithful (ball, SVD, grid)",
@@ -71,10 +74,13 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
             evals, times = [], []
             for f in flist:
                 if name == "rl":
-                    if rl_cls is None:
+                    # minutes per frame on 2 cores: the first frame of each condition only
+                    # (quick: the clear one, with 3 coarse planes and 2 iterations)
+                    if rl_cls is None or f is not flist[0] or (quick and cond != "clear"):
                         break
                     if rl is None:
-                        rl = rl_cls(f.optics, np.arange(crange[0] - 4, crange[1] + 4.1, 4.0))
+                        planes, n_iter = RL_QUICK if quick else RL_FULL
+                        rl = rl_cls(f.optics, planes, n_iter=n_iter)
                     r = rl(f.raw, f.optics, f.grid)
                     pos, sec = r["positions"], r["seconds"]
                 else:
@@ -158,6 +164,14 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
     )
     if rl_note:
         intro += f" RL: {rl_note}."
+    else:
+        planes, n_iter = RL_QUICK if quick else RL_FULL
+        intro += (
+            f" pyolaf RL (`experiments/rl_pyolaf.py`): {len(planes)} planes "
+            f"{planes[0]:g}..{planes[-1]:g} um, {n_iter} iterations, 1 um voxels, pyolaf's "
+            "default 19 samples per lenslet; run on the first frame of each condition only "
+            "(minutes per frame)" + (", clear only in the quick run" if quick else "") + "."
+        )
     sec = C.Section("Headline: every method on the same frames (experiments 1, 2, 9)",
                     intro + "\n\n" + table, figs, data, time.perf_counter() - t0)  # fmt: skip
     return [sec, _e2(results), _e9(results)]

@@ -2,7 +2,12 @@
 
 One 10 um cell (5e4 detected photons) near the centre of a clear
 1024 x 1024 px frame (266 um across), at each depth; both methods use a
-dictionary (and, for lfmloc, the fit's source patterns) over -5..125 um.
+dictionary (and, for lfmloc, the fit's source patterns) over -5..125 um in
+2 um steps (half the atoms of a 1 um step; the fit is continuous in depth).
+The frames are rendered at the simulator's pixel level (``cell_level=
+"pixel"``): wave-optics patterns on the fine grid beyond 60 um would take
+tens of minutes per depth to compute; the pixel level's resampling blur (6
+to 16 % relative L2) is a model mismatch the methods must absorb.
 Beyond about 60 um the cell's light cone (radius z tan(48.8 deg), 137 um at
 120 um) no longer fits on the frame, as on a real sensor of this size. The
 error is that of the reported cell nearest the truth (within 10 um); a
@@ -30,13 +35,16 @@ def run(out: Path, quick: bool = False, seed: int = 501) -> list[C.Section]:
     depths = [0.0, 15.0] if quick else [0.0, 10.0, 20.0, 30.0, 45.0, 60.0, 75.0, 90.0,
                                                105.0, 120.0]  # fmt: skip
     drange = C.ranges(True)[0] if quick else DEPTHS
-    methods = {k: v for k, v in C.method_settings(drange).items() if k in ("lfmloc", "paper")}
+    methods = {
+        k: v for k, v in C.method_settings(drange, 2.0).items() if k in ("lfmloc", "paper")
+    }
     runner = C.Runner()
     rows, data = [], {m: {"z_um": depths, "err_xyz_um": [], "fp": []} for m in methods}
     for i, z in enumerate(depths):
         rng = np.random.default_rng([seed, i])
         x, y = rng.uniform(-2.5, 2.5, 2)
-        frame = C.make_frame(side, Scene([x], [y], [z], [5.0], [5e4]), seed + i)
+        frame = C.make_frame(side, Scene([x], [y], [z], [5.0], [5e4]), seed + i,
+                             cell_level="pixel")  # fmt: skip
         for m, st in methods.items():
             loc, _ = runner(frame, st)
             e = C.score(loc.positions, frame)

@@ -59,12 +59,13 @@ def run(out: Path, quick: bool = False, seed: int = 601) -> list[C.Section]:
             data[m]["extra"].append(a["fp"] / n_trials)
             rows.append([m, r, r - 5.0, f"{a['found']}/{n_trials}", *rm, a["fp"] / n_trials])
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
-    for m in methods:
+    for c, m in enumerate(methods):
         rm = np.array(data[m]["rmse_xyz_um"])
         d = np.array(radii) - 5.0
-        axes[0].plot(d, np.sqrt(rm[:, 0] ** 2 + rm[:, 1] ** 2), "o-", label=f"{m} lateral")
-        axes[0].plot(d, rm[:, 2], "s--", label=f"{m} depth")
-        axes[1].plot(d, data[m]["extra"], "o-", label=m)
+        col = f"C{c}"
+        axes[0].plot(d, np.sqrt(rm[:, 0] ** 2 + rm[:, 1] ** 2), "o-", c=col, label=f"{m} lateral")
+        axes[0].plot(d, rm[:, 2], "s--", c=col, label=f"{m} depth")
+        axes[1].plot(d, data[m]["extra"], "o-", c=col, label=m)
     axes[0].set_ylabel("RMSE (um)")
     axes[0].set_yscale("log")
     axes[1].set_ylabel("extra cells reported per frame")

@@ -28,7 +28,7 @@ def volume_per_100um3(side: int, margin_um: float = 10.0, depth_um: float = 80.0
 def run(out: Path, quick: bool = False, seed: int = 701) -> list[C.Section]:
     t0 = time.perf_counter()
     side = 512 if quick else 768
-    densities = [5.0, 20.0] if quick else [2.0, 5.0, 10.0, 20.0, 40.0, 60.0]
+    densities = [5.0, 20.0] if quick else [2.0, 5.0, 10.0, 20.0, 40.0]
     vol = volume_per_100um3(side, depth_um=C.ranges(quick)[1][1] - C.ranges(quick)[1][0])
     drange, crange = C.ranges(quick)
     methods = {k: v for k, v in C.method_settings(drange).items() if k in ("lfmloc", "paper")}
@@ -48,12 +48,13 @@ def run(out: Path, quick: bool = False, seed: int = 701) -> list[C.Section]:
                 data[m][k].append(p[k])
             rows.append([m, d, n, p["recall"], p["precision"], *p["rmse_um"], sec])
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
-    for m in methods:
-        axes[0].plot(densities, data[m]["recall"], "o-", label=f"{m} recall")
-        axes[0].plot(densities, data[m]["precision"], "s--", label=f"{m} precision")
-        axes[1].plot(densities, [r[2] for r in data[m]["rmse_um"]], "o-", label=f"{m} z")
+    for c, m in enumerate(methods):
+        col = f"C{c}"
+        axes[0].plot(densities, data[m]["recall"], "o-", c=col, label=f"{m} recall")
+        axes[0].plot(densities, data[m]["precision"], "s--", c=col, label=f"{m} precision")
+        axes[1].plot(densities, [r[2] for r in data[m]["rmse_um"]], "o-", c=col, label=f"{m} z")
         axes[1].plot(densities, [np.hypot(r[0], r[1]) for r in data[m]["rmse_um"]], "s--",
-                     label=f"{m} lateral")  # fmt: skip
+                     c=col, label=f"{m} lateral")  # fmt: skip
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].set_yscale("log")
     axes[1].set_ylabel("RMSE (um)")

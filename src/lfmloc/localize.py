@@ -4,8 +4,9 @@ The pipeline:
 
 1. ``photons = (raw - offset_adu) * gain_e_per_adu``, rectified into
    ``L[i, j, k, l]`` on the calibrated lenslet grid (:mod:`lfmloc.lightfield`).
-2. Purification (default rank-1 SVD of the views, :mod:`lfmloc.purify`)
-   removes the scattered background that is the same in every view.
+2. Purification (default: each view minus its 10 um Gaussian smoothing;
+   the paper's rank-1 SVD of the views is an option, :mod:`lfmloc.purify`)
+   removes the scattered background.
 3. Horizontal EPIs ``E_k[j, l] = sum_i L[i, j, k, l]`` (one per lenslet row)
    and vertical EPIs ``E_l[i, k] = sum_j L[i, j, k, l]`` (one per lenslet
    column) are coded against the depth dictionary by non-negative
@@ -25,8 +26,10 @@ The pipeline:
    wave-optics light field of a ball of radius ``r*``
    (:func:`lfmloc.dictionary.source_stack`), so positions are not tied to
    the lenslet grid (5 um) or the depth grid. Candidates whose fitted
-   brightness is not significant (``min_snr``) or that converge onto a
-   brighter cell are dropped.
+   brightness is not significant (``min_snr``), that the model explains
+   poorly (``min_explained``) or that converge onto a brighter cell are
+   dropped; a significant but poorly explained fit is first tried again as
+   a small ball (``small_radius_um``).
 
 Positions are returned in the sensor frame of the conventions (x along
 columns, y along rows, origin at the sensor centre, um; z > 0 deeper).
@@ -480,8 +483,15 @@ class _Fitter:
                     i += 1
         return w, dw
 
-    def fit(self, x_l: float, y_l: float, z: float, own: np.ndarray | None, own_box, iters=6):
-        """Fit one cell; returns (x_l, y_l, z, brightness, snr, box, own_model, explained)."""
+    def fit(
+        self, x_l: float, y_l: float, z: float, own: np.ndarray | None, own_box, iters=6,
+        screen: float = 0.0,
+    ):  # fmt: skip
+        """Fit one cell; returns (x_l, y_l, z, brightness, snr, box, own_model, explained).
+
+        ``screen``: if the brightness at the starting position is less significant
+        than this (brightness / standard error), the position is not iterated.
+        """
         first = self.lf.first_lenslet
         q = self.q
         kc = int(round(y_l / self.p)) - first[0]
@@ -544,6 +554,13 @@ class _Fitter:
         r0, c0, _, a0, jac = solve(theta, True)
         cost = float(r0 @ r0)
         mu = 1e-3
+        if screen > 0:
+            try:
+                cov0 = np.linalg.inv(a0) * max(cost / max(n_valid - 7, 1), 1.0)
+                if c0[0] < screen * math.sqrt(max(cov0[0, 0], 1e-30)):
+                    iters = 0
+            except np.linalg.LinAlgError:
+                iters = 0
         for _ in range(iters):
             gvec = -(jac @ r0)  # gradient of cost/2 is -J r (r = data - model)
             hmat = jac @ jac.T
@@ -636,18 +653,24 @@ def refine(
 
         bar = tqdm(total=len(order) * settings.refine_passes, desc="refining cells", unit="cell")
     for npass in range(settings.refine_passes):
-        if npass:  # later passes: only cells whose windows overlap another's
+        if npass:  # later passes: only plausible cells whose windows overlap another's
             boxes = [st[4] for st in state]
+            plausible = [j for j in range(len(state)) if state[j][6] >= 0.5 * settings.min_snr]
             crowded = [
                 i for i in order
-                if any(j != i and _overlap(boxes[i], boxes[j]) for j in range(len(state)))
+                if state[i][6] >= 0.5 * settings.min_snr
+                and any(j != i and _overlap(boxes[i], boxes[j]) for j in plausible)
             ]  # fmt: skip
             if bar is not None:
                 bar.update(len(order) - len(crowded))
             order = np.array(crowded, dtype=int)
         for i in order:
             x, y, z, own, box = state[i][:5]
-            xn, yn, zn, b, snr, nbox, model, expl = fitter.fit(x, y, z, own, box)
+            # candidates far from significant where they start (noise, in a dim frame:
+            # hundreds of them) are not iterated; they are dropped by min_snr below
+            xn, yn, zn, b, snr, nbox, model, expl = fitter.fit(
+                x, y, z, own, box, screen=0.5 * settings.min_snr
+            )
             if own is not None:
                 fitter.add(own, box, -1.0)
             fitter.add(model, nbox, 1.0)
