@@ -126,6 +126,9 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
         for r_, cond in enumerate(("clear", "scattering")):
             ax = axes[r_, c]
             t = fr[cond][0].xyz
+            if (cond, name) not in examples:
+                ax.set_axis_off()
+                continue
             p = examples[(cond, name)]
             ax.scatter(t[:, 0], t[:, 2], s=40, facecolors="none", edgecolors="tab:blue",
                        label="truth")  # fmt: skip
