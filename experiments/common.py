@@ -71,8 +71,13 @@ class Frame:
 
 
 def _key(side, scene: Scene, seed, scattering, extra) -> str:
+    """Cache key: the scene, the seed and everything else that makes the frame."""
+    import lfmloc
+
     h = hashlib.sha1()
-    h.update(json.dumps([side, seed, bool(scattering), extra, ROTATION_DEG, OFFSET_PX]).encode())
+    what = [side, seed, bool(scattering), extra, ROTATION_DEG, OFFSET_PX, lfmloc.__version__,
+            repr(Camera()), repr(Scattering()), repr(Microscope.preset("song2020"))]  # fmt: skip
+    h.update(json.dumps(what).encode())
     for c in Scene.columns():
         h.update(np.ascontiguousarray(getattr(scene, c), dtype=np.float64).tobytes())
     return h.hexdigest()[:20]

@@ -66,6 +66,7 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
     settings = C.method_settings(drange)
     runner = C.Runner()
     results: dict = {}
+    first: dict = {}  # the first frame of each condition alone (where RL ran)
     examples: dict = {}
     rl_cls, rl_note = rl_peer(quick) if use_rl else (None, "not run")
     rl = None
@@ -92,6 +93,7 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
                     examples[(cond, name)] = pos
             if evals:
                 results[(cond, name)] = {**C.pooled(evals), "time_s": statistics.median(times)}
+                first[(cond, name)] = {**C.pooled(evals[:1]), "time_s": times[0]}
     side = fr["clear"][0].optics.sensor_shape_px[0]
     n_frames = len(fr["clear"])
     n_cells = sum(len(f.truth) for f in fr["clear"])
@@ -117,6 +119,16 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
     header = ["frames", "method", "recall", "precision", "RMSE x (um)", "RMSE y (um)",
               "RMSE z (um)", "time / frame (s)"]  # fmt: skip
     table = C.md_table(header, rows)
+    rows1 = []
+    for cond in ("clear", "scattering"):
+        if (cond, "rl") not in first:
+            continue
+        for name in NAMES:
+            r = first.get((cond, name))
+            if r is not None:
+                rows1.append([cond, LABEL[name], r["recall"], r["precision"], *r["rmse_um"],
+                              r["time_s"]])  # fmt: skip
+    table1 = C.md_table(header, rows1) if rows1 else ""
 
     # ---- figure: truth and detections (x-y and x-z) on the first clear and scattering frames
     figs = []
@@ -173,10 +185,21 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
             f" pyolaf RL (`experiments/rl_pyolaf.py`): {len(planes)} planes "
             f"{planes[0]:g}..{planes[-1]:g} um, {n_iter} iterations, 1 um voxels, pyolaf's "
             "default 19 samples per lenslet; run on the first frame of each condition only "
-            "(minutes per frame)" + (", clear only in the quick run" if quick else "") + "."
+            "(minutes per frame)" + (", clear only in the quick run" if quick else "") + ", "
+            "so its rows are in the second table, beside every method on that frame alone. "
+            "Caveats, all against RL: at pyolaf's default sampling its lenslet phase aliases "
+            "for these optics, so its operator is not exactly the model that made the frames "
+            "(which lfmloc's fit uses; docs/physics.md); its depth planes are "
+            f"{planes[1] - planes[0]:g} um apart; and "
+            "its voxel-to-lenslet map follows pyolaf's indices (checked on single voxels to "
+            "0.6 px, experiments/rl_pyolaf.py)."
         )
+    data.update({f"first frame {c}/{n}": v for (c, n), v in first.items()})
+    body = intro + "\n\n" + table
+    if table1:
+        body += "\n\nThe first frame of each condition alone, with pyolaf RL:\n\n" + table1
     sec = C.Section("Headline: every method on the same frames (experiments 1, 2, 9)",
-                    intro + "\n\n" + table, figs, data, time.perf_counter() - t0)  # fmt: skip
+                    body, figs, data, time.perf_counter() - t0)  # fmt: skip
     return [sec, _e2(results), _e9(results)]
 
 

@@ -99,7 +99,8 @@ def run(out: Path, quick: bool = False, seed: int = 401) -> list[C.Section]:
         f"(>= 3/4 of trials from there up): {summary}; the paper reports 10 um (the cell "
         "diameter).\n\n"
         + C.md_table(
-            ["method", "separation (um)", "success", "depth RMSE when resolved (um)"], rows
+            ["method", "separation (um)", "success", "depth error when resolved (um, RMS over "
+             "the pair, mean over trials)"], rows
         )
     )
     return [C.Section("Experiment 4: two cells separated in depth", text, figs, data,

@@ -22,7 +22,7 @@ from lfmloc.simulate import Scene
 SIDE = 384
 
 
-def run(out: Path, quick: bool = False, seed: int = 601) -> list[C.Section]:
+def run(out: Path, quick: bool = False, seed: int = 611) -> list[C.Section]:
     t0 = time.perf_counter()
     radii = [1.0, 5.0, 9.0] if quick else [1.0, 3.0, 5.0, 7.0, 9.0, 11.0, 13.0]
     n_trials = 1 if quick else 3
@@ -86,7 +86,7 @@ def run(out: Path, quick: bool = False, seed: int = 601) -> list[C.Section]:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seed", type=int, default=601)
+    ap.add_argument("--seed", type=int, default=611)
     ap.add_argument("--out", type=Path, default=Path("experiments/out"))
     a = ap.parse_args()
     for s in run(a.out, a.quick, a.seed):

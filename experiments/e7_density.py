@@ -61,6 +61,8 @@ def run(out: Path, quick: bool = False, seed: int = 701) -> list[C.Section]:
     for ax in axes:
         ax.set_xlabel("cells per (100 um)^3")
         ax.set_xscale("log")
+        ax.set_xticks(densities, [f"{d:g}" for d in densities])
+        ax.minorticks_off()
         ax.legend(fontsize=7)
     fig.suptitle("Density (clear)")
     figs = [C.save_figure(fig, out, "e7_density")]

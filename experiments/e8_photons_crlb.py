@@ -1,7 +1,7 @@
 """Experiment 8: photon budget, RMSE against photons per cell beside the Cramer-Rao bound.
 
-Well separated 10 um cells (a 3 x 3 pattern 80 um apart, each jittered by up
-to 2.5 um, depths uniform in -25..25 um, so that no two light cones overlap)
+Well separated 10 um cells (a 3 x 3 pattern 95 um apart, each jittered by up
+to 2.5 um, depths uniform in -25..25 um, so that no two light discs overlap)
 in a clear 1024 x 1024 px frame, all with the same number of detected
 photons ``N``. The noise-free image is rendered once at unit brightness and
 scaled (it is linear in ``N``); every realization draws the camera noise
@@ -34,7 +34,7 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
         levels, n_real = [3e3, 3e4], 1
     else:
         side = 1024
-        centres = [(x, y) for y in (-80.0, 0.0, 80.0) for x in (-80.0, 0.0, 80.0)]
+        centres = [(x, y) for y in (-95.0, 0.0, 95.0) for x in (-95.0, 0.0, 95.0)]
         zr = (-25.0, 25.0)
         levels, n_real = [1e3, 3e3, 1e4, 3e4, 1e5, 3e5], 3
     rng = np.random.default_rng(seed)
@@ -71,7 +71,8 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
         data[m] = {"rmse_um": rm.tolist(), "recall": rec, "precision": prec,
                    "ratio": (rm / bound_axis).tolist()}  # fmt: skip
         for a, n in enumerate(levels):
-            rows.append([m, n, rec[a], prec[a], *rm[a], *bound_axis[a], *(rm[a] / bound_axis[a])])
+            ratio = [f"{v:.3g}" + ("*" if rec[a] < 1 else "") for v in rm[a] / bound_axis[a]]
+            rows.append([m, n, rec[a], prec[a], *rm[a], *bound_axis[a], *ratio])
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), sharey=True)
     for ax, k, lab in zip(axes, range(3), "xyz", strict=True):
         ax.plot(levels, bound_axis[:, k], "k-", lw=2, label="CRLB")
@@ -87,10 +88,16 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
     figs = [C.save_figure(fig, out, "e8_photons_crlb")]
     header = ["method", "photons / cell", "recall", "precision", "RMSE x", "RMSE y", "RMSE z",
               "CRLB x", "CRLB y", "CRLB z", "ratio x", "ratio y", "ratio z"]  # fmt: skip
+    n_fits = len(centres) * n_real
     text = (
         f"{len(centres)} cells per frame, {n_real} noise realization(s) per level, "
-        f"{side} x {side} px, seed {seed}; the bound took {t_crlb:.0f} s (7 renders). "
-        "RMSE in um over all matched cells (gate 10 um).\n\n" + C.md_table(header, rows)
+        f"{side} x {side} px, seed {seed}; the bound took {t_crlb:.0f} s. RMSE in um over the "
+        f"matched cells (gate 10 um): {n_fits} cell fits per level, so each RMSE carries about "
+        f"+-{100 / np.sqrt(2 * n_fits):.0f} % statistical uncertainty. * marks levels where "
+        "some cells were not found: there the RMSE covers the found (brighter-looking) cells "
+        "only, while the bound is the mean over all cells. The bound assumes the background is "
+        "known and the cell a 5 um ball; lfmloc also fits a background plane.\n\n"
+        + C.md_table(header, rows)
     )
     return [C.Section("Experiment 8: photon budget and the Cramer-Rao bound", text, figs, data,
                       time.perf_counter() - t0)]  # fmt: skip

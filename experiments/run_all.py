@@ -27,6 +27,8 @@ sys.path.insert(0, str(HERE))
 
 import common as C  # noqa: E402
 
+from lfmloc.optics import Microscope  # noqa: E402
+
 EXPERIMENTS = {
     "e1": "e1_headline",
     "e3": "e3_dictionaries",
@@ -38,19 +40,25 @@ EXPERIMENTS = {
 }
 
 
+def _commit() -> str:
+    """Short commit of the checkout, with "+changes" when the working tree differs."""
+    try:
+        run = dict(cwd=HERE, capture_output=True, text=True, check=False)
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], **run).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "src", "experiments"],
+                               **run).stdout.strip()  # fmt: skip
+    except OSError:
+        return ""
+    return commit + ("+changes" if commit and dirty else "")
+
+
 def machine() -> str:
     import numpy
     import scipy
 
     import lfmloc
 
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True,
-            check=False,
-        ).stdout.strip()  # fmt: skip
-    except OSError:
-        commit = ""
+    commit = _commit()
     return (
         f"{platform.node() or 'unknown host'}, {platform.machine()}, {os.cpu_count()} CPU cores, "
         f"Python {platform.python_version()}, numpy {numpy.__version__}, scipy "
@@ -77,10 +85,14 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--only", help="comma-separated experiments (e1,e3,...,e8)")
     ap.add_argument("--no-rl", action="store_true", help="skip the pyolaf RL peer")
+    ap.add_argument("--report-only", action="store_true",
+                    help="rebuild the report from the stored sections, run nothing")  # fmt: skip
     a = ap.parse_args(argv)
     out = a.out or (HERE / "out-quick" if a.quick else HERE.parent / "docs")
     out.mkdir(parents=True, exist_ok=True)
     names = list(EXPERIMENTS) if not a.only else [s.strip() for s in a.only.split(",")]
+    if a.report_only:
+        names = []
     unknown = [n for n in names if n not in EXPERIMENTS]
     if unknown:
         ap.error(f"unknown experiment(s) {unknown}; choose from {', '.join(EXPERIMENTS)}")
@@ -96,7 +108,7 @@ def main(argv=None) -> int:
         for s in got:
             print(f"[{n}] {s.title}: {s.seconds:.0f} s", flush=True)
         record = {"quick": a.quick, "seconds": time.perf_counter() - t, "finished": _now(),
-                  "sections": [vars(s) for s in got]}  # fmt: skip
+                  "commit": _commit(), "sections": [vars(s) for s in got]}  # fmt: skip
         (store / f"{n}.json").write_text(json.dumps(record, indent=1, default=_default))
     # the report: every experiment's latest run of this mode (``--only`` reruns a subset)
     sections: list[C.Section] = []
@@ -108,8 +120,10 @@ def main(argv=None) -> int:
             if rec["quick"] == a.quick:
                 runs[n] = rec
                 sections += [C.Section(**s) for s in rec["sections"]]
+    commits = sorted({r.get("commit") or "unknown" for r in runs.values()})
     total = sum(r["seconds"] for r in runs.values())
     now = _now()
+    o = Microscope.preset("song2020")
     mode = "quick (reduced sizes)" if a.quick else "full"
     lines = [
         "# Results: lfmloc against the paper, its peers and the physical limit",
@@ -120,17 +134,23 @@ def main(argv=None) -> int:
         + ", ".join(f"{n} {r['seconds'] / 60:.1f} min, {r['finished']}" for n, r in runs.items())
         + ").",
         f"Machine: {machine()}.",
+        "" if len(commits) == 1 else
+        f"**The sections come from runs at different commits ({', '.join(commits)}); rerun "
+        "`make experiments` for a consistent report.**",
         "",
         "All images are simulated with the paper's instrument (`Microscope.preset(\"song2020\")`: "
-        "25x / NA 1.0 water objective, 125 um lenslets, f = 1250 um, 6.5 um pixels, "
-        "0.65 um emission) on a lenslet grid rotated by -1.32 deg with a sub-pixel offset, "
+        f"{o.magnification:g}x / NA {o.numerical_aperture:g} objective in a medium of index "
+        f"{o.medium_index:g}, {o.lenslet_pitch_um:g} um lenslets, f = "
+        f"{o.lenslet_focal_length_um:g} um, {o.pixel_size_um:g} um pixels, "
+        f"{o.wavelength_um:g} um emission) on a lenslet grid rotated by -1.32 deg with a "
+        "sub-pixel offset, "
         "with camera noise (Poisson, 1.6 e read noise, 100 ADU offset). Each experiment's "
         "seeds are in its section; its script in `experiments/` states the set-up in full.",
         "",
-        "**Inverse crime.** These frames come from lfmloc's own forward model, which the "
-        "fit also uses: the sub-micrometre errors show the algorithm when the model is "
-        "right, not what tissue will give. The frames made by pyolaf's independent model "
-        "(`benchmarks/pyolaf_images.py`, docs/benchmarks.md) give 0.3 to 0.5 um in depth.",
+        "**Inverse crime.** These frames come from lfmloc's own forward model, which "
+        "lfmloc's fit also uses: its errors here show the algorithm when the model is right, "
+        "not what tissue will give. On frames made by pyolaf's independent model "
+        "(`benchmarks/pyolaf_images.py`, docs/benchmarks.md) its depth error is larger.",
         "",
     ]
     notes = HERE / "notes.md"

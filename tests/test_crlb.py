@@ -71,12 +71,38 @@ def test_crlb_separate_cells_share_renders(frame256, session_cache):
     np.testing.assert_allclose(both.std[1], alone.std[0], rtol=2e-3)
 
 
+def test_crlb_cells_of_different_depths_keep_their_own_light(session_cache):
+    o = Microscope.preset("song2020").replace(sensor_shape_px=(384, 384))
+    g = LensletGrid.from_optics(o)
+    # a deep cell's wide light disc reaches past the midpoint towards a cell in focus:
+    # a nearest-centre split would credit the deep cell's outer light to the other one
+    deep, focus = (-30.0, 0.0, 12.0), (20.0, 0.0, 0.0)
+    both = Scene([deep[0], focus[0]], [0.0, 0.0], [deep[2], focus[2]], [5.0, 5.0], [2e4, 2e4])
+    r_deep, r_focus = footprint_radius_um(o, 12.0, 5.0), footprint_radius_um(o, 0.0, 5.0)
+    assert r_deep + r_focus < 50.0 and r_deep > 25.0 + 2.0  # disjoint, but past the midpoint
+    shared = crlb(o, both, grid=g)
+    alone = [crlb(o, Scene([c[0]], [0.0], [c[2]], [5.0], [2e4]), grid=g) for c in (deep, focus)]
+    for i in range(2):
+        np.testing.assert_allclose(shared.std[i], alone[i].std[0], rtol=2e-3)
+
+
 def test_crlb_input_errors(frame256):
     o, g = frame256
+    one = Scene([0.0], [0.0], [0.0], [5.0], [1e4])
     with pytest.raises(InputError, match="radius > 0"):
         crlb(o, Scene([0.0], [0.0], [0.0], [0.0], [1e4]), grid=g)
     with pytest.raises(InputError, match="step_um"):
-        crlb(o, Scene([0.0], [0.0], [0.0], [5.0], [1e4]), grid=g, step_um=0)
+        crlb(o, one, grid=g, step_um=0)
+    with pytest.raises(InputError, match="must be a number"):
+        crlb(o, one, grid=g, step_um="half")
+    with pytest.raises(InputError, match="finite"):
+        crlb(o, one, grid=g, background_photons_per_px=np.inf)
+    with pytest.raises(InputError, match="photons"):
+        crlb(o, one, grid=g, photons=[])
+    with pytest.raises(InputError, match="outside the sensor"):
+        crlb(o, Scene([500.0], [0.0], [0.0], [5.0], [1e4]), grid=g)
+    with pytest.raises(InputError, match="Scene"):
+        crlb(o, [0.0, 0.0, 0.0], grid=g)
 
 
 def test_crlb_photon_levels_match_separate_calls(frame256, session_cache):

@@ -93,8 +93,13 @@ def fisher_information(
 
 
 def footprint_radius_um(optics: Microscope, z_um: float, radius_um: float = 0.0) -> float:
-    """Radius (um, specimen) of the light cone of a source at depth ``z_um`` at the native plane."""
-    return abs(float(z_um)) * float(np.tan(optics.aperture_half_angle_rad)) + float(radius_um)
+    """Radius (um, specimen) that holds a source's light at the native plane.
+
+    The light cone of the ball's far surface, ``(|z| + r) tan(alpha) + r``, plus
+    one lenslet (the micro-images' extent and diffraction).
+    """
+    cone = (abs(float(z_um)) + float(radius_um)) * float(np.tan(optics.aperture_half_angle_rad))
+    return cone + float(radius_um) + optics.lenslet_pitch_specimen_um
 
 
 @dataclass(frozen=True)
@@ -124,10 +129,15 @@ def _expected(optics, grid, x, y, z, r, n):
     return simulate(optics, scene, None, grid=grid, camera=None).expected.astype(np.float64)
 
 
-def _groups(optics: Microscope, scene: Scene) -> list[np.ndarray]:
-    n = len(scene)
+def _reach(optics: Microscope, scene: Scene) -> np.ndarray:
     pairs = zip(scene.z_um, scene.radius_um, strict=True)
-    reach = np.array([footprint_radius_um(optics, z, r) for z, r in pairs])
+    return np.array([footprint_radius_um(optics, z, r) for z, r in pairs])
+
+
+def _groups(optics: Microscope, scene: Scene) -> list[np.ndarray]:
+    """All cells in one render when their light discs are disjoint, else one by one."""
+    n = len(scene)
+    reach = _reach(optics, scene)
     xy = np.column_stack([scene.x_um, scene.y_um])
     dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(n) * 1e9
     if np.all(dist > reach[:, None] + reach[None]):
@@ -135,14 +145,39 @@ def _groups(optics: Microscope, scene: Scene) -> list[np.ndarray]:
     return [np.array([i]) for i in range(n)]
 
 
-def _check(scene: Scene, step_um: float, background: float) -> None:
-    if not (np.isfinite(step_um) and 0 < step_um <= 2.0):
+def _number(name: str, value) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} = {value!r} must be a number") from None
+    if not np.isfinite(v):
+        raise InputError(f"{name} = {value!r} must be finite")
+    return v
+
+
+def _check(optics, scene, grid, camera, step_um, background) -> None:
+    if not isinstance(optics, Microscope):
+        raise InputError("optics must be a lfmloc.optics.Microscope")
+    if not isinstance(scene, Scene):
+        raise InputError("scene must be a lfmloc.simulate.Scene")
+    if not isinstance(camera, Camera):
+        raise InputError("camera must be a lfmloc.simulate.Camera")
+    if grid is not None and not isinstance(grid, LensletGrid):
+        raise InputError("grid must be a lfmloc.grid.LensletGrid")
+    if not 0 < _number("step_um", step_um) <= 2.0:
         raise InputError(f"step_um = {step_um} must be in (0, 2]")
-    if not background >= 0:
+    if not _number("background_photons_per_px", background) >= 0:
         raise InputError(f"background_photons_per_px = {background} must be >= 0")
     if len(scene) == 0 or np.any(scene.radius_um <= 0) or np.any(scene.brightness <= 0):
         raise InputError(
             "the scene needs at least one cell, each with radius > 0 and brightness > 0"
+        )
+    half = np.array(optics.sensor_shape_px, float)[::-1] * optics.pixel_size_specimen_um / 2
+    off = (np.abs(scene.x_um) >= half[0]) | (np.abs(scene.y_um) >= half[1])
+    if np.any(off):
+        raise InputError(
+            f"cell(s) {np.nonzero(off)[0].tolist()} lie outside the sensor's field of view "
+            f"(+-{half[0]:.1f} x +-{half[1]:.1f} um); no light, no bound"
         )
 
 
@@ -161,11 +196,12 @@ def _unit_jacobians(optics, scene, grid, step_um):
             plus = _expected(optics, grid, x + d[0], y + d[1], z + d[2], r, unit[g])
             minus = _expected(optics, grid, x - d[0], y - d[1], z - d[2], r, unit[g])
             derivs.append((plus - minus) / (2 * step_um))
-        if len(g) > 1:  # every pixel is credited to the nearest cell's image point
+        if len(g) > 1:  # disjoint light discs: a pixel belongs to the disc that holds it
             pr, pc = specimen_to_sensor_px(optics, x, y)
+            reach_px = _reach(optics, scene)[g] / optics.pixel_size_specimen_um
             rr, cc = np.mgrid[0:rows, 0:cols]
-            d2 = (rr[None] - pr[:, None, None]) ** 2 + (cc[None] - pc[:, None, None]) ** 2
-            owner = np.argmin(d2, axis=0)
+            d = np.sqrt((rr[None] - pr[:, None, None]) ** 2 + (cc[None] - pc[:, None, None]) ** 2)
+            owner = np.argmin(d / reach_px[:, None, None], axis=0)
         else:
             owner = np.zeros((rows, cols), dtype=int)
         for m, cell in enumerate(g):
@@ -176,10 +212,14 @@ def _unit_jacobians(optics, scene, grid, step_um):
 
 
 def _std(info: np.ndarray) -> np.ndarray:
+    """sqrt(diag(I^-1)); inf for parameters the data cannot determine."""
     try:
-        return np.sqrt(np.diag(np.linalg.inv(info)))
+        d = np.diag(np.linalg.inv(info))
     except np.linalg.LinAlgError:
         return np.full(info.shape[0], np.inf)
+    if np.linalg.cond(info) > 1e14:
+        return np.full(info.shape[0], np.inf)
+    return np.sqrt(np.where(d > 0, d, np.inf))
 
 
 def crlb(
@@ -199,10 +239,14 @@ def crlb(
     optics : Microscope
         The microscope, with ``sensor_shape_px`` the frame's size.
     scene : Scene
-        Cells (radius > 0) whose bounds to compute. Cells whose light cones
-        overlap on the native plane are rendered one at a time; otherwise
-        all cells share each render and every pixel is credited to the
-        nearest cell (each bound then ignores its neighbours' light).
+        Cells (radius > 0) whose bounds to compute. When the discs that hold
+        the cells' light (:func:`footprint_radius_um`) are disjoint, all
+        cells share each render and every pixel is credited to the disc that
+        holds it; otherwise each cell is rendered alone, and its bound
+        ignores its neighbours' light and their unknown parameters (it is
+        then optimistic: the joint bound of overlapping cells is larger).
+        The background is taken as known (lfmloc's fit estimates a
+        background plane: another reason the bound is optimistic).
     grid : LensletGrid, optional
         Lenslet grid on the sensor; default :meth:`LensletGrid.from_optics`.
     camera : Camera, optional
@@ -230,11 +274,19 @@ def crlb(
         (photons).
     """
     camera = Camera() if camera is None else camera
-    _check(scene, step_um, background_photons_per_px)
+    _check(optics, scene, grid, camera, step_um, background_photons_per_px)
+    step_um = float(step_um)
     grid = LensletGrid.from_optics(optics) if grid is None else grid
-    levels = None if photons is None else np.atleast_1d(np.asarray(photons, dtype=float))
-    if levels is not None and not (levels.ndim == 1 and np.all(levels > 0)):
-        raise InputError("photons must be a 1-D list of positive photon counts")
+    levels = None
+    if photons is not None:
+        try:
+            levels = np.atleast_1d(np.asarray(photons, dtype=float))
+        except (TypeError, ValueError):
+            levels = np.array([np.nan])
+        if not (levels.ndim == 1 and levels.size and np.all(np.isfinite(levels) & (levels > 0))):
+            raise InputError(
+                f"photons = {photons!r} must be a non-empty 1-D list of finite positive counts"
+            )
     per_cell = _unit_jacobians(optics, scene, grid, step_um)
     bright = [scene.brightness] if levels is None else [np.full(len(scene), v) for v in levels]
     read = camera.read_noise_e
