@@ -133,7 +133,8 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
     # ---- figure: truth and detections (x-y and x-z) on the first clear and scattering frames
     figs = []
     shown = [n for n in ("lfmloc", "paper", "phase-space", "rl") if ("clear", n) in examples]
-    fig, axes = plt.subplots(2, len(shown), figsize=(3.6 * len(shown), 6.6), squeeze=False)
+    fig, axes = plt.subplots(2, len(shown), figsize=(3.6 * len(shown), 7.0), squeeze=False,
+                             constrained_layout=True)  # fmt: skip
     for c, name in enumerate(shown):
         for r_, cond in enumerate(("clear", "scattering")):
             ax = axes[r_, c]
@@ -163,9 +164,9 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
             ax.bar(x + (a - 1) * 0.27, v, 0.27, label=f"RMSE {lab}")
         for a, v in enumerate(C.PAPER[cond]):
             ax.axhline(v, color=f"C{a}", ls="--", lw=0.8)
-        ax.set_xticks(x, names, rotation=20)
+        ax.set_xticks(x, [n + (" *" if n == "rl" else "") for n in names], rotation=20)
         ax.set_yscale("log")
-        ax.set_title(f"{cond} (dashed: paper, reported)")
+        ax.set_title(f"{cond} (dashed: paper, reported; * first frame only)", fontsize=10)
     axes[0].set_ylabel("RMSE (um)")
     axes[0].legend(fontsize=8)
     figs.append(C.save_figure(fig, out, "e1_rmse"))

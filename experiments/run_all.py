@@ -43,7 +43,7 @@ EXPERIMENTS = {
 def _commit() -> str:
     """Short commit of the checkout, with "+changes" when the working tree differs."""
     try:
-        run = dict(cwd=HERE, capture_output=True, text=True, check=False)
+        run = dict(cwd=HERE.parent, capture_output=True, text=True, check=False)
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], **run).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--", "src", "experiments"],
                                **run).stdout.strip()  # fmt: skip
