@@ -85,24 +85,12 @@ def _import_pyolaf():
     return yaml, geometry, lf
 
 
-@contextlib.contextmanager
 def _fast_masks(geometry):
-    """pyolaf's ``LFM_fixMask`` fills the holes of a round patch mask one pixel at a
-    time with a full 2-D convolution each (minutes at 57 px). On a regular grid whose
-    spacing equals the mask size, tiles never overlap and every hole is filled, so
-    the result is all ones: return that directly (same result, checked at 19 px)."""
-    original = geometry.LFM_fixMask
+    """pyolaf's ``LFM_fixMask`` on a regular grid, without the minutes
+    (:func:`lfmloc.reference.pyolaf_fast_masks`)."""
+    from lfmloc.reference import pyolaf_fast_masks
 
-    def fix(mask, spacing, grid_type):
-        if grid_type == "reg" and tuple(int(s) for s in spacing) == mask.shape:
-            return np.ones_like(mask)
-        return original(mask, spacing, grid_type)
-
-    geometry.LFM_fixMask = fix
-    try:
-        yield
-    finally:
-        geometry.LFM_fixMask = original
+    return pyolaf_fast_masks()
 
 
 def _quiet():
@@ -138,16 +126,10 @@ def pyolaf_geometry(
             False,
             imgSize=np.array([SPACING_PX * n_lenslets] * 2),
         )
-    dr = np.array(res["depthRange"]) + cam["offsetFobj"]
+    from lfmloc.reference import pyolaf_sampling_grids
+
     with _quiet():
-        size = lf.LFM_computePSFsize(dr[np.argmax(np.abs(dr))], cam)
-        res["usedLensletCenters"] = lf.LFM_getUsedCenters(size, centres)
-    half = int(max(res["Nnum"][1] * size, 2 * res["Nnum"][1]))
-    sr, nh = res["sensorRes"], res["Nnum_half"]
-    res["yspace"] = sr[0] * np.arange(-half, half + 1)
-    res["xspace"] = sr[1] * np.arange(-half, half + 1)
-    res["yMLspace"] = sr[0] * np.arange(-nh[0] + 1, nh[0])
-    res["xMLspace"] = sr[1] * np.arange(-nh[1] + 1, nh[1])
+        half = pyolaf_sampling_grids(cam, res, centres)
     res["depths"] = d.copy()
     return cam, res, centres, half
 

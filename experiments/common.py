@@ -192,6 +192,22 @@ class Section:
     seconds: float = 0.0
 
 
+def script_main(run, doc: str, seed: int, rl_flag: bool = False) -> None:
+    """The command line of one experiment script: ``[--quick] [--seed N] [--out DIR]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="reduced sizes")
+    ap.add_argument("--seed", type=int, default=seed)
+    ap.add_argument("--out", type=Path, default=Path("experiments/out"))
+    if rl_flag:
+        ap.add_argument("--no-rl", action="store_true", help="skip the pyolaf RL peer")
+    a = ap.parse_args()
+    kw = {"use_rl": not a.no_rl} if rl_flag else {}
+    for s in run(a.out, a.quick, a.seed, **kw):
+        print(f"## {s.title}\n\n{s.text}\n\n({s.seconds:.0f} s)")
+
+
 def md_table(header: list[str], rows: list[list]) -> str:
     def fmt(v):
         if isinstance(v, float):

@@ -15,7 +15,6 @@ cell and a correlated log-normal background (``lfmloc.simulate.Scattering``).
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 from pathlib import Path
@@ -257,11 +256,4 @@ def _e9(results) -> C.Section:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seed", type=int, default=101)
-    ap.add_argument("--no-rl", action="store_true")
-    ap.add_argument("--out", type=Path, default=Path("experiments/out"))
-    a = ap.parse_args()
-    for s in run(a.out, a.quick, a.seed, not a.no_rl):
-        print(f"## {s.title}\n\n{s.text}\n\n({s.seconds:.0f} s)")
+    C.script_main(run, __doc__, 101, rl_flag=True)

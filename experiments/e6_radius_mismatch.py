@@ -9,7 +9,6 @@ cell that the r* = 5 um model cannot explain breaks into several).
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
@@ -84,10 +83,4 @@ def run(out: Path, quick: bool = False, seed: int = 611) -> list[C.Section]:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seed", type=int, default=611)
-    ap.add_argument("--out", type=Path, default=Path("experiments/out"))
-    a = ap.parse_args()
-    for s in run(a.out, a.quick, a.seed):
-        print(f"## {s.title}\n\n{s.text}\n\n({s.seconds:.0f} s)")
+    C.script_main(run, __doc__, 611)

@@ -15,7 +15,6 @@ over bound (1 is the best any unbiased estimator can do).
 
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
@@ -104,10 +103,4 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seed", type=int, default=801)
-    ap.add_argument("--out", type=Path, default=Path("experiments/out"))
-    a = ap.parse_args()
-    for s in run(a.out, a.quick, a.seed):
-        print(f"## {s.title}\n\n{s.text}\n\n({s.seconds:.0f} s)")
+    C.script_main(run, __doc__, 801)

@@ -68,6 +68,7 @@ from lfmloc.grid import LensletGrid, sensor_px_to_specimen
 from lfmloc.lightfield import rectify
 from lfmloc.optics import Microscope
 from lfmloc.psf import cache_dir
+from lfmloc.reference import pyolaf_fast_masks
 
 __all__ = ["RLPeer"]
 
@@ -93,28 +94,10 @@ def _quiet(progress: bool = False):
                 yield
 
 
-@contextlib.contextmanager
 def _fast_masks(geometry):
-    """Replace pyolaf's ``LFM_fixMask`` by its result on a regular grid.
-
-    ``LFM_fixMask`` fills the holes of the round patch mask pixel by pixel, a
-    full 2-D convolution per pixel (minutes at large spacing). On a regular grid
-    whose spacing equals the mask's size the patches tile the plane without
-    overlap, so every pixel ends up filled: the result is all ones. Other grids
-    go to the original.
-    """
-    original = geometry.LFM_fixMask
-
-    def fix(mask, spacing, grid_type):
-        if grid_type == "reg" and tuple(int(s) for s in spacing) == tuple(mask.shape):
-            return np.ones_like(mask)
-        return original(mask, spacing, grid_type)
-
-    geometry.LFM_fixMask = fix
-    try:
-        yield
-    finally:
-        geometry.LFM_fixMask = original
+    """pyolaf's ``LFM_fixMask`` on a regular grid, without the minutes
+    (:func:`lfmloc.reference.pyolaf_fast_masks`)."""
+    return pyolaf_fast_masks()
 
 
 def _camera(optics: Microscope, spacing_px: int) -> dict:

@@ -15,6 +15,7 @@ the differences):
 
 from __future__ import annotations
 
+import contextlib
 import math
 import tempfile
 from pathlib import Path
@@ -24,7 +25,13 @@ import numpy as np
 from .errors import LfmlocError
 from .optics import Microscope
 
-__all__ = ["pyolaf_camera", "pyolaf_setup", "pyolaf_point_pattern"]
+__all__ = [
+    "pyolaf_camera",
+    "pyolaf_fast_masks",
+    "pyolaf_point_pattern",
+    "pyolaf_sampling_grids",
+    "pyolaf_setup",
+]
 
 
 def _import_pyolaf():
@@ -84,6 +91,15 @@ def pyolaf_setup(optics: Microscope, spacing_px: int, depths_pyolaf_um) -> tuple
         imgSize=np.array([spacing_px * 41, spacing_px * 41]),
     )
     res["depths"] = depths.copy()
+    half = pyolaf_sampling_grids(camera, res, centres)
+    return camera, res, half
+
+
+def pyolaf_sampling_grids(camera: dict, res: dict, centres) -> int:
+    """Fill in the sampling grids of ``res`` that ``LFM_computeLFMatrixOperators`` sets
+    (used lenslet centres, PSF and lenslet sample coordinates); returns the PSF
+    grid's half-width in samples."""
+    _, _, lf = _import_pyolaf()
     dr = np.array(res["depthRange"]) + camera["offsetFobj"]
     size = lf.LFM_computePSFsize(dr[np.argmax(np.abs(dr))], camera)
     res["usedLensletCenters"] = lf.LFM_getUsedCenters(size, centres)
@@ -93,7 +109,32 @@ def pyolaf_setup(optics: Microscope, spacing_px: int, depths_pyolaf_um) -> tuple
     res["xspace"] = sr[1] * np.arange(-half, half + 1)
     res["yMLspace"] = sr[0] * np.arange(-nh[0] + 1, nh[0])
     res["xMLspace"] = sr[1] * np.arange(-nh[1] + 1, nh[1])
-    return camera, res, half
+    return half
+
+
+@contextlib.contextmanager
+def pyolaf_fast_masks():
+    """Replace pyolaf's ``LFM_fixMask`` by its result on a regular grid, for the block.
+
+    ``LFM_fixMask`` fills the holes of the round patch mask pixel by pixel, a
+    full 2-D convolution per pixel (minutes at 57 px per lenslet). On a regular
+    grid whose spacing equals the mask's size the patches tile the plane without
+    overlap, so every pixel ends up filled: the result is all ones. Other grids
+    go to the original.
+    """
+    _, geometry, _ = _import_pyolaf()
+    original = geometry.LFM_fixMask
+
+    def fix(mask, spacing, grid_type):
+        if grid_type == "reg" and tuple(int(s) for s in spacing) == tuple(mask.shape):
+            return np.ones_like(mask)
+        return original(mask, spacing, grid_type)
+
+    geometry.LFM_fixMask = fix
+    try:
+        yield
+    finally:
+        geometry.LFM_fixMask = original
 
 
 def pyolaf_point_pattern(
