@@ -42,6 +42,7 @@ from lfmloc import Camera, Microscope  # noqa: E402
 from lfmloc import localize as lz  # noqa: E402
 from lfmloc.cache import cache_dir, entry_key, source_digest  # noqa: E402
 from lfmloc.decode.grid import LensletGrid  # noqa: E402
+from lfmloc.errors import InputError  # noqa: E402
 from lfmloc.forward.simulate import Scene, random_scene, simulate  # noqa: E402
 from lfmloc.localize.evaluate import match  # noqa: E402
 
@@ -199,12 +200,17 @@ def main(argv: list[str] | None = None) -> None:
             for seed in seeds:
                 raw, truth, grid = _frame(c, seed)
                 t = time.perf_counter()
-                res = lz.localize(raw, models, grid, NOMINAL_CAMERA)
+                try:
+                    res = lz.localize(raw, models, grid, NOMINAL_CAMERA)
+                except InputError as exc:  # refused: nothing found, and say why
+                    print(f"{c.name}, seed {seed}: refused: {exc}")
+                    results.append((np.zeros((0, 3)), np.ones((0, 3)), truth))
+                    continue
                 times.append(time.perf_counter() - t)
                 sig = np.column_stack([res.x_sig_um, res.y_sig_um, res.z_sig_um])
                 results.append((res.positions, sig, truth))
         s = score(results)
-        s["s_per_frame"] = statistics.median(times)
+        s["s_per_frame"] = statistics.median(times) if times else float("nan")
         out[c.name] = s
         rows.append([
             c.name, str(s["n_true"]), f"{s['recall']:.2f}", f"{s['precision']:.2f}",

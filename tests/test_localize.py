@@ -141,7 +141,7 @@ def test_empty_field_is_refused_as_showing_no_micro_images(small_case):
         (lambda r: np.where(np.arange(r.size).reshape(r.shape) == 5, np.nan, r), "NaN"),
         (lambda r: r[:300], "lenslets"),
         (lambda r: np.stack([r, r]), "2-D"),
-        (lambda r: r.astype(float) - 130.0, "below the camera offset"),
+        (lambda r: r.astype(float) - 130.0, "below the camera offset"),  # all of them
         (lambda r: -np.abs(r.astype(float)) - 1, "no positive pixels"),
         (lambda r: np.random.default_rng(0).poisson(300, r.shape).astype(np.uint16),
          "no micro-images"),

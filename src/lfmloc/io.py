@@ -406,6 +406,13 @@ def write_json(path: str | Path, obj: Any, *, overwrite: bool = False) -> Path:
     return path
 
 
+def write_text(path: str | Path, text: str, *, overwrite: bool = False) -> Path:
+    """Write ``text`` (UTF-8), atomically, after :func:`check_writable`."""
+    path = check_writable(path, overwrite)
+    _atomic_write_bytes(path, text.encode())
+    return path
+
+
 def read_json(path: str | Path) -> Any:
     """Read a JSON file; one-line errors naming the file."""
     path = Path(path)

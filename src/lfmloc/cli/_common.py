@@ -19,7 +19,15 @@ PITCH_TOLERANCE = 0.05
 
 
 class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """``--help`` shows every default, and descriptions keep their line breaks."""
+    """``--help`` shows every default, and descriptions keep their line breaks.
+
+    A flag whose default is None (its help says what applies instead, often a
+    setting's default) gets no ``(default: None)``."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
 
 
 # ----------------------------------------------------------------------------- argument types

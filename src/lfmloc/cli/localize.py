@@ -44,7 +44,27 @@ def add(sub) -> None:
     g.add_argument("--no-refine", action="store_true",
                    help="positions from the coefficients (no continuous fit)")  # fmt: skip
     g.add_argument("--threshold", type=c.fraction, default=None,
-                   help="detection threshold, relative to the strongest (default 0.05)")
+                   help="also a detection threshold relative to the strongest response "
+                        "(the paper's; default none: thresholds follow the noise)")
+    from ..localize.settings import Settings
+
+    d = Settings()
+    g.add_argument("--lam-sigma", type=c.positive_float, default=None,
+                   help=f"sparsity weight in units of the frame's noise (default {d.lam_sigma:g})")
+    g.add_argument("--detect-sigma", type=c.nonnegative_float, default=None,
+                   help="a candidate's photons over one atom's noise-equivalent photons "
+                        f"(default {d.detect_sigma:g})")
+    g.add_argument("--detect-rounds", type=c.positive_int, default=None,
+                   help="detection rounds on the residual of the cells found; more find more "
+                        f"in dense bead fields (default {d.detect_rounds})")
+    g.add_argument("--min-snr", type=c.nonnegative_float, default=None,
+                   help=f"acceptance: brightness over its standard error (default {d.min_snr:g})")
+    g.add_argument("--min-explained", type=c.fraction, default=None,
+                   help="acceptance: the fraction of the light around a cell its model explains "
+                        f"(default {d.min_explained:g})")
+    g.add_argument("--min-blob-delta", type=float, default=None,
+                   help="acceptance: how much better a cell explains its window than a diffuse "
+                        "blob, in chi-square units; 0 suits beads (default: not applied)")
     g.add_argument("--paper", action="store_true",
                    help="the paper's configuration: rank-1 SVD, horizontal EPIs, no fit")
     c.add_camera(p)
@@ -85,8 +105,10 @@ def settings_from(args: argparse.Namespace):
         changes["epis"] = "horizontal"
     if args.no_refine:
         changes["refine"] = False
-    if args.threshold is not None:
-        changes["threshold"] = args.threshold
+    for name in ("threshold", "lam_sigma", "detect_sigma", "detect_rounds", "min_snr",
+                 "min_explained", "min_blob_delta"):
+        if getattr(args, name) is not None:
+            changes[name] = getattr(args, name)
     return Settings(**changes)
 
 

@@ -8,6 +8,11 @@ A fit is kept when
   ``min_explained`` of the weighted variation around it, beyond the noise
   (:func:`lfmloc.localize.fit.explained_fraction`). This is what rejects
   blobs of background fluorescence, which a ball fits only in part;
+* if ``min_blob_delta`` is set, it explains its window better than a diffuse
+  blob of light at its place would (:attr:`CellFit.blob_delta`);
+* it did not end on the edge of the depth range (within a quarter of a
+  depth step of ``depth_min_um`` or ``depth_max_um``): the fit's bound holds
+  a cell outside the range, or a blob, whose depth is not known;
 * it did not converge onto a brighter cell: a fit within ``merge_um`` (3D)
   of a brighter kept one is the same cell.
 """
@@ -25,9 +30,12 @@ __all__ = ["accept"]
 
 def accept(fits: list[CellFit], settings: Settings) -> list[CellFit]:
     """The fits that are cells, brightest first (see the module docstring)."""
+    edge = 0.25 * settings.depth_step_um
     good = [
         f for f in fits
         if f.snr >= settings.min_snr and f.brightness > 0 and f.explained >= settings.min_explained
+        and (settings.min_blob_delta is None or f.blob_delta > settings.min_blob_delta)
+        and settings.depth_min_um + edge < f.z_um < settings.depth_max_um - edge
     ]  # fmt: skip
     good.sort(key=lambda f: -f.brightness)
     if not good:

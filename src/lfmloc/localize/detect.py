@@ -7,10 +7,14 @@
    of a frame as one batch (:func:`code_epis`).
 2. The coefficients, converted to photons, become two volumes over
    ``(k, l, depth)``; their geometric mean, smoothed over one lenslet and
-   +- 2 um, is the detection score. Its local maxima above ``threshold``
-   times the strongest are the candidates (method.md section 6), each
-   placed at the coefficient-weighted centroid of its neighbourhood, and a
-   candidate near a stronger one is the same cell (:func:`detect`).
+   +- 2 um, is the detection score. Its local maxima holding enough photons
+   are the candidates (method.md section 6), each placed at the
+   coefficient-weighted centroid of its neighbourhood, and a candidate near
+   a stronger one is the same cell (:func:`detect`).
+
+The sparsity weight and the detection threshold are set by the frame's
+noise (:func:`epi_noise`), not by its brightest response, so that a bright
+cell does not hide dim ones.
 """
 
 from __future__ import annotations
@@ -22,11 +26,12 @@ import scipy.fft
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from ..decode.lightfield import LightField
 from ..errors import InputError
 from . import csc
 from .dictionary import Dictionary
 
-__all__ = ["Candidates", "epi_signals", "code_epis", "detect", "padded_length"]
+__all__ = ["Candidates", "epi_signals", "epi_noise", "code_epis", "detect", "padded_length"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -83,24 +88,40 @@ def padded_length(n: int, half_width: int) -> int:
     return scipy.fft.next_fast_len(n + 2 * half_width, real=True)
 
 
+def epi_noise(lf: LightField, read_variance: float) -> float:
+    """The noise of an atom's correlation with an EPI (photons), ``sigma_EPI``.
+
+    An EPI element ``E[j, l] = sum_i L[i, j, k, l]`` holds Poisson photons
+    plus read noise, variance ``sum_i (max(L, 0) + read_variance)``; a
+    unit-norm atom's correlation with white noise of that variance has that
+    standard deviation. The median over the EPIs' elements (of the decoded,
+    not purified, light field: purification removes the background's light,
+    not its noise) is a robust level for the frame.
+    """
+    var = np.clip(lf.data, 0, None).sum(axis=0) + read_variance * lf.n_angular  # (N_j, K, L)
+    return float(np.sqrt(np.median(var[:, lf.mask])))
+
+
 def code_epis(
     signals: list[np.ndarray],
     dic: Dictionary,
-    lam_rel: float,
+    lam: float | None = None,
+    lam_rel: float | None = None,
     tol: float = 1e-3,
     max_iter: int = 300,
 ) -> tuple[list[np.ndarray], dict]:
-    """Sparse codes of batches of EPIs ``(B, N, L)``, one shared ``lam``.
+    """Sparse codes of batches of EPIs ``(B, N, L)`` with the l1 weight ``lam`` (or
+    ``lam_rel`` times ``lambda_max`` over all batches, the paper's choice).
 
-    Each EPI is zero-padded by the atoms' half width (:func:`padded_length`);
-    ``lam = lam_rel * lambda_max`` over all batches.
+    Each EPI is zero-padded by the atoms' half width (:func:`padded_length`).
 
     Returns
     -------
     coefficients : list of ndarray, shape (B, L, M)
         Per batch, in photons (coefficients over the atoms' norms).
     info : dict
-        ``lam``, and per batch the ADMM iterations and whether it converged.
+        ``lam``, ``lambda_max`` (the weight above which every code is zero), and per
+        batch the ADMM iterations and whether it converged.
     """
     h = dic.centre
     atoms = dic.atoms.astype(np.float32)
@@ -116,8 +137,11 @@ def code_epis(
             "no EPI correlates positively with any atom: the frame holds no light-field "
             "signal (check the grid, the offset and the optics)"
         )
-    lam = lam_rel * lmax
-    out, info = [], {"lam": lam, "iterations": [], "converged": []}
+    if (lam is None) == (lam_rel is None):
+        raise InputError("give the sparsity weight as lam or as lam_rel (one of the two)")
+    lam = lam_rel * lmax if lam is None else lam
+    out = []
+    info = {"lam": float(lam), "lambda_max": float(lmax), "iterations": [], "converged": []}
     scale = np.where(dic.norms > 0, dic.norms, 1.0)
     for p, s in zip(padded, signals, strict=True):
         res = csc.cbpdn(p, atoms, lam, tol=tol, max_iter=max_iter)
@@ -132,22 +156,26 @@ def detect(
     coef_h: np.ndarray,
     coef_v: np.ndarray | None,
     depths_um: np.ndarray,
-    threshold: float,
+    threshold: float | None = None,
+    min_photons: float = 0.0,
     merge_lenslets: float = 2.0,
     merge_um: float = 8.0,
 ) -> Candidates:
     """Candidates from the coefficient volumes ``(K, L, M)`` (photons).
 
-    Local maxima of the score (3 x 3 lenslets x +-6 um) above ``threshold``
-    times the strongest; a candidate within ``merge_lenslets`` laterally and
-    ``merge_um`` in depth of a stronger one is the same cell (a defocused
-    cell lights up the EPIs of several neighbouring rows) and is dropped.
+    Local maxima of the score (3 x 3 lenslets x +-6 um) whose photons (the
+    coefficients around them) are at least ``min_photons``, and, if
+    ``threshold`` is given, whose score is above ``threshold`` times the
+    strongest (the paper's relative threshold); a candidate within
+    ``merge_lenslets`` laterally and ``merge_um`` in depth of a stronger one is
+    the same cell (a defocused cell lights up the EPIs of several neighbouring
+    rows) and is dropped.
 
     Examples
     --------
     >>> import numpy as np
     >>> c = np.zeros((9, 9, 21)); c[4, 4, 10] = 100.0; c[4, 5, 10] = 50.0
-    >>> cand = detect(c, c, np.linspace(-10, 10, 21), threshold=0.1)
+    >>> cand = detect(c, c, np.linspace(-10, 10, 21), min_photons=50.0)
     >>> len(cand), round(float(cand.col_lenslet[0]), 3), float(cand.brightness[0])
     (1, 4.333, 150.0)
     """
@@ -165,7 +193,7 @@ def detect(
         return Candidates.empty()
     wz = max(1, int(round(6.0 / step)))
     peaks = (score == ndimage.maximum_filter(score, size=(3, 3, 2 * wz + 1), mode="constant")) & (
-        score > threshold * top
+        score > (1e-6 if threshold is None else threshold) * top  # 1e-6: the filters' roundoff
     )
     idx = np.argwhere(peaks)
     kk, ll, mm = score.shape
@@ -189,6 +217,7 @@ def detect(
             b = 0.5 * (b + float(coef_v[k0:k1, l0:l1, m0:m1].sum()))
         rows.append((kc, lc, zc, float(score[k, l, m]) / top, b))
     arr = np.array(rows, dtype=float).reshape(-1, 5)
+    arr = arr[arr[:, 4] >= min_photons]
     arr = arr[np.argsort(-arr[:, 3], kind="stable")]
     keep = _suppress(arr[:, :3], merge_lenslets, merge_um)
     return Candidates(*(np.ascontiguousarray(arr[keep, c]) for c in range(5)))

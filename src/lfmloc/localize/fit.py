@@ -9,9 +9,11 @@ weighted least squares over a window of lenslets that holds its light::
 where ``d`` is the rectified light field (photons per rectified pixel) minus
 the other cells' fitted light, ``s(theta)`` the light field of the fit's
 source (a ball of radius ``r*``, or a point) per emitted photon, ``beta``
-its emitted photons, and ``B(c) = (c_0 + c_1 dk + c_2 dl) m`` a local
+its emitted photons, and ``B(c) = (c_0 + c_1 dk + c_2 dl) m + c_3`` a local
 background: the frame's mean micro-image ``m`` times a plane over the
-window's lenslets. The linear parameters ``(beta, c)`` are solved exactly at
+window's lenslets (diffuse light fills the pupil's image), plus a constant
+(stray light reaching the gaps between micro-images, or an error in the
+camera offset). The linear parameters ``(beta, c)`` are solved exactly at
 every ``theta`` (variable projection), so the problem handed to
 :func:`scipy.optimize.least_squares` (trust-region reflective, with bounds)
 has three unknowns; its Jacobian is Kaufman's variable-projection Jacobian,
@@ -21,10 +23,17 @@ source stack's lattice (:func:`lfmloc.localize.dictionary.source_stack`).
 Bounds: +-1.5 lenslets laterally around the starting position, the source
 stack's depths in ``z``.
 
-The standard errors come from the full covariance of all seven parameters,
-``(J^T W J)^-1`` inflated by the reduced chi-square when it is above one
-(a model that does not explain the data must not claim the noise's
-precision).
+The standard errors come from the full covariance of all eight parameters:
+the larger, per parameter, of the model's ``(J^T W J)^-1`` inflated by the
+reduced chi-square when it is above one, and the cluster-robust (sandwich)
+covariance ``A^-1 (sum_g s_g s_g^T) A^-1`` with ``A = J^T W J`` and ``s_g``
+the score of lenslet ``g`` (the weighted residuals times the Jacobian, summed
+over its pixels). A model that does not explain the data must not claim the
+noise's precision: where it errs, the lenslets disagree about the
+parameters, coherently within each lenslet, and the sandwich sees it. On
+benchmarks/bench_mismatch.py's frames the fraction of errors within one
+sigma rose from 0.54 to 0.65 on pyolaf-made frames and from 0.25 to 0.42
+under 1 rad of spherical aberration (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -42,6 +51,8 @@ __all__ = ["CellFit", "CellFitter", "WindowProblem", "explained_fraction"]
 
 #: Lateral bound of the fit around its start, in lenslets.
 LATERAL_REACH_LENSLETS = 1.5
+#: Widths (lenslets) of the diffuse blobs a cell is compared with (:attr:`CellFit.blob_delta`).
+BLOB_SIGMA_LENSLETS = (1.5, 3.0)
 
 
 @dataclass(eq=False)
@@ -75,6 +86,10 @@ class CellFit:
         Reduced chi-square of the window's fit.
     nfev : int
         Model evaluations.
+    blob_delta : float
+        How much better the cell explains its window than a diffuse blob of light
+        would (:meth:`WindowProblem.blob_cost`): the difference of the two fits'
+        chi-squares, in units of the cell fit's reduced chi-square.
     """
 
     x_lenslet_um: float
@@ -92,6 +107,7 @@ class CellFit:
     model: np.ndarray
     chi2_red: float = 1.0
     nfev: int = 0
+    blob_delta: float = math.inf
 
 
 class CellFitter:
@@ -228,10 +244,11 @@ class CellFitter:
         prof = np.tile(self.profile, (k1 - k0, l1 - l0))
         gk = np.repeat(np.arange(k0, k1) - kc, q).astype(float)[:, None]
         gl = np.repeat(np.arange(l0, l1) - lc, q).astype(float)[None, :]
-        bgm = np.empty((3, sw.size))
+        bgm = np.empty((4, sw.size))
         bgm[0] = prof.ravel() * sw
         bgm[1] = (prof * gk).ravel() * sw
         bgm[2] = (prof * gl).ravel() * sw
+        bgm[3] = sw  # a constant: uniform stray light, or an error in the camera offset
         n_valid = int(self.valid[rows, cols].sum())
         return WindowProblem(self, box, d.ravel() * sw, sw, bgm, n_valid)
 
@@ -284,7 +301,7 @@ class CellFitter:
 @dataclass(frozen=True, eq=False)
 class _Solution:
     """The linear solve at one ``theta``: weighted residual ``r``, linear coefficients
-    ``coef = (beta, c0, c1, c2)``, the weighted source ``sv``, the Gram matrix of the
+    ``coef = (beta, c0, c1, c2, c3)``, the weighted source ``sv``, the Gram matrix of the
     linear columns and its inverse, and ``g = d(beta s w) / d(theta)`` (3, n)."""
 
     r: np.ndarray
@@ -312,6 +329,7 @@ class WindowProblem:
         self.n_valid = n_valid
         self._g_bb = bgm @ bgm.T
         self._b_d = bgm @ dv
+        self.n_params = 4 + len(bgm)  # x, y, z, brightness and the background's
         self._nodes = np.empty((8, dv.size))
         self._last: tuple[bytes, _Solution] | None = None
 
@@ -328,7 +346,8 @@ class WindowProblem:
         w, dw = self.fitter.nodes(theta, self.box, self._nodes)
         sv = (w @ self._nodes) * self.sw
         bgm = self.bgm
-        gram = np.empty((4, 4))
+        nb = 1 + len(bgm)
+        gram = np.empty((nb, nb))
         gram[0, 0] = sv @ sv
         gram[0, 1:] = gram[1:, 0] = bgm @ sv
         gram[1:, 1:] = self._g_bb
@@ -349,12 +368,12 @@ class WindowProblem:
         """``d r / d theta`` (n, 3): minus the model's derivative projected off the linear
         columns ``[s, background]`` (Kaufman 1975)."""
         sol = self.solve(theta)
-        amat = np.vstack([sol.sv[None, :], self.bgm])  # (4, n)
+        amat = np.vstack([sol.sv[None, :], self.bgm])  # (5, n)
         g = sol.g
         return -(g - (g @ amat.T) @ sol.ginv @ amat).T
 
     def _inflation(self, sol: _Solution) -> float:
-        return max(float(sol.r @ sol.r) / max(self.n_valid - 7, 1), 1.0)
+        return max(float(sol.r @ sol.r) / max(self.n_valid - self.n_params, 1), 1.0)
 
     def brightness_se(self, sol: _Solution) -> float:
         """Standard error of ``beta`` with the position held (emitted photons)."""
@@ -372,21 +391,51 @@ class WindowProblem:
         inflate = self._inflation(sol)
         beta = float(sol.coef[0])
         se_lin = self.brightness_se(sol)
-        full = np.vstack([sol.g, sol.sv[None, :], self.bgm])  # (x, y, z, beta, c0, c1, c2)
+        full = np.vstack([sol.g, sol.sv[None, :], self.bgm])  # (x, y, z, beta, c0 .. c3)
         try:
-            cov = np.linalg.inv(full @ full.T) * inflate
-            sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+            a_inv = np.linalg.inv(full @ full.T)
+            var = np.diag(a_inv) * inflate
+            # cluster-robust (sandwich) covariance, one cluster per lenslet
+            scores = (full * sol.r).reshape(len(full), k1 - k0, q, l1 - l0, q).sum(axis=(2, 4))
+            scores = scores.reshape(len(full), -1)
+            g = scores.shape[1]
+            meat = scores @ scores.T * (g / max(g - 1, 1))
+            var = np.maximum(var, np.diag(a_inv @ meat @ a_inv))
+            sig = np.sqrt(np.clip(var, 0.0, None))
         except np.linalg.LinAlgError:
-            sig = np.full(7, math.inf)
+            sig = np.full(self.n_params, math.inf)
         src = self.source(theta)
         model = (beta * src).reshape((k1 - k0) * q, (l1 - l0) * q)
         expl = explained_fraction(src, self.dv, sol.coef, self.bgm, sol.r)
-        chi2_red = float(sol.r @ sol.r) / max(self.n_valid - 7, 1)
+        cost = float(sol.r @ sol.r)
+        chi2_red = cost / max(self.n_valid - self.n_params, 1)
+        blob = (self.blob_cost(theta) - cost) / max(chi2_red, 1.0)
         return CellFit(
             float(theta[0]), float(theta[1]), float(theta[2]), beta * f.eff,
             float(sig[3]) * f.eff, float(sig[0]), float(sig[1]), float(sig[2]),
-            beta / se_lin, expl, f.radius_um, self.box, model, chi2_red, nfev,
+            beta / se_lin, expl, f.radius_um, self.box, model, chi2_red, nfev, blob,
         )  # fmt: skip
+
+    def blob_cost(self, theta: np.ndarray) -> float:
+        """The weighted residual sum of squares of the alternative: no cell, but a diffuse
+        blob of light (the mean micro-image times Gaussian bumps over the lenslets, of
+        :data:`BLOB_SIGMA_LENSLETS`, at the cell's place) on the same background."""
+        f = self.fitter
+        k0, k1, l0, l1 = self.box
+        q = f.q
+        kf = theta[1] / f.p - f.lf.first_lenslet[0]  # fractional light-field lenslet indices
+        lf_ = theta[0] / f.p - f.lf.first_lenslet[1]
+        kk = np.arange(k0, k1) - kf
+        ll = np.arange(l0, l1) - lf_
+        prof = np.tile(f.profile, (k1 - k0, l1 - l0))
+        cols = [self.bgm]
+        for s in BLOB_SIGMA_LENSLETS:
+            g = np.exp(-0.5 * (kk[:, None] ** 2 + ll[None, :] ** 2) / s**2)
+            cols.append((prof * np.kron(g, np.ones((q, q)))).ravel()[None, :] * self.sw)
+        a = np.vstack(cols)
+        coef, *_ = np.linalg.lstsq(a.T, self.dv, rcond=None)
+        r = self.dv - coef @ a
+        return float(r @ r)
 
 
 def explained_fraction(

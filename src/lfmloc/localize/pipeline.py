@@ -25,6 +25,7 @@ the sensor centre, um; z > 0 deeper).
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +37,7 @@ from ..decode.grid import LensletGrid, sensor_px_to_specimen
 from ..decode.lightfield import LightField, rectify
 from ..errors import InputError
 from .accept import accept
-from .detect import Candidates, code_epis, detect, epi_signals
+from .detect import Candidates, code_epis, detect, epi_noise, epi_signals
 from .dictionary import Dictionary
 from .explain import FrameModel, frame_model, split_aperture
 from .fit import CellFit
@@ -44,11 +45,18 @@ from .models import Models
 from .refine import lenslet_index_to_um, refine
 from .settings import Settings
 
-__all__ = ["Localization", "localize", "localize_lightfield", "check_frame", "check_structure"]
+__all__ = [
+    "Localization", "localize", "localize_lightfield", "check_frame", "check_structure",
+    "CameraWarning",
+]  # fmt: skip
 
 _COLUMNS = ("x_um", "y_um", "z_um", "brightness", "score")
 _SIG_COLUMNS = ("x_sig_um", "y_sig_um", "z_sig_um", "brightness_sig")
 _SPLIT_COLUMNS = ("split_x_um", "split_y_um", "split_z_um")
+
+
+class CameraWarning(UserWarning):
+    """The frame does not look like the camera it is said to come from."""
 
 
 @dataclass(eq=False)
@@ -188,11 +196,19 @@ def check_frame(raw: np.ndarray, camera: Camera) -> np.ndarray:
         )
     below = float(np.mean(raw < camera.offset_adu - 3 * max(camera.read_noise_e, 1.0)
                           / camera.gain_e_per_adu))  # fmt: skip
-    if below > 0.05:
+    if below > 0.99:
         raise InputError(
             f"{100 * below:.0f} % of the pixels are below the camera offset of "
             f"{camera.offset_adu:g} ADU; give the camera's offset (--offset-adu, or --dark), "
             "0 for offset-corrected frames"
+        )
+    if below > 0.05:
+        warnings.warn(
+            f"{100 * below:.0f} % of the pixels are below the camera offset of "
+            f"{camera.offset_adu:g} ADU (median {float(np.median(raw)):g}): the offset looks too "
+            "high; the fit's background absorbs a small error, but give the camera's offset",
+            CameraWarning,
+            stacklevel=2,
         )
     return camera.to_photons(raw)
 
@@ -202,9 +218,10 @@ def check_structure(lf: LightField, max_ratio: float = 0.5) -> None:
 
     On the right grid, light reaches a micro-image only inside the image of
     the objective's pupil (a disc filling 80 % of the lenslet for the paper);
-    the corners outside it stay dark. With no lenslet structure, a grid that
-    does not fit the image, or an unsubtracted camera offset, the mean
-    micro-image's corners are about as bright as its centre.
+    the corners outside it stay dark. With no lenslet structure or a grid that
+    does not fit the image, the mean micro-image's corners are about as
+    bright as its centre (above its darkest 5 %, so that a uniform pedestal,
+    stray light or an offset error, does not count).
     """
     n = lf.n_angular
     prof = lf.data[:, :, lf.mask].mean(axis=2)
@@ -212,8 +229,9 @@ def check_structure(lf: LightField, max_ratio: float = 0.5) -> None:
     ii, jj = np.meshgrid(np.arange(n) - c, np.arange(n) - c, indexing="ij")
     rad = np.hypot(ii, jj) / (n / 2.0)
     fill = min(lf.optics.micro_image_fill, 1.0)
-    inner = prof[rad <= 0.6 * fill].mean()
-    outer = prof[rad >= min(fill + 0.25, 1.3)].mean()
+    floor = float(np.percentile(prof, 5))  # a uniform pedestal (stray light, offset error)
+    inner = prof[rad <= 0.6 * fill].mean() - floor
+    outer = prof[rad >= min(fill + 0.25, 1.3)].mean() - floor
     if not inner > 0:
         raise InputError(
             "the micro-images hold no light inside the pupil; check the grid, the camera "
@@ -238,6 +256,34 @@ def _purified(lf: LightField, settings: Settings) -> LightField:
         fg = purify.purify_svd(lf, rank=settings.purify_rank)[0]
         return purify.purify_highpass(fg, settings.highpass_sigma_um)[0]
     return lf
+
+
+def _as_candidates(lf: LightField, fits: list[CellFit]) -> Candidates:
+    """Accepted fits as candidates (fractional light-field lenslet indices), to refit."""
+    p = lf.optics.lenslet_pitch_specimen_um
+    return Candidates(
+        np.array([f.y_lenslet_um / p - lf.first_lenslet[0] for f in fits]),
+        np.array([f.x_lenslet_um / p - lf.first_lenslet[1] for f in fits]),
+        np.array([f.z_um for f in fits]), np.ones(len(fits)),
+        np.array([f.brightness for f in fits]),
+    )  # fmt: skip
+
+
+def _new_candidates(lf: LightField, fits: list[CellFit], candidates) -> Candidates:
+    """Candidates in what the accepted cells leave unexplained, away from those cells."""
+    fm = frame_model(lf, fits)
+    resid = LightField.from_rectified_image(
+        fm.data - fm.cells, lf.n_angular, lf.optics, lf.grid, lf.first_lenslet, lf.mask
+    )
+    new = candidates(resid)[3]
+    if not len(new) or not fits:
+        return new
+    known = _as_candidates(lf, fits)
+    d_lat = np.hypot(new.row_lenslet[:, None] - known.row_lenslet[None],
+                     new.col_lenslet[:, None] - known.col_lenslet[None])  # fmt: skip
+    d_z = np.abs(new.z_um[:, None] - known.z_um[None])
+    far = ~np.any((d_lat < 1.0) & (d_z < 6.0), axis=1)  # not a known cell's own residue
+    return new.take(far)
 
 
 def _lenslet_um_to_sensor(lf: LightField, x_l: np.ndarray, y_l: np.ndarray):
@@ -279,27 +325,55 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
             f"the dictionary has {dic.atoms.shape[1]} angular samples but the light field "
             f"{lf.n_angular}; build the dictionary for these optics"
         )
-    timings: dict[str, float] = {}
-    t = time.perf_counter()
-    fg = _purified(lf, settings)
-    timings["purify"] = time.perf_counter() - t
-    t = time.perf_counter()
-    sh, sv = epi_signals(fg.data)
-    batches = [sh] if settings.epis == "horizontal" else [sh, sv]
-    coefs, info = code_epis(batches, dic, settings.lam_rel, settings.csc_tol,
-                            settings.csc_max_iter)  # fmt: skip
-    coef_h = coefs[0]  # (K, L, M)
-    coef_v = coefs[1].transpose(1, 0, 2) if len(coefs) > 1 else None  # (L, K, M) -> (K, L, M)
-    timings["csc"] = time.perf_counter() - t
-    t = time.perf_counter()
-    cands = detect(coef_h, coef_v, dic.depths_um, settings.threshold)
-    timings["detect"] = time.perf_counter() - t
+    timings: dict[str, float] = {"purify": 0.0, "csc": 0.0, "detect": 0.0, "refine": 0.0}
+    sigma = epi_noise(lf, camera.read_variance_photons)
+    lam = None if settings.lam_rel is not None else settings.lam_sigma * sigma
+    min_photons = settings.detect_sigma * sigma / float(np.median(np.where(
+        dic.norms > 0, dic.norms, 1.0)))  # fmt: skip
+
+    def candidates(field: LightField):
+        t = time.perf_counter()
+        fg = _purified(field, settings)
+        timings["purify"] += time.perf_counter() - t
+        t = time.perf_counter()
+        sh, sv = epi_signals(fg.data)
+        batches = [sh] if settings.epis == "horizontal" else [sh, sv]
+        coefs, info = code_epis(batches, dic, lam, settings.lam_rel, settings.csc_tol,
+                                settings.csc_max_iter)  # fmt: skip
+        ch = coefs[0]  # (K, L, M)
+        cv = coefs[1].transpose(1, 0, 2) if len(coefs) > 1 else None  # (L, K, M) -> (K, L, M)
+        timings["csc"] += time.perf_counter() - t
+        t = time.perf_counter()
+        cands = detect(ch, cv, dic.depths_um, settings.threshold, min_photons)
+        timings["detect"] += time.perf_counter() - t
+        return fg, ch, cv, cands, info
+
+    fg, coef_h, coef_v, cands, info = candidates(lf)
+    info["sigma_epi"] = sigma
+    info["rounds"] = 1
     t = time.perf_counter()
     fits = None
     if settings.refine and len(cands):
-        fits = accept(
-            refine(lf, cands, models, settings, camera.read_variance_photons, progress), settings
-        )
+        read = camera.read_variance_photons
+        fits = accept(refine(lf, cands, models, settings, read, progress), settings)
+        for _ in range(1, settings.detect_rounds):
+            if not fits:
+                break
+            timings["refine"] += time.perf_counter() - t
+            new = _new_candidates(lf, fits, candidates)
+            t = time.perf_counter()
+            if not len(new):
+                break
+            info["rounds"] += 1
+            known = _as_candidates(lf, fits)
+            both = Candidates(*(np.r_[getattr(known, f), getattr(new, f)] for f in
+                                (  "row_lenslet", "col_lenslet", "z_um", "score_rel",
+                                 "brightness")))  # fmt: skip
+            more = accept(refine(lf, both, models, settings, read, progress), settings)
+            added = len(more) - len(fits)
+            fits = more
+            if added <= 0:
+                break
         xl = np.array([f.x_lenslet_um for f in fits])
         yl = np.array([f.y_lenslet_um for f in fits])
         x, y = _lenslet_um_to_sensor(lf, xl, yl)
@@ -337,7 +411,7 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
             np.asarray(x, float)[order], np.asarray(y, float)[order], cands.z_um[order],
             cands.brightness[order], cands.score_rel[order], settings,
         )  # fmt: skip
-    timings["refine"] = time.perf_counter() - t
+    timings["refine"] += time.perf_counter() - t
     res.timings_s = timings
     res.csc_info = info
     if keep:

@@ -70,22 +70,43 @@ class Settings:
         geometric mean of both, so a candidate must respond in both
         directions, and the row position is measured, not the strongest
         row's) or horizontal only (the paper).
-    lam_rel : float
-        Sparsity weight of the coding, relative to ``lambda_max`` (the
-        largest weight that still gives a non-zero code for the frame).
-        Default 0.02: at 0.05 three of 25 dim deep cells (2e4 photons,
-        25-32 um deep, beside 1e5-photon cells) were coded to zero; 0.02
-        was chosen with ``min_snr`` and ``min_explained`` on the 1024 and
-        2048 px frames, clear and scattering.
+    lam_sigma : float
+        Sparsity weight of the coding in units of the frame's noise: ``lam =
+        lam_sigma * sigma_EPI``, the standard deviation of an atom's
+        correlation with the EPIs' photon and read noise
+        (:func:`lfmloc.localize.detect.epi_noise`). Default 10. A weight
+        tied to the noise, not to the frame's brightest response, lets a
+        bright cell not hide dim ones: on the HyLFM bead image (real, beads
+        from 1e4 to 1e7 photons) ``0.02 lambda_max`` was 170 sigma. On the
+        1024 px scattering frame (25 cells, 2e4-1e5 photons) 10 sigma with
+        ``detect_sigma`` 10 found every cell from 44 candidates in 20 s; 6
+        and 3 gave 122 candidates, 14 of them accepted background blobs,
+        in 67 s.
+    lam_rel : float or None
+        Instead, the weight relative to ``lambda_max`` (the largest weight
+        that still gives a non-zero code): the paper's choice and lfmloc
+        0.1's (0.02). Default None (use ``lam_sigma``).
     csc_tol, csc_max_iter : float, int
         Stopping rule of the ADMM solver (:func:`lfmloc.localize.csc.cbpdn`):
         relative residuals below ``csc_tol`` or ``csc_max_iter`` iterations.
         Defaults 1e-3 and 300: the objective is within 1e-3 of its optimum
         after 100-250 iterations on EPIs of the paper's optics.
-    threshold : float
-        Detection threshold, relative to the strongest score of the frame.
-        Default 0.05; candidates are only a first guess (the fit decides),
-        so it is low.
+    detect_sigma : float
+        A candidate needs at least ``detect_sigma * sigma_EPI / median(norms)``
+        photons in its coefficients (the noise-equivalent photons of one
+        atom). Default 10 (see ``lam_sigma``): a cell of 2e4 photons is
+        hundreds of sigma; the fit's significance (``min_snr``) decides.
+    threshold : float or None
+        Also a relative threshold: candidates' scores above this fraction of
+        the strongest (the paper's configuration, 0.25). Default None.
+    detect_rounds : int
+        Detection rounds: each later round codes the residual of the cells
+        accepted so far (what they did not explain) and fits every cell again
+        with the new candidates; it stops early when a round adds no cell.
+        Default 1. In a dense field (HyLFM beads, real) 1 -> 3 rounds found
+        290 -> 427 beads; on a scattering frame the later rounds fit the
+        background's structure (163 accepted for 25 cells before
+        ``min_blob_delta``), at five times the time.
     refine : bool
         Fit every candidate's (x, y, z) continuously with the forward model
         (default). False reports the paper's positions on the lenslet and
@@ -104,6 +125,18 @@ class Settings:
         variation of the light around it (beyond the noise; see
         :mod:`lfmloc.localize.accept`). Default 0.75: background blobs gave
         0.5-0.66, cells at any depth 0.77-0.99 on the frames examined.
+    min_blob_delta : float or None
+        ... and, if given, when it explains its window better than a diffuse
+        blob of light would (:attr:`lfmloc.localize.fit.CellFit.blob_delta`,
+        the difference of the two chi-squares in units of the reduced
+        chi-square, must be above this; 0: the cell must beat the blob).
+        Default None (not applied). With ``lam_sigma`` 6, ``detect_sigma`` 3
+        on the scattering frame every accepted background blob was below
+        -3800 and 24 of 25 cells above +3800 (one at -140); but cells larger
+        than r* look like blobs to an r* ball (radius-10 um cells: 5 of 16
+        below 0), and at the defaults the scattering frame has no accepted
+        blob to remove. Use 0 with point sources (beads) and several
+        ``detect_rounds``.
     small_radius_um : float or None
         A significant fit that the r* ball explains poorly is tried again
         as a ball of this radius (um) and the better explained kept. Default
@@ -125,14 +158,18 @@ class Settings:
     purify_rank: int = 1
     highpass_sigma_um: float = 10.0
     epis: str = "both"
-    lam_rel: float = 0.02
+    lam_sigma: float = 10.0
+    lam_rel: float | None = None
     csc_tol: float = 1e-3
     csc_max_iter: int = 300
-    threshold: float = 0.05
+    detect_sigma: float = 10.0
+    threshold: float | None = None
+    detect_rounds: int = 1
     refine: bool = True
     refine_passes: int = 2
     min_snr: float = 25.0
     min_explained: float = 0.75
+    min_blob_delta: float | None = None
     small_radius_um: float | None = 2.0
     merge_um: float = 6.0
 
@@ -178,13 +215,17 @@ class Settings:
                 f"small_radius_um = {self.small_radius_um:g} must be >= 0 and below radius_um "
                 f"= {self.radius_um:g} (or None to fit r* only)"
             )
-        if not 0 < self.lam_rel < 1:
+        if self.lam_rel is not None and not 0 < self.lam_rel < 1:
             raise InputError(f"lam_rel = {self.lam_rel:g} must be in (0, 1)")
-        if not 0 < self.threshold < 1:
+        if not self.lam_sigma > 0:
+            raise InputError(f"lam_sigma = {self.lam_sigma:g} must be > 0")
+        if not self.detect_sigma >= 0:
+            raise InputError(f"detect_sigma = {self.detect_sigma:g} must be >= 0")
+        if self.threshold is not None and not 0 < self.threshold < 1:
             raise InputError(f"threshold = {self.threshold:g} must be in (0, 1)")
         if not self.highpass_sigma_um > 0:
             raise InputError(f"highpass_sigma_um = {self.highpass_sigma_um:g} must be > 0")
-        for name in ("purify_rank", "csc_max_iter", "refine_passes"):
+        for name in ("purify_rank", "csc_max_iter", "refine_passes", "detect_rounds"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise InputError(f"{name} = {v!r} must be a positive integer")
@@ -215,10 +256,12 @@ class Settings:
 
 
 def paper_settings(**changes) -> Settings:
-    """Song et al. 2020: ball atoms, rank-1 SVD, horizontal EPIs, positions on the grids.
+    """Song et al. 2020: ball atoms, rank-1 SVD, horizontal EPIs, a sparsity weight and a
+    detection threshold relative to the frame's strongest response, positions on the grids.
 
     >>> paper_settings().purify, paper_settings().refine
     ('svd', False)
     """
-    base = Settings(kind="ball", purify="svd", epis="horizontal", refine=False, threshold=0.25)
+    base = Settings(kind="ball", purify="svd", epis="horizontal", refine=False, threshold=0.25,
+                    lam_rel=0.02, detect_sigma=0.0, detect_rounds=1)  # fmt: skip
     return replace(base, **changes)
