@@ -1,4 +1,11 @@
-"""Matching estimated cells to the truth and the usual detection and error metrics."""
+"""Matching estimated cells to the truth and the usual detection and error metrics.
+
+Besides precision, recall, F1, the Jaccard index and per-axis RMSE, the
+localization-microscopy challenge's *efficiency* (Sage et al. 2019, Nat. Methods
+16, 387) is reported as DECODE (Speiser et al. 2021) computes it: lateral with
+the lateral RMSE ``sqrt(mean(dx**2 + dy**2))`` and alpha = 1 / nm, axial with
+the z RMSE and alpha = 0.5 / nm, and their mean (:func:`efficiency`).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +16,19 @@ from scipy.optimize import linear_sum_assignment
 
 from ..errors import InputError
 
-__all__ = ["Evaluation", "evaluate", "match"]
+__all__ = [
+    "Evaluation",
+    "evaluate",
+    "match",
+    "efficiency",
+    "LATERAL_ALPHA_PER_NM",
+    "AXIAL_ALPHA_PER_NM",
+]
+
+#: Weight of the lateral RMSE in the lateral efficiency (1 / nm; Sage et al. 2019, DECODE).
+LATERAL_ALPHA_PER_NM = 1.0
+#: Weight of the axial RMSE in the axial efficiency (1 / nm; Sage et al. 2019, DECODE).
+AXIAL_ALPHA_PER_NM = 0.5
 
 
 def _points(a: np.ndarray, name: str) -> np.ndarray:
@@ -21,6 +40,38 @@ def _points(a: np.ndarray, name: str) -> np.ndarray:
     if not np.all(np.isfinite(a)):
         raise InputError(f"{name} has NaN or infinite positions")
     return a
+
+
+def efficiency(jaccard: float, rmse_nm: float, alpha_per_nm: float) -> float:
+    """The localization-microscopy challenge's efficiency, in percent.
+
+    ``E = 100 - sqrt((100 (1 - JI))**2 + alpha**2 RMSE**2)``: 100 for a perfect
+    detection with no error, lower with every miss, false positive and nm of
+    error; it can be negative. DECODE's ``decode.evaluation.metric.efficiency``
+    returns the same number divided by 100.
+
+    Parameters
+    ----------
+    jaccard : float
+        Jaccard index TP / (TP + FP + FN), between 0 and 1.
+    rmse_nm : float
+        RMSE of the matched pairs (nm); NaN when nothing matched (then E is NaN).
+    alpha_per_nm : float
+        Weight of the RMSE (1 / nm): 1 lateral, 0.5 axial in the challenge.
+
+    Returns
+    -------
+    float
+        The efficiency (percent).
+
+    Examples
+    --------
+    The challenge's worked example (Sage et al. 2019, Methods):
+
+    >>> round(efficiency(0.91204, 32.077, 1.0), 1)
+    66.7
+    """
+    return float(100.0 - np.hypot(100.0 * (1.0 - jaccard), alpha_per_nm * rmse_nm))
 
 
 def match(
@@ -63,7 +114,14 @@ def match(
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Detection counts, rates and position errors (um) over matched pairs."""
+    """Detection counts, rates and position errors (um) over matched pairs.
+
+    ``rmse_lateral_um`` is ``sqrt(mean(dx**2 + dy**2))`` (DECODE's lateral RMSE);
+    ``efficiency_lateral`` and ``efficiency_axial`` are :func:`efficiency` (percent)
+    of the Jaccard index with the lateral RMSE (alpha 1 / nm) and with the z RMSE
+    (alpha 0.5 / nm), both in nm; ``efficiency_mean`` is their mean (DECODE's
+    ``effcy_vol``). All NaN when nothing matched.
+    """
 
     n_estimated: int
     n_true: int
@@ -82,6 +140,10 @@ class Evaluation:
     bias_y_um: float
     bias_z_um: float
     max_dist_um: float
+    rmse_lateral_um: float = float("nan")
+    efficiency_lateral: float = float("nan")
+    efficiency_axial: float = float("nan")
+    efficiency_mean: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -100,6 +162,12 @@ class Evaluation:
                 f"{self.rmse_x_um:.2f}, {self.rmse_y_um:.2f}, {self.rmse_z_um:.2f}",
             ),
             ("RMSE 3D (um)", f"{self.rmse_3d_um:.2f}"),
+            ("RMSE lateral (um)", f"{self.rmse_lateral_um:.2f}"),
+            (
+                "efficiency lat, ax, mean (%)",
+                f"{self.efficiency_lateral:.1f}, {self.efficiency_axial:.1f}, "
+                f"{self.efficiency_mean:.1f}",
+            ),
             (
                 "bias x, y, z (um)",
                 f"{self.bias_x_um:+.2f}, {self.bias_y_um:+.2f}, {self.bias_z_um:+.2f}",
@@ -115,7 +183,10 @@ def evaluate(estimate: np.ndarray, truth: np.ndarray, max_dist_um: float = 10.0)
 
     RMSE and bias (estimate minus truth) are over matched pairs; NaN when
     nothing matched. Precision is 1 and recall 1 by convention when there is
-    nothing to find and nothing was found.
+    nothing to find and nothing was found. The efficiencies (:func:`efficiency`)
+    take the RMSE in nm; on the scale of cells (errors of a micrometre or more)
+    they are far below 0, and are there to compare with localization-microscopy
+    tools on the challenge's scale.
 
     Examples
     --------
@@ -138,12 +209,16 @@ def evaluate(estimate: np.ndarray, truth: np.ndarray, max_dist_um: float = 10.0)
         diff = e[ie] - t[it]
         rmse = np.sqrt(np.mean(diff**2, axis=0))
         r3 = float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+        lateral = float(np.sqrt(np.mean(diff[:, 0] ** 2 + diff[:, 1] ** 2)))
         bias = diff.mean(axis=0)
     else:
         rmse = bias = np.full(3, np.nan)
-        r3 = float("nan")
+        r3 = lateral = float("nan")
+    eff_lat = efficiency(jac, 1000.0 * lateral, LATERAL_ALPHA_PER_NM)
+    eff_ax = efficiency(jac, 1000.0 * float(rmse[2]), AXIAL_ALPHA_PER_NM)
     return Evaluation(
         len(e), len(t), tp, fp, fn, precision, recall, f1, jac,
         float(rmse[0]), float(rmse[1]), float(rmse[2]), r3,
         float(bias[0]), float(bias[1]), float(bias[2]), float(max_dist_um),
+        lateral, eff_lat, eff_ax, (eff_lat + eff_ax) / 2,
     )  # fmt: skip
