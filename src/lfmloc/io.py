@@ -32,6 +32,7 @@ __all__ = [
     "read_table",
     "write_json",
     "read_json",
+    "write_bytes",
     "check_writable",
     "check_outputs",
     "TableWriter",
@@ -403,6 +404,14 @@ def write_json(path: str | Path, obj: Any, *, overwrite: bool = False) -> Path:
     """Write ``obj`` as valid JSON (NaN as null), atomically."""
     path = check_writable(path, overwrite)
     _atomic_write_bytes(path, (dumps(obj) + "\n").encode())
+    return path
+
+
+def write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically: a reader (or an interrupted run) sees the old
+    file or the whole new one, never a part."""
+    path = check_writable(path, overwrite)
+    _atomic_write_bytes(path, bytes(data))
     return path
 
 

@@ -1,7 +1,7 @@
 """Command-line interface, one module per command.
 
 ``lfmloc optics | simulate | calibrate | views | dictionary | localize |
-render | evaluate | cache | demo``. Errors a user can cause are printed as one line
+render | evaluate | export | cache | demo``. Errors a user can cause are printed as one line
 (``lfmloc: error: ...``) with exit status 2, before any work where they can
 be known before; nothing a user wrote is overwritten without ``--force``.
 """
@@ -22,6 +22,7 @@ from . import (
     demo,
     dictionary,
     evaluate,
+    export,
     localize,
     optics,
     render,
@@ -32,7 +33,8 @@ from . import (
 __all__ = ["main", "build_parser"]
 
 COMMANDS = (
-    optics, simulate, calibrate, views, dictionary, localize, render, evaluate, cache, demo,
+    optics, simulate, calibrate, views, dictionary, localize, render, evaluate, export, cache,
+    demo,
 )  # fmt: skip
 
 
