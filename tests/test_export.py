@@ -8,6 +8,8 @@ from decimal import Decimal
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from lfmloc import io as lio
 from lfmloc.cli import main
@@ -234,3 +236,27 @@ def test_decode_without_h5py_names_the_extra(tmp_path, capsys, monkeypatch):
     assert "pip install 'lfmloc[formats]'" in _one_error_line(capsys)
     assert not out.exists()
     assert _export(src, "thunderstorm", tmp_path / "ts.csv") == 0  # needs nothing extra
+
+
+_cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-3, 3),
+                  st.text(max_size=3))  # fmt: skip
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+@given(st.lists(st.lists(_cell, min_size=0, max_size=5), max_size=4),
+       st.sampled_from(["x_um,y_um,z_um,brightness", "frame,x_um,y_um,z_um,brightness",
+                        "x_um,y_um,z_um,brightness,x_sig_um", "x_um,y_um", ""]),
+       st.sampled_from([("thunderstorm", "o.csv"), ("decode", "o.h5")]))  # fmt: skip
+def test_no_table_makes_export_crash(tmp_path, capsys, rows, header, fmt):
+    src, out = tmp_path / "cells.csv", tmp_path / fmt[1]
+    src.write_text("\n".join([header] + [",".join(map(str, r)) for r in rows]) + "\n")
+    out.unlink(missing_ok=True)
+    code = _export(src, fmt[0], out)
+    assert code in (0, 2)
+    err = capsys.readouterr().err
+    if code == 2:
+        assert err.startswith("lfmloc: error:") and len(err.strip().splitlines()) == 1
+        assert not out.exists()
+    else:
+        assert out.exists()
