@@ -1,8 +1,8 @@
 """Command-line interface, one module per command.
 
 ``lfmloc optics | simulate | calibrate | views | dictionary | localize |
-render | fit-psf | evaluate | cache | demo``. Errors a user can cause are printed as one line
-(``lfmloc: error: ...``) with exit status 2, before any work where they can
+render | fit-psf | evaluate | export | cache | demo``. Errors a user can cause are printed
+as one line (``lfmloc: error: ...``) with exit status 2, before any work where they can
 be known before; nothing a user wrote is overwritten without ``--force``.
 """
 
@@ -22,6 +22,7 @@ from . import (
     demo,
     dictionary,
     evaluate,
+    export,
     fit_psf,
     localize,
     optics,
@@ -33,8 +34,8 @@ from . import (
 __all__ = ["main", "build_parser"]
 
 COMMANDS = (
-    optics, simulate, calibrate, views, dictionary, localize, render, fit_psf, evaluate, cache,
-    demo,
+    optics, simulate, calibrate, views, dictionary, localize, render, fit_psf, evaluate, export,
+    cache, demo,
 )  # fmt: skip
 
 

@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         c.warn(note)
     changes = ", ".join(f"{k} {fit.nominal[k]:.6g} -> {v:.6g}" for k, v in fit.values.items())
     header = f"# fitted by lfmloc fit-psf to {len(beads)} beads of {args.raw}\n# {changes}\n"
-    lio.write_text(out, header + fit.optics.to_toml(), overwrite=args.force)
+    lio.write_bytes(out, (header + fit.optics.to_toml()).encode(), overwrite=args.force)
     record = {
         "raw": str(args.raw), "grid": str(args.grid), "optics_in": c.optics_line(args, scope),
         "camera": camera.to_dict(), "camera_source": camera_source,
