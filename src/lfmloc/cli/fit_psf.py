@@ -37,6 +37,9 @@ def add(sub) -> None:
                    help="at most this many isolated beads, spread over depth")
     p.add_argument("--min-snr", type=c.positive_float, default=50.0,
                    help="a bead's brightness over its standard error")
+    p.add_argument("--min-explained", type=c.fraction, default=0.3,
+                   help="acceptance of the beads found with the given optics: lower than "
+                        "localize's, since the optics to correct explain real beads poorly")
     p.add_argument("--max-evaluations", type=c.positive_int, default=40,
                    help="evaluations of all beads' residuals by the solver")
     p.add_argument("--out", required=True, help="the fitted optics (TOML)")
@@ -75,7 +78,8 @@ def run(args: argparse.Namespace) -> int:
     grid = c.load_grid(args.grid, shape, scope)
     camera, camera_source = c.load_camera(args, frames.info.dtype)
     settings = Settings(kind="point", radius_um=0.0, small_radius_um=None, depth_min_um=lo,
-                        depth_max_um=hi, depth_step_um=step)  # fmt: skip
+                        depth_max_um=hi, depth_step_um=step,
+                        min_explained=args.min_explained)  # fmt: skip
     raw = frames[0]
     check_frame(raw, camera)
     print(c.optics_line(args, scope))
