@@ -98,3 +98,28 @@ def test_standard_errors_shrink_as_one_over_root_photons(planted):
     for s in ("x_sig_um", "y_sig_um", "z_sig_um"):
         assert getattr(b, s) / getattr(a, s) == pytest.approx(0.5, rel=0.05), s
     assert b.snr / a.snr == pytest.approx(2.0, rel=0.05)
+
+
+def test_standard_errors_cover_the_errors_on_the_exact_model(planted):
+    """Poisson and read noise (1.6 e, the fitter's 2.56 e^2) on the fit's own model: about
+    68 % of the errors lie within one reported standard error and about 95 % within two
+    (pooled over x, y, z and 30 noise realisations). Too small sigmas (ignoring the position's covariance with the linear
+    parameters) or too large ones (a robust term that inflates when the model is right)
+    both fail."""
+    fitter, theta, _ = planted
+    lf = fitter.lf
+    rng = np.random.default_rng(7)
+    clean = np.clip(np.nan_to_num(lf.rectified_image()), 0.0, None) / 40.0  # 1e4 photons
+    ratios = []
+    for _ in range(30):
+        counts = rng.poisson(clean) + rng.normal(0.0, 1.6, clean.shape)
+        noisy = LightField.from_rectified_image(counts, lf.n_angular, lf.optics, lf.grid,
+                                                lf.first_lenslet, lf.mask)  # fmt: skip
+        f = CellFitter(noisy, fitter.stack, 2.56, 5.0)
+        f.profile = fitter.profile
+        fit = f.fit(*theta)
+        err = np.array([fit.x_lenslet_um, fit.y_lenslet_um, fit.z_um]) - theta
+        ratios.append(np.abs(err) / np.array([fit.x_sig_um, fit.y_sig_um, fit.z_sig_um]))
+    r = np.concatenate(ratios)
+    assert 0.55 <= np.mean(r <= 1) <= 0.85, np.mean(r <= 1)
+    assert np.mean(r <= 2) >= 0.87, np.mean(r <= 2)
