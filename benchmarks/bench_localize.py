@@ -90,7 +90,7 @@ def csc_versus_sporco(res: lz.Localization, models, settings) -> list[list]:
     s = np.zeros((sh.shape[0], sh.shape[1], p), np.float32)
     s[:, :, h : h + n] = sh
     atoms = dic.atoms.astype(np.float32)
-    lam = settings.lam_rel * csc.lambda_max(s, atoms)
+    lam = res.csc_info["lam"]  # the weight the pipeline used on this frame
     t = []
     for _ in range(3):
         t0 = time.perf_counter()

@@ -149,6 +149,45 @@ def test_a_negative_frame_is_not_called_all_zero(simulated, tmp_path, capsys):
     assert "no positive pixels" in _one_error_line(capsys)
 
 
+def test_python_warnings_are_one_warning_line(simulated, tmp_path, capsys):
+    """A library warning during a command (here: many pixels below a too-high offset) is
+    printed as the CLI's own ``warning:`` line, not as Python's file:line and source."""
+    assert _localize(simulated, tmp_path / "c.csv", "--offset-adu", "110") == 0
+    out = capsys.readouterr()
+    lines = [ln for ln in out.out.splitlines() if "below the camera offset" in ln]
+    assert len(lines) == 1 and lines[0].startswith("warning: "), out.out
+    assert "CameraWarning" not in out.err + out.out and ".py:" not in out.err + out.out
+
+
+def test_a_frame_without_cells_gives_an_empty_table_not_a_traceback(simulated, tmp_path,
+                                                                     capsys):
+    """A uniformly lit frame (the white image: micro-images, no cell) has no candidate at
+    the noise-scaled threshold: localize writes the header and no rows; fit-psf says it
+    found too few beads, in one line."""
+    cells = tmp_path / "c.csv"
+    assert main(["localize", str(simulated / "white.tif"), "--grid", str(simulated / "grid.json"),
+                 "--out", str(cells), "--depths-um", "-20", "20", "1", "--offset-adu", "100",
+                 "--quiet"]) == 0  # fmt: skip
+    lines = cells.read_text().splitlines()
+    assert len(lines) == 1 and "x_sig_um" in lines[0], lines
+    capsys.readouterr()
+    assert main(["fit-psf", str(simulated / "white.tif"), "--grid", str(simulated / "grid.json"),
+                 "--depths-um", "-20", "20", "1", "--offset-adu", "100", "--out",
+                 str(tmp_path / "f.toml"), "--quiet"]) == 2  # fmt: skip
+    assert "isolated beads" in _one_error_line(capsys)
+    assert not (tmp_path / "f.toml").exists() and not (tmp_path / "f.json").exists()
+
+
+def test_fit_psf_never_overwrites_its_inputs(simulated, tmp_path, capsys):
+    grid = tmp_path / "grid.json"
+    grid.write_bytes((simulated / "grid.json").read_bytes())
+    before = grid.read_bytes()
+    assert main(["fit-psf", str(simulated / "raw.tif"), "--grid", str(grid), "--out",
+                 str(tmp_path / "grid.toml"), "--force", "--quiet"]) == 2  # fmt: skip
+    assert "overwrite the input" in _one_error_line(capsys)
+    assert grid.read_bytes() == before
+
+
 def test_a_bad_grid_file_is_named(simulated, tmp_path, capsys):
     g = tmp_path / "grid.json"
     g.write_text(json.dumps({"pitch_px": [19.2], "rotation_deg": 0}))

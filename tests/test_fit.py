@@ -103,9 +103,9 @@ def test_standard_errors_shrink_as_one_over_root_photons(planted):
 def test_standard_errors_cover_the_errors_on_the_exact_model(planted):
     """Poisson and read noise (1.6 e, the fitter's 2.56 e^2) on the fit's own model: about
     68 % of the errors lie within one reported standard error and about 95 % within two
-    (pooled over x, y, z and 30 noise realisations). Too small sigmas (ignoring the position's covariance with the linear
-    parameters) or too large ones (a robust term that inflates when the model is right)
-    both fail."""
+    (pooled over x, y, z and 30 noise realisations). Too small sigmas (ignoring the
+    position's covariance with the linear parameters) or too large ones (a robust term that
+    inflates when the model is right) both fail."""
     fitter, theta, _ = planted
     lf = fitter.lf
     rng = np.random.default_rng(7)

@@ -13,6 +13,7 @@ import errno
 import logging
 import os
 import sys
+import warnings
 
 from .. import __version__
 from ..errors import LfmlocError
@@ -54,13 +55,28 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
+_SHOWN: set[str] = set()
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Python warnings raised during a command, as the CLI's own one-line ``warning:``
+    (each text once: a check made before the work and again per frame says it once)."""
+    text = _one_line(message)
+    if text not in _SHOWN:
+        _SHOWN.add(text)
+        print(f"warning: {text}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one command; returns the exit status (0 success, 2 bad input, 130 interrupted)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.getLogger("tifffile").setLevel(logging.ERROR)  # its warnings are ours to word
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings():
+            _SHOWN.clear()
+            warnings.showwarning = _show_warning
+            return int(args.func(args) or 0)
     except LfmlocError as exc:
         print(f"lfmloc: error: {_one_line(exc)}", file=sys.stderr)
         return 2

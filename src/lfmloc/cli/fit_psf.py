@@ -33,7 +33,7 @@ def add(sub) -> None:
     c.add_depths(p, default=(-40.0, 40.0, 1.0), what="searched for beads")
     p.add_argument("--parameters", default="lenslet_focal_length_um,spherical_rad",
                    help=f"comma-separated, from: {', '.join(PARAMETERS)}")
-    p.add_argument("--max-beads", type=c.positive_int, default=24,
+    p.add_argument("--max-beads", type=c.positive_int, default=24,  # at least 3 (checked)
                    help="at most this many isolated beads, spread over depth")
     p.add_argument("--min-snr", type=c.positive_float, default=50.0,
                    help="a bead's brightness over its standard error")
@@ -49,10 +49,11 @@ def add(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..decode.lightfield import rectify
     from ..forward import psf
     from ..localize import Settings, localize, prepare
     from ..localize.instrument import PARAMETERS, fit_psf, select_beads
-    from ..localize.pipeline import check_frame
+    from ..localize.pipeline import check_frame, check_structure
 
     scope = c.load_optics(args)
     names = tuple(n.strip() for n in args.parameters.split(",") if n.strip())
@@ -66,6 +67,13 @@ def run(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".toml":
         raise LfmlocError(f"--out {out}: the optics are written as TOML; name the file *.toml")
     side = out.with_suffix(".json")
+    if args.max_beads < 3:
+        raise LfmlocError(f"--max-beads {args.max_beads}: the fit needs at least 3 beads")
+    inputs = {Path(p).resolve() for p in (args.raw, args.grid, getattr(args, "optics", None))
+              if p}  # fmt: skip
+    for o in (out, side):
+        if o.resolve() in inputs:
+            raise LfmlocError(f"--out {out} would overwrite the input {o}; choose another name")
     lio.check_outputs([out, side], args.force)
     frames = lio.FrameSource(args.raw)
     if len(frames) != 1:
@@ -81,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
                         depth_max_um=hi, depth_step_um=step,
                         min_explained=args.min_explained)  # fmt: skip
     raw = frames[0]
-    check_frame(raw, camera)
+    check_structure(rectify(check_frame(raw, camera), sized, grid))  # before the models
     print(c.optics_line(args, scope))
     for line in c.camera_lines(camera, camera_source):
         print(line)
@@ -89,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
     models = prepare(sized, settings, progress=not args.quiet, log=print)
     res = localize(raw, models, grid, camera, settings=settings, keep_intermediate=True,
                    progress=not args.quiet)  # fmt: skip
-    beads = select_beads(res.fits, res.lightfield, n_max=args.max_beads, min_snr=args.min_snr)
+    beads = select_beads(res.fits or [], res.lightfield, n_max=args.max_beads,
+                         min_snr=args.min_snr)
     print(f"{len(res)} beads localized with the given optics; {len(beads)} isolated and "
           f"significant enough to fit to")  # fmt: skip
     if len(beads) < 3:
@@ -97,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
             f"only {len(beads)} isolated beads with a brightness of at least --min-snr "
             f"{args.min_snr:g} standard errors; need 3 (a sparser bead frame, or a lower --min-snr)"
         )
-    fit = fit_psf(res.lightfield, res.fits, beads, parameters=names,
+    fit = fit_psf(res.lightfield, res.fits or [], beads, parameters=names,
                   read_variance=camera.read_variance_photons,
                   max_nfev=args.max_evaluations)  # fmt: skip
     print(fit.table())

@@ -96,7 +96,11 @@ def epi_noise(lf: LightField, read_variance: float) -> float:
     unit-norm atom's correlation with white noise of that variance has that
     standard deviation. The median over the EPIs' elements (of the decoded,
     not purified, light field: purification removes the background's light,
-    not its noise) is a robust level for the frame.
+    not its noise) is a robust level for the frame: that of its dim
+    background, not of the pixels near bright cells, and, since the angular
+    columns at and beyond the pupil's edge hold little light, a little below
+    what a pupil-weighted sum would give (``lam_sigma`` and ``detect_sigma``
+    were chosen with this definition).
     """
     var = np.clip(lf.data, 0, None).sum(axis=0) + read_variance * lf.n_angular  # (N_j, K, L)
     return float(np.sqrt(np.median(var[:, lf.mask])))

@@ -176,7 +176,10 @@ class _Bead:
         k0, k1, l0, l1 = fit.box
         data = lf.rectified_image().astype(np.float64)[k0 * q : k1 * q, l0 * q : l1 * q]
         d = data - others[k0 * q : k1 * q, l0 * q : l1 * q]
-        self.sw = np.sqrt(1.0 / (np.clip(data, 0, None) + max(read_var, 1e-3))).ravel()
+        valid = np.repeat(np.repeat(lf.mask, q, axis=0), q, axis=1)[k0 * q : k1 * q,
+                                                                     l0 * q : l1 * q]  # fmt: skip
+        self.n_valid = int(valid.sum())  # masked lenslets (outside the sensor) carry no data
+        self.sw = (np.sqrt(1.0 / (np.clip(data, 0, None) + max(read_var, 1e-3))) * valid).ravel()
         self.dv = d.ravel() * self.sw
         prof = lf.data[:, :, lf.mask].mean(axis=2).astype(np.float64)
         prof = np.tile(prof / max(float(prof.max()), 1e-12), (k1 - k0, l1 - l0))
@@ -308,7 +311,7 @@ def fit_psf(
     def chi2(x):
         r = residuals(x)
         per = [float(r[offsets[b] : offsets[b + 1]] @ r[offsets[b] : offsets[b + 1]])
-               / max(sizes[b] - 8, 1) for b in range(nb)]  # fmt: skip
+               / max(windows[b].n_valid - 8, 1) for b in range(nb)]  # fmt: skip
         return np.array(per)
 
     before = chi2(x0)
@@ -332,10 +335,19 @@ def fit_psf(
             out.append(1.0 - float(r @ r) / max(float(rb @ rb), 1e-30))
         return np.array(out)
 
+    notes = []
+    for n, v, (a, b) in zip(names, sol.x[:k], lo_hi, strict=True):
+        if min(v - a, b - v) < 1e-3 * (b - a):
+            notes.append(f"{n} ended on its bound ({v:.4g}, range {a:.4g}..{b:.4g}): the "
+                         "instrument may be outside what this fit explores, or the beads do "
+                         "not constrain it")  # fmt: skip
+    if sol.status == 0:
+        notes.append(f"the solver stopped after {int(sol.nfev)} evaluations before converging; "
+                     "allow more (--max-evaluations)")  # fmt: skip
     return PSFFit(
         fitted, dict(zip(names, sol.x[:k].tolist(), strict=True)),
         dict(zip(names, sig.tolist(), strict=True)),
         dict(zip(names, theta0.tolist(), strict=True)),
         sol.x[k:].reshape(nb, 3), before, after, explained(optics, x0),
-        explained(fitted, sol.x), int(sol.nfev),
+        explained(fitted, sol.x), int(sol.nfev), notes,
     )  # fmt: skip

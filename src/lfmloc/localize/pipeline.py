@@ -353,27 +353,30 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
     info["rounds"] = 1
     t = time.perf_counter()
     fits = None
-    if settings.refine and len(cands):
+    if settings.refine:
         read = camera.read_variance_photons
-        fits = accept(refine(lf, cands, models, settings, read, progress), settings)
+        fits = accept(refine(lf, cands, models, settings, read, progress), settings) if len(
+            cands) else []  # fmt: skip
         for _ in range(1, settings.detect_rounds):
             if not fits:
                 break
             timings["refine"] += time.perf_counter() - t
-            new = _new_candidates(lf, fits, candidates)
+            try:
+                new = _new_candidates(lf, fits, candidates)
+            except InputError:  # nothing left in the residual that any atom responds to
+                new = Candidates.empty()
             t = time.perf_counter()
             if not len(new):
                 break
             info["rounds"] += 1
             known = _as_candidates(lf, fits)
             both = Candidates(*(np.r_[getattr(known, f), getattr(new, f)] for f in
-                                (  "row_lenslet", "col_lenslet", "z_um", "score_rel",
+                                ("row_lenslet", "col_lenslet", "z_um", "score_rel",
                                  "brightness")))  # fmt: skip
             more = accept(refine(lf, both, models, settings, read, progress), settings)
-            added = len(more) - len(fits)
-            fits = more
-            if added <= 0:
+            if len(more) <= len(fits):  # the round found nothing more: keep what was found
                 break
+            fits = more
         xl = np.array([f.x_lenslet_um for f in fits])
         yl = np.array([f.y_lenslet_um for f in fits])
         x, y = _lenslet_um_to_sensor(lf, xl, yl)

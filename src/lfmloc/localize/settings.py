@@ -176,8 +176,12 @@ class Settings:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("kind", "purify", "epis", "refine") or v is None:
+            if f.name in ("kind", "purify", "epis", "refine"):
                 continue
+            if v is None:
+                if f.name in _OPTIONAL:
+                    continue
+                raise InputError(f"setting {f.name} = None: give a number")
             if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
                 raise InputError(f"setting {f.name} = {v!r} must be a number")
             if not math.isfinite(float(v)):
@@ -227,7 +231,7 @@ class Settings:
             raise InputError(f"highpass_sigma_um = {self.highpass_sigma_um:g} must be > 0")
         for name in ("purify_rank", "csc_max_iter", "refine_passes", "detect_rounds"):
             v = getattr(self, name)
-            if int(v) != v or v < 1:
+            if not isinstance(v, int | np.integer) or v < 1:
                 raise InputError(f"{name} = {v!r} must be a positive integer")
         if not self.csc_tol > 0:
             raise InputError(f"csc_tol = {self.csc_tol:g} must be > 0")
@@ -253,6 +257,10 @@ class Settings:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+#: Settings that may be None (not applied, or the alternative is used).
+_OPTIONAL = ("lam_rel", "threshold", "small_radius_um", "min_blob_delta")
 
 
 def paper_settings(**changes) -> Settings:
