@@ -167,9 +167,9 @@ def test_a_frame_without_cells_gives_an_empty_table_not_a_traceback(simulated, t
     cells = tmp_path / "c.csv"
     assert main(["localize", str(simulated / "white.tif"), "--grid", str(simulated / "grid.json"),
                  "--out", str(cells), "--depths-um", "-20", "20", "1", "--offset-adu", "100",
-                 "--quiet"]) == 0  # fmt: skip
+                 "--split-aperture", "--quiet"]) == 0  # fmt: skip
     lines = cells.read_text().splitlines()
-    assert len(lines) == 1 and "x_sig_um" in lines[0], lines
+    assert len(lines) == 1 and "x_sig_um" in lines[0] and "split_z_um" in lines[0], lines
     capsys.readouterr()
     assert main(["fit-psf", str(simulated / "white.tif"), "--grid", str(simulated / "grid.json"),
                  "--depths-um", "-20", "20", "1", "--offset-adu", "100", "--out",

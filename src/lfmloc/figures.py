@@ -19,6 +19,14 @@ __all__ = ["views_figure", "atoms_figure", "report_figures", "REPORT_FIGURES"]
 REPORT_FIGURES = ("detections.png", "epis.png", "coefficients.png", "cells3d.png")
 
 
+
+def _robust_max(img: np.ndarray) -> float | None:
+    """The grey scale's top: the 99.5th percentile, so that one bright bead in a field of
+    hundreds does not leave the others black (None for an empty image)."""
+    v = np.asarray(img, float)
+    v = v[np.isfinite(v)]
+    return float(np.percentile(v, 99.5)) if v.size else None
+
 def _plt():
     import matplotlib
 
@@ -156,14 +164,14 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     zlim = (float(depths[0]), float(depths[-1]))
     # 1. central view with detections
     fig, ax = plt.subplots(1, 2, figsize=(15, 6.5), layout="constrained")
-    im = ax[0].imshow(lf.view(c, c), cmap="gray", extent=ext)
+    im = ax[0].imshow(lf.view(c, c), cmap="gray", extent=ext, vmax=_robust_max(lf.view(c, c)))
     fig.colorbar(im, ax=ax[0], fraction=0.046, label="photons per rectified pixel")
     sc = ax[0].scatter(cx, cy, c=result.z_um, cmap="coolwarm", s=60, marker="x",
                        vmin=zlim[0], vmax=zlim[1], label="cells (colour: depth)")  # fmt: skip
     fig.colorbar(sc, ax=ax[0], fraction=0.046, label="cell depth z (um, > 0 deeper)")
     ax[0].legend(loc="upper right", fontsize=8)
     ax[0].set_title(f"central view, {len(result)} cells")
-    im = ax[1].imshow(fg.view(c, c), cmap="gray", extent=ext)
+    im = ax[1].imshow(fg.view(c, c), cmap="gray", extent=ext, vmax=_robust_max(fg.view(c, c)))
     fig.colorbar(im, ax=ax[1], fraction=0.046, label="photons per rectified pixel")
     ax[1].scatter(cx, cy, c="r", marker="+", s=40, label="cells")
     ax[1].legend(loc="upper right", fontsize=8)

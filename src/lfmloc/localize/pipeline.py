@@ -394,7 +394,10 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
         res.correlation = fm.correlations()
         if keep:
             res.frame_model = fm
-        if split and fits:
+        if split and not fits:
+            res.split_x_um = res.split_y_um = res.split_z_um = np.zeros(0)
+            res.split_normalised = np.zeros((0, 3))
+        elif split:
             stacks = {settings.fit_radius_um: models.stack}
             if models.small_stack is not None:
                 stacks[settings.small_radius_um] = models.small_stack
