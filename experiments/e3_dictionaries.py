@@ -1,7 +1,7 @@
 """Experiment 3: ball against point against ray atoms on the same ball-shaped cells.
 
 Supplement Fig. 20-21. The clear frames of the headline experiment are coded
-with each dictionary kind under the same sparsity weight (``lam_rel``), in two
+with each dictionary kind under each pipeline's sparsity weight, in two
 pipelines: the paper's (rank-1 SVD, horizontal EPIs, positions on the grid)
 and lfmloc's detection stage without the model fit (high-pass purification,
 both EPI directions, coefficient-weighted centroids), so that the positions
@@ -110,7 +110,8 @@ def run(out: Path, quick: bool = False, seed: int = 101) -> list[C.Section]:
 
     text = (
         f"Same clear frames as the headline ({len(frames)} frame(s), seed {seed}); "
-        "`lam_rel` as each pipeline's default (paper 0.02 of lambda_max, same for all kinds). "
+        "sparsity weight as each pipeline's default (paper: 0.02 of lambda_max; lfmloc: 10 "
+        "times the frame's noise sigma_EPI; the same for all kinds). "
         "Coefficient mass on cells: share of the coefficients' photons within 1 lenslet and "
         "3 um of a true cell (higher is cleaner).\n\n" + C.md_table(header, rows)
     )

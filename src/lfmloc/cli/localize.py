@@ -277,11 +277,13 @@ def run(args: argparse.Namespace) -> int:
     )
     if correlations:
         cc = correlations[0]
-        print(
-            f"the reported cells' model correlates {cc['cells']:.3f} with the frame "
-            f"({cc['cells_and_background']:.3f} with a smooth background)"
-            + (" (first frame)" if n_frames > 1 else "")
-        )
+        where = " (first frame)" if n_frames > 1 else ""
+        if np.isfinite(cc["cells"]):
+            print(f"the reported cells' model correlates {cc['cells']:.3f} with the frame "
+                  f"({cc['cells_and_background']:.3f} with a smooth background){where}")
+        else:
+            print(f"no cells to model{where}: a smooth background alone correlates "
+                  f"{cc['cells_and_background']:.3f} with the frame")
     if "split_aperture" in sidecar:
         sa = sidecar["split_aperture"]
         print(
