@@ -1,0 +1,270 @@
+"""The dock widgets: Calibrate and Localize (magicgui forms; the work is the library's).
+
+Both take the viewer (napari passes it as ``napari_viewer``) and list its
+layers in their drop-downs. Calibrate adds the lattice it finds as
+``lattice (px)``, whose metadata carries the grid; Localize reads the grid
+from such a layer and runs in a thread (progress bar, Stop) so the viewer
+stays responsive, then adds ``cells (um)``, ``central view (um)`` and the
+``views mosaic``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from magicgui.widgets import (
+    CheckBox,
+    ComboBox,
+    Container,
+    FileEdit,
+    FloatSpinBox,
+    Label,
+    ProgressBar,
+    PushButton,
+)
+
+from ..optics import PRESETS
+from . import _run
+from ._layers import META, LayerData, cells_layer, central_view_layer, lattice_layer, mosaic_layer
+
+__all__ = ["CalibrateWidget", "LocalizeWidget"]
+
+
+def _layers_of(viewer, layer_type: str, kind: str | None = None) -> list[tuple[str, object]]:
+    """``(name, layer)`` choices: the viewer's layers of a type (and lfmloc ``kind``)."""
+    out = []
+    for layer in viewer.layers:
+        if type(layer).__name__.lower() != layer_type:
+            continue
+        if kind is not None and layer.metadata.get(META, {}).get("kind") != kind:
+            continue
+        out.append((layer.name, layer))
+    return out
+
+
+def _put(viewer, layer: LayerData):
+    """Add a layer, replacing the one of the same name (a rerun updates what it drew)."""
+    from napari.layers import Layer
+
+    data, kwargs, layer_type = layer
+    name = kwargs.get("name")
+    if name in viewer.layers:
+        viewer.layers.remove(name)
+    return viewer.add_layer(Layer.create(data, kwargs, layer_type))
+
+
+def _optics_widgets() -> tuple[ComboBox, FileEdit]:
+    preset = ComboBox(label="optics preset", choices=list(PRESETS), value=PRESETS[0])
+    toml = FileEdit(label="or optics TOML", mode="r", filter="*.toml", value="")
+    return preset, toml
+
+
+class CalibrateWidget(Container):
+    """The lenslet grid of a white image (or of data), drawn over it.
+
+    Parameters
+    ----------
+    napari_viewer : napari.viewer.Viewer
+        The viewer whose Image layers are offered and where ``lattice (px)`` is added.
+    """
+
+    def __init__(self, napari_viewer) -> None:
+        self._viewer = napari_viewer
+        self.image = ComboBox(label="white image",
+                              choices=lambda _w: _layers_of(self._viewer, "image"))  # fmt: skip
+        self.preset, self.optics_toml = _optics_widgets()
+        self.from_data = CheckBox(text="the image is data, not a white image", value=False)
+        self.button = PushButton(text="Calibrate")
+        self.result = Label(value="")
+        super().__init__(widgets=[self.image, self.preset, self.optics_toml, self.from_data,
+                                  self.button, self.result])  # fmt: skip
+        self.grid = None
+        self.report = None
+        self.button.changed.connect(self.calibrate)
+        napari_viewer.layers.events.inserted.connect(self.reset_choices)
+        napari_viewer.layers.events.removed.connect(self.reset_choices)
+
+    def calibrate(self) -> None:
+        """Calibrate the chosen image; draw the lattice, show the fit's residual."""
+        from napari.utils.notifications import show_error, show_info, show_warning
+
+        from ..errors import LfmlocError
+
+        layer = self.image.value
+        if layer is None:
+            show_error("Calibrate: open a white image first")
+            return
+        try:
+            optics = _run.load_optics(self.preset.value, self.optics_toml.value)
+            grid, report, warned = _run.calibrate_image(
+                np.asarray(layer.data), optics, from_data=self.from_data.value
+            )
+        except LfmlocError as exc:
+            self.result.value = f"failed: {exc}"
+            show_error(f"Calibrate: {exc}")
+            return
+        self.grid, self.report = grid, report
+        shape = np.shape(layer.data)[-2:]
+        _put(self._viewer, lattice_layer(grid, shape, source=layer.name))
+        self.result.value = (
+            f"pitch {grid.pitch_px[0]:.3f} x {grid.pitch_px[1]:.3f} px, rotation "
+            f"{grid.rotation_deg:+.3f} deg\nresidual {report.residual_rms_px:.3f} px rms over "
+            f"{report.n_lenslets_fitted} lenslets"
+        )
+        show_info(f"Calibrate: {self.result.value.replace(chr(10), '; ')}")
+        for w in warned:
+            show_warning(f"Calibrate: {w}")
+
+
+class LocalizeWidget(Container):
+    """The cells of a raw frame (or every frame of a stack), as ``lfmloc localize`` finds them.
+
+    Parameters
+    ----------
+    napari_viewer : napari.viewer.Viewer
+        The viewer whose raw Image and lattice layers are offered, and where
+        ``cells (um)``, ``central view (um)`` and ``views mosaic`` are added.
+    """
+
+    def __init__(self, napari_viewer) -> None:
+        from ..camera import Camera
+
+        self._viewer = napari_viewer
+        cam = Camera()
+        self.image = ComboBox(label="raw image",
+                              choices=lambda _w: _layers_of(self._viewer, "image"))  # fmt: skip
+        self.lattice = ComboBox(
+            label="lattice", choices=lambda _w: _layers_of(self._viewer, "points", "lattice")
+        )
+        self.preset, self.optics_toml = _optics_widgets()
+        self.kind = ComboBox(label="atoms", choices=["ball", "point", "ray"], value="ball")
+        self.radius_um = FloatSpinBox(label="radius (um)", value=5.0, min=0.0, max=100.0,
+                                      step=0.5)  # fmt: skip
+        self.depth_min_um = FloatSpinBox(label="depth from (um)", value=-60.0, min=-1000.0,
+                                         max=1000.0, step=1.0)  # fmt: skip
+        self.depth_max_um = FloatSpinBox(label="depth to (um)", value=60.0, min=-1000.0,
+                                         max=1000.0, step=1.0)  # fmt: skip
+        self.depth_step_um = FloatSpinBox(label="depth step (um)", value=1.0, min=0.1,
+                                          max=50.0, step=0.5)  # fmt: skip
+        self.offset_adu = FloatSpinBox(label="camera offset (ADU)", value=cam.offset_adu,
+                                       min=0.0, max=65535.0)  # fmt: skip
+        self.gain_e_per_adu = FloatSpinBox(label="gain (e/ADU)", value=cam.gain_e_per_adu,
+                                           min=0.001, max=1000.0, step=0.01)  # fmt: skip
+        self.read_noise_e = FloatSpinBox(label="read noise (e rms)", value=cam.read_noise_e,
+                                         min=0.0, max=1000.0, step=0.1)  # fmt: skip
+        self.run_button = PushButton(text="Localize")
+        self.stop_button = PushButton(text="Stop", enabled=False)
+        self.progress = ProgressBar(label="progress", value=0, min=0, max=1)
+        self.status = Label(value="")
+        super().__init__(widgets=[
+            self.image, self.lattice, self.preset, self.optics_toml, self.kind, self.radius_um,
+            self.depth_min_um, self.depth_max_um, self.depth_step_um, self.offset_adu,
+            self.gain_e_per_adu, self.read_noise_e, self.run_button, self.stop_button,
+            self.progress, self.status,
+        ])  # fmt: skip
+        self.worker = None
+        self.output = None
+        self.run_button.changed.connect(self.start)
+        self.stop_button.changed.connect(self.stop)
+        self.kind.changed.connect(self._kind_changed)
+        napari_viewer.layers.events.inserted.connect(self.reset_choices)
+        napari_viewer.layers.events.removed.connect(self.reset_choices)
+
+    def _kind_changed(self, kind: str) -> None:
+        """Points are fitted with radius 0 and cells with 5 um, as the command line's default."""
+        if kind == "point":
+            self.radius_um.value = 0.0
+        elif self.radius_um.value == 0.0:
+            self.radius_um.value = 5.0
+
+    def _inputs(self):
+        """Frames, grid, optics, settings and camera of the form (raises LfmlocError)."""
+        from ..decode.grid import LensletGrid
+        from ..errors import LfmlocError
+
+        image, lattice = self.image.value, self.lattice.value
+        if image is None:
+            raise LfmlocError("open a raw image first")
+        if lattice is None:
+            raise LfmlocError("no lattice: calibrate a white image (Calibrate), or open the "
+                              "raw TIFF with its grid.json beside it")  # fmt: skip
+        frames = np.asarray(image.data)
+        grid = LensletGrid.from_dict(lattice.metadata[META]["grid"])
+        optics = _run.load_optics(self.preset.value, self.optics_toml.value)
+        settings = _run.localize_settings(
+            kind=self.kind.value, radius_um=float(self.radius_um.value),
+            depths_um=(self.depth_min_um.value, self.depth_max_um.value,
+                       self.depth_step_um.value),
+        )  # fmt: skip
+        camera, _ = _run.camera_from(
+            frames.dtype, self.offset_adu.value, self.gain_e_per_adu.value, self.read_noise_e.value
+        )
+        return frames, grid, optics, settings, camera
+
+    def start(self) -> None:
+        """Start the localization in a thread worker (its result lands in :meth:`_done`)."""
+        from napari.qt.threading import thread_worker
+        from napari.utils.notifications import show_error
+
+        from ..errors import LfmlocError
+
+        try:
+            frames, grid, optics, settings, camera = self._inputs()
+        except LfmlocError as exc:
+            self.status.value = f"not started: {exc}"
+            show_error(f"Localize: {exc}")
+            return
+        n = 1 if frames.ndim == 2 else len(frames)
+        self.progress.max = n + 1
+        self.progress.value = 0
+        self.status.value = "preparing the models (the first time for these depths: minutes)"
+        self.output = None
+        worker = thread_worker(_run.localize_frames, start_thread=False)(
+            frames, grid, optics, settings, camera
+        )
+        worker.yielded.connect(self._progressed)
+        worker.returned.connect(self._done)
+        worker.errored.connect(self._failed)
+        worker.finished.connect(self._finished)
+        self.worker = worker
+        self.run_button.enabled, self.stop_button.enabled = False, True
+        worker.start()
+
+    def stop(self) -> None:
+        """Stop the run after the step under way (the models, or the current frame)."""
+        if self.worker is not None:
+            self.worker.quit()
+            self.status.value = "stopping after the current step"
+
+    def _progressed(self, step: tuple[str, int, int]) -> None:
+        stage, done, total = step
+        if stage == "models":
+            return
+        self.progress.value = 1 + done
+        self.status.value = f"frame {done} of {total}" if total > 1 else "localizing"
+
+    def _done(self, out: _run.LocalizeOutput) -> None:
+        self.output = out
+        viewer = self._viewer
+        if out.lightfield is not None:
+            _put(viewer, mosaic_layer(out.lightfield))
+            _put(viewer, central_view_layer(out.lightfield))
+        _put(viewer, cells_layer(out.table, "cells (um)"))
+        n = len(out.table["x_um"])
+        skipped = f"; {len(out.failed_frames)} frame(s) skipped" if out.failed_frames else ""
+        self.status.value = f"{n} cells in {out.n_frames} frame(s){skipped}"
+        from napari.utils.notifications import show_info, show_warning
+
+        show_info(f"Localize: {self.status.value}")
+        for f, why in out.failed_frames:
+            show_warning(f"Localize: frame {f} skipped: {why}")
+
+    def _failed(self, exc: Exception) -> None:
+        from napari.utils.notifications import show_error
+
+        self.status.value = f"failed: {exc}"
+        show_error(f"Localize: {exc}")
+
+    def _finished(self) -> None:
+        if self.output is None and not self.status.value.startswith("failed"):
+            self.status.value = "stopped"
+        self.run_button.enabled, self.stop_button.enabled = True, False

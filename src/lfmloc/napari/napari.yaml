@@ -1,0 +1,30 @@
+name: lfmloc
+display_name: lfmloc
+visibility: public
+contributions:
+  commands:
+    - id: lfmloc.get_reader
+      python_name: lfmloc.napari._reader:get_reader
+      title: Open light-field frames and lfmloc tables
+    - id: lfmloc.make_sample
+      python_name: lfmloc.napari._sample:make_sample
+      title: A simulated light-field frame of three cells, with its truth
+    - id: lfmloc.calibrate_widget
+      python_name: lfmloc.napari._widgets:CalibrateWidget
+      title: Calibrate the lenslet grid
+    - id: lfmloc.localize_widget
+      python_name: lfmloc.napari._widgets:LocalizeWidget
+      title: Localize the cells
+  readers:
+    - command: lfmloc.get_reader
+      filename_patterns: ["*.tif", "*.tiff", "*.TIF", "*.TIFF", "*.csv"]
+      accepts_directories: false
+  sample_data:
+    - key: three_cells
+      display_name: Light field, three cells (simulated)
+      command: lfmloc.make_sample
+  widgets:
+    - command: lfmloc.calibrate_widget
+      display_name: Calibrate
+    - command: lfmloc.localize_widget
+      display_name: Localize
