@@ -139,6 +139,45 @@ def test_reader_reads_several_files_dropped_at_once(tmp_path):
     assert [layer[2] for layer in layers] == ["image", "points", "points"]
 
 
+# ----------------------------------------------------------------------------- traces
+def _write_recording(tmp_path, stem="cells"):
+    """cells.csv with ids 3, 5, 9 and its traces (the layout of issue 12's recordings)."""
+    cells = {
+        "id": np.array([3.0, 5.0, 9.0]),
+        "x_um": np.array([1.0, 2.0, 3.0]),
+        "y_um": np.zeros(3),
+        "z_um": np.array([-4.0, 0.0, 4.0]),
+        "score": np.full(3, 80.0),
+    }
+    frames = np.arange(6.0)
+    traces = {"frame": frames, **{f"cell_{i}": (i + 1) * np.sin(frames + i) for i in (3, 5, 9)}}
+    traces_name = "traces.csv" if stem == "cells" else f"{stem}_traces.csv"
+    lio.write_table(tmp_path / f"{stem}.csv", cells)
+    lio.write_table(tmp_path / traces_name, traces)
+    return tmp_path / f"{stem}.csv", tmp_path / traces_name, traces  # fmt: skip
+
+
+def test_cells_with_ids_carry_the_traces_beside_them(tmp_path):
+    from lfmloc.napari._traces import Traces
+
+    cells_csv, traces_csv, traces = _write_recording(tmp_path)
+    for path in (cells_csv, traces_csv):  # opening either opens the pair
+        [(data, kw, kind)] = _reader.get_reader(str(path))(str(path))
+        assert kind == "points" and kw["name"] == "cells (um)" and data.shape == (3, 3)
+        t = kw["metadata"]["lfmloc"]["traces"]
+        assert isinstance(t, Traces) and t.ids.tolist() == [3, 5, 9]
+        np.testing.assert_allclose(t.of(5), traces["cell_5"], rtol=1e-5)
+        np.testing.assert_array_equal(kw["features"]["id"], [3, 5, 9])
+
+
+def test_traces_pair_by_stem_and_a_lone_traces_table_is_declined(tmp_path):
+    cells_csv, traces_csv, _ = _write_recording(tmp_path, stem="rec")
+    [(_, kw, _)] = _reader.get_reader(str(traces_csv))(str(traces_csv))
+    assert kw["name"] == "rec (um)" and "traces" in kw["metadata"]["lfmloc"]
+    cells_csv.unlink()
+    assert _reader.get_reader(str(traces_csv)) is None
+
+
 # ----------------------------------------------------------------------------- sample data
 def test_sample_is_a_simulated_frame_with_its_truth(session_cache):
     from lfmloc.napari import _sample
@@ -164,7 +203,9 @@ def test_manifest_is_valid_and_its_commands_import():
     pm = npe2.PluginManifest.from_distribution("lfmloc")
     assert pm.name == "lfmloc"
     pm.validate_imports()
-    assert {w.display_name for w in pm.contributions.widgets} == {"Calibrate", "Localize"}
+    assert {w.display_name for w in pm.contributions.widgets} == {
+        "Calibrate", "Localize", "Traces"
+    }  # fmt: skip
     assert [s.key for s in pm.contributions.sample_data] == ["three_cells"]
 
 

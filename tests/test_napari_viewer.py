@@ -10,6 +10,7 @@ are skipped and the widgets run against a viewer model (same layers, no canvas).
 import os
 import shutil
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -23,7 +24,7 @@ pytest.importorskip("pytestqt")
 from lfmloc import io as lio  # noqa: E402
 from lfmloc.decode.grid import LensletGrid  # noqa: E402
 from lfmloc.napari import _sample  # noqa: E402
-from lfmloc.napari._widgets import CalibrateWidget, LocalizeWidget  # noqa: E402
+from lfmloc.napari._widgets import CalibrateWidget, LocalizeWidget, TracesWidget  # noqa: E402
 
 WORKER_TIMEOUT_MS = 120_000
 
@@ -37,12 +38,20 @@ _XVFB = (
 )
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _x_display():
-    """A private X server for OpenGL (where Xvfb is installed and no display is set)."""
-    if os.environ.get("DISPLAY") or shutil.which("Xvfb") is None:
-        yield os.environ.get("DISPLAY")
-        return
+# Qt's offscreen platform draws napari's OpenGL canvas through the X server named by DISPLAY.
+_GL_PROBE = (
+    "import sys\n"
+    "from qtpy.QtGui import QOffscreenSurface, QOpenGLContext\n"
+    "from qtpy.QtWidgets import QApplication\n"
+    "app = QApplication(['probe'])\n"
+    "ctx, surface = QOpenGLContext(), QOffscreenSurface()\n"
+    "surface.create()\n"
+    "sys.exit(0 if ctx.create() and ctx.makeCurrent(surface) else 1)\n"
+)
+
+
+def _start_xvfb() -> str | None:
+    """Start Xvfb, return its display once OpenGL works there (None if it does not)."""
     read, write = os.pipe()
     subprocess.Popen(["sh", "-c", _XVFB, "sh", str(write), str(os.getpid())],
                      pass_fds=(write,), start_new_session=True)  # fmt: skip
@@ -56,18 +65,32 @@ def _x_display():
         number += chunk
     os.close(read)
     if not number.strip().isdigit():
-        yield None
+        return None
+    display = f":{number.strip().decode()}"
+    env = {**os.environ, "DISPLAY": display, "QT_QPA_PLATFORM": "offscreen"}
+    probe = subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, timeout=60,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    return display if probe.returncode == 0 else None
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _x_display():
+    """A private X server for OpenGL (where Xvfb is installed and no display is set)."""
+    if os.environ.get("DISPLAY") or shutil.which("Xvfb") is None:
+        yield os.environ.get("DISPLAY")
         return
-    os.environ["DISPLAY"] = f":{number.strip().decode()}"
-    yield os.environ["DISPLAY"]
+    display = _start_xvfb() or _start_xvfb()  # a second try
+    if display is not None:
+        os.environ["DISPLAY"] = display
+    yield display
 
 
 @pytest.fixture
-def window(_x_display, make_napari_viewer):
+def window(_x_display, request):
     """A napari viewer with its Qt window and canvas (needs OpenGL)."""
     if _x_display is None:
         pytest.skip("no X server for OpenGL (install Xvfb)")
-    return make_napari_viewer()
+    return request.getfixturevalue("make_napari_viewer")()
 
 
 @pytest.fixture
@@ -151,13 +174,15 @@ def test_sample_and_widgets_are_in_napari_menus(window):
     ]
     _, calibrate = window.window.add_plugin_dock_widget("lfmloc", "Calibrate")
     _, localize = window.window.add_plugin_dock_widget("lfmloc", "Localize")
+    _, traces = window.window.add_plugin_dock_widget("lfmloc", "Traces")
     assert isinstance(calibrate, CalibrateWidget) and isinstance(localize, LocalizeWidget)
+    assert isinstance(traces, TracesWidget) and traces.plotted_ids == []
     assert [layer.name for layer in localize.image.choices] == ["raw (px)", "white (px)"]
     assert [layer.name for layer in localize.lattice.choices] == ["true lattice (px)"]
 
 
 # ----------------------------------------------------------------------------- widgets
-def test_calibrate_finds_the_pitch_of_a_simulated_white_image(viewer, sample):
+def test_calibrate_finds_the_pitch_of_a_simulated_white_image(viewer, sample, tmp_path):
     viewer.add_image(sample["white"], name="white (px)")
     w = CalibrateWidget(viewer)
     w.image.value = viewer.layers["white (px)"]
@@ -174,6 +199,9 @@ def test_calibrate_finds_the_pitch_of_a_simulated_white_image(viewer, sample):
     assert np.max(np.hypot(r - lattice.data[:, 0], c - lattice.data[:, 1])) < 0.1
     assert "residual" in w.result.value and "px rms" in w.result.value
     assert f"{w.report.residual_rms_px:.3f}" in w.result.value
+    w.grid_json.value = tmp_path / "grid.json"  # the grid, for lfmloc localize --grid
+    w.save_button.clicked.emit()
+    assert LensletGrid.from_dict(lio.read_json(tmp_path / "grid.json")) == w.grid
 
 
 def test_calibrate_says_why_it_cannot(viewer):
@@ -233,3 +261,31 @@ def test_localize_refuses_without_a_lattice(viewer):
     w = LocalizeWidget(viewer)
     w.run_button.clicked.emit()
     assert w.worker is None and "no lattice" in w.status.value
+
+
+def test_traces_of_the_selected_cells_are_plotted(viewer, tmp_path):
+    from lfmloc.napari import _reader
+
+    cells = {
+        "id": np.array([3.0, 5.0, 9.0]),
+        "x_um": np.array([1.0, 2.0, 3.0]),
+        "y_um": np.zeros(3),
+        "z_um": np.array([-4.0, 0.0, 4.0]),
+        "score": np.full(3, 80.0),
+    }
+    frames = np.arange(6.0)
+    traces = {"frame": frames, **{f"cell_{i}": (i + 1) * np.cos(frames * i) for i in (3, 5, 9)}}
+    lio.write_table(tmp_path / "cells.csv", cells)
+    lio.write_table(tmp_path / "traces.csv", traces)
+    for data, kwargs, kind in _reader.read_table(str(tmp_path / "cells.csv")):
+        layer = getattr(viewer, f"add_{kind}")(data, **kwargs)
+    viewer.add_points(np.zeros((1, 3)), name="other points")  # no traces: not offered
+    w = TracesWidget(viewer)
+    assert [lay.name for lay in w.cells.choices] == ["cells (um)"]
+    assert w.plotted_ids == [3, 5, 9]  # nothing selected: all of them
+    layer.selected_data = {1, 2}
+    assert w.plotted_ids == [5, 9] and w.status.value.startswith("2 selected")
+    lines = [ln for ln in w.axes.get_lines() if ln.get_label().startswith("cell")]
+    assert [ln.get_label() for ln in lines] == ["cell 5", "cell 9"]
+    np.testing.assert_allclose(lines[0].get_ydata(), traces["cell_5"], rtol=1e-5)
+    np.testing.assert_allclose(lines[0].get_xdata(), frames)

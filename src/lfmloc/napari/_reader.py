@@ -2,8 +2,8 @@
 
 :func:`get_reader` answers napari's question "can lfmloc open this path?":
 a function for a TIFF lfmloc can read (a frame or a stack), a ``cells.csv``
-or ``truth.csv`` (columns ``x_um, y_um, z_um``); ``None`` for anything
-else, so that napari asks another plugin.
+or ``truth.csv`` (columns ``x_um, y_um, z_um``), a ``traces.csv`` (with its
+``cells.csv`` beside it); ``None`` for anything else, so that napari asks another plugin.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from .. import io as lio
 from ..decode.grid import LensletGrid
 from ..errors import InputError
 from ._layers import LayerData, cells_layer, is_cells_table, lattice_layer, raw_layer
+from ._traces import is_traces_table, read_traces, traces_beside
 
 __all__ = ["get_reader", "read_tiff", "read_table"]
 
@@ -64,8 +65,25 @@ def _reader_of(path: str) -> Callable[[str], list[LayerData]] | None:
         except InputError:  # a colour picture, a corrupt file: not a camera frame
             return None
         return read_tiff
-    if suffix == ".csv" and is_cells_table(_header(p)):
-        return read_table
+    if suffix == ".csv":
+        header = _header(p)
+        if is_cells_table(header):
+            return read_table
+        if is_traces_table(header):
+            cells = _cells_beside(p)
+            if cells is not None:
+                return lambda _path: read_table(str(cells), traces=str(p))
+    return None
+
+
+def _cells_beside(traces_path: Path) -> Path | None:
+    """The cells table (with an ``id`` column) a traces table belongs to: ``cells.csv``
+    beside ``traces.csv``, ``X.csv`` beside ``X_traces.csv``."""
+    stem = traces_path.stem
+    name = "cells.csv" if stem == "traces" else f"{stem.removesuffix('_traces')}.csv"
+    cells = traces_path.parent / name
+    if cells.is_file() and cells != traces_path and "id" in _header(cells):
+        return cells
     return None
 
 
@@ -116,14 +134,24 @@ def _fitting_grid(path: Path, shape: tuple[int, int]) -> LensletGrid | None:
     return grid
 
 
-def read_table(path: str) -> list[LayerData]:
+def read_table(path: str, traces: str | None = None) -> list[LayerData]:
     """``cells.csv`` (or ``truth.csv``: no ``score`` column) as a 3D Points layer in um; a
-    ``frame`` column (a recording) makes the frame the first axis."""
+    ``frame`` column (a recording) makes the frame the first axis.
+
+    A cells table with an ``id`` column carries the traces of its recording in
+    ``metadata["lfmloc"]["traces"]`` (a :class:`~lfmloc.napari._traces.Traces`): those of
+    ``traces`` if given, else of the ``traces.csv`` (or ``<stem>_traces.csv``) beside it.
+    """
     p = Path(path)
     table = lio.read_table(p, required=("x_um", "y_um", "z_um"))
     truth = "score" not in table
     kind = "truth" if truth else "cells"
     name = f"{kind} (um)" if p.stem in ("cells", "truth") else f"{p.stem} (um)"
     data, kwargs, layer_type = cells_layer(table, name, truth=truth)
-    kwargs["metadata"]["lfmloc"]["source"] = str(p)
+    meta = kwargs["metadata"]["lfmloc"]
+    meta["source"] = str(p)
+    if "id" in table:
+        found = read_traces(traces) if traces is not None else traces_beside(p)
+        if found is not None:
+            meta["traces"] = found
     return [(data, kwargs, layer_type)]

@@ -1,11 +1,13 @@
-"""The dock widgets: Calibrate and Localize (magicgui forms; the work is the library's).
+"""The dock widgets: Calibrate, Localize and Traces (magicgui forms; the work is the
+library's).
 
 Both take the viewer (napari passes it as ``napari_viewer``) and list its
 layers in their drop-downs. Calibrate adds the lattice it finds as
 ``lattice (px)``, whose metadata carries the grid; Localize reads the grid
 from such a layer and runs in a thread (progress bar, Stop) so the viewer
 stays responsive, then adds ``cells (um)``, ``central view (um)`` and the
-``views mosaic``.
+``views mosaic``. Traces plots the traces of the cells selected in a cells
+layer opened with its ``traces.csv``.
 """
 
 from __future__ import annotations
@@ -26,16 +28,22 @@ from ..optics import PRESETS
 from . import _run
 from ._layers import META, LayerData, cells_layer, central_view_layer, lattice_layer, mosaic_layer
 
-__all__ = ["CalibrateWidget", "LocalizeWidget"]
+__all__ = ["CalibrateWidget", "LocalizeWidget", "TracesWidget"]
 
 
-def _layers_of(viewer, layer_type: str, kind: str | None = None) -> list[tuple[str, object]]:
-    """``(name, layer)`` choices: the viewer's layers of a type (and lfmloc ``kind``)."""
+def _layers_of(
+    viewer, layer_type: str, kind: str | None = None, traces: bool = False
+) -> list[tuple[str, object]]:
+    """``(name, layer)`` choices: the viewer's layers of a type (and lfmloc ``kind``, or
+    carrying traces)."""
     out = []
     for layer in viewer.layers:
         if type(layer).__name__.lower() != layer_type:
             continue
-        if kind is not None and layer.metadata.get(META, {}).get("kind") != kind:
+        meta = layer.metadata.get(META, {})
+        if kind is not None and meta.get("kind") != kind:
+            continue
+        if traces and "traces" not in meta:
             continue
         out.append((layer.name, layer))
     return out
@@ -75,11 +83,15 @@ class CalibrateWidget(Container):
         self.from_data = CheckBox(text="the image is data, not a white image", value=False)
         self.button = PushButton(text="Calibrate")
         self.result = Label(value="")
+        self.grid_json = FileEdit(label="grid.json", mode="w", filter="*.json", value="")
+        self.save_button = PushButton(text="Save the grid", enabled=False)
         super().__init__(widgets=[self.image, self.preset, self.optics_toml, self.from_data,
-                                  self.button, self.result])  # fmt: skip
+                                  self.button, self.result, self.grid_json,
+                                  self.save_button])  # fmt: skip
         self.grid = None
         self.report = None
         self.button.changed.connect(self.calibrate)
+        self.save_button.changed.connect(self.save)
         napari_viewer.layers.events.inserted.connect(self.reset_choices)
         napari_viewer.layers.events.removed.connect(self.reset_choices)
 
@@ -103,6 +115,7 @@ class CalibrateWidget(Container):
             show_error(f"Calibrate: {exc}")
             return
         self.grid, self.report = grid, report
+        self.save_button.enabled = True
         shape = np.shape(layer.data)[-2:]
         _put(self._viewer, lattice_layer(grid, shape, source=layer.name))
         self.result.value = (
@@ -113,6 +126,30 @@ class CalibrateWidget(Container):
         show_info(f"Calibrate: {self.result.value.replace(chr(10), '; ')}")
         for w in warned:
             show_warning(f"Calibrate: {w}")
+
+    def save(self) -> None:
+        """Write the grid as ``lfmloc calibrate`` does (``grid.json``, for ``--grid``)."""
+        from napari.utils.notifications import show_error, show_info
+
+        from .. import io as lio
+        from ..errors import LfmlocError
+
+        path = str(self.grid_json.value)
+        if self.grid is None or path in ("", "."):
+            show_error("Calibrate: calibrate first, and choose where to write grid.json")
+            return
+        d = self.grid.to_dict()
+        d["source"] = self.image.value.name if self.image.value is not None else ""
+        d["from_data"] = bool(self.from_data.value)
+        d["fit"] = {"lenslets_fitted": self.report.n_lenslets_fitted,
+                    "rejected": self.report.n_rejected,
+                    "residual_rms_px": round(self.report.residual_rms_px, 4)}  # fmt: skip
+        try:
+            lio.write_json(path, d, overwrite=True)
+        except (LfmlocError, OSError) as exc:
+            show_error(f"Calibrate: {exc}")
+            return
+        show_info(f"Calibrate: wrote {path}")
 
 
 class LocalizeWidget(Container):
@@ -268,3 +305,93 @@ class LocalizeWidget(Container):
         if self.output is None and not self.status.value.startswith("failed"):
             self.status.value = "stopped"
         self.run_button.enabled, self.stop_button.enabled = True, False
+
+
+class TracesWidget(Container):
+    """The traces of the selected cells, in a plot docked beside the viewer.
+
+    Lists the Points layers that carry traces (a ``cells.csv`` with an ``id`` column
+    opened with its ``traces.csv``); selecting cells in the layer plots their traces
+    (none selected: the first :attr:`MAX_LINES`), with the current frame marked.
+
+    Parameters
+    ----------
+    napari_viewer : napari.viewer.Viewer
+    """
+
+    MAX_LINES = 12
+
+    def __init__(self, napari_viewer) -> None:
+        from matplotlib.backends.backend_qtagg import FigureCanvasQTAgg
+        from matplotlib.figure import Figure
+
+        self._viewer = napari_viewer
+        self.cells = ComboBox(
+            label="cells", choices=lambda _w: _layers_of(self._viewer, "points", traces=True)
+        )
+        self.status = Label(value="")
+        super().__init__(widgets=[self.cells, self.status])
+        self.figure = Figure(figsize=(4.0, 3.0), layout="constrained")
+        self.axes = self.figure.add_subplot()
+        self.canvas = FigureCanvasQTAgg(self.figure)
+        self.canvas.setMinimumHeight(220)
+        self.native.layout().addWidget(self.canvas)
+        self.plotted_ids: list[int] = []
+        self._watched = None
+        self.cells.changed.connect(self._watch)
+        napari_viewer.layers.events.inserted.connect(self.reset_choices)
+        napari_viewer.layers.events.removed.connect(self.reset_choices)
+        napari_viewer.dims.events.current_step.connect(self._mark_frame)
+        self._watch(self.cells.value)
+
+    def _watch(self, layer) -> None:
+        if self._watched is not None:
+            self._watched.selected_data.events.items_changed.disconnect(self.plot)
+        self._watched = layer
+        if layer is not None:
+            layer.selected_data.events.items_changed.connect(self.plot)
+        self.plot()
+
+    def plot(self, *_args) -> None:
+        """Plot the traces of the selected cells of the chosen layer."""
+        layer = self.cells.value
+        ax = self.axes
+        ax.clear()
+        self.plotted_ids = []
+        if layer is None:
+            self.status.value = "open a cells.csv with an id column and its traces.csv"
+            self.canvas.draw_idle()
+            return
+        traces = layer.metadata[META]["traces"]
+        ids = np.asarray(layer.features["id"], dtype=int)
+        chosen = sorted(layer.selected_data)
+        rows = chosen if chosen else list(range(min(len(ids), self.MAX_LINES)))
+        seen: list[int] = []
+        for r in rows:
+            cell_id = int(ids[r])
+            if cell_id in seen or cell_id not in traces.ids:
+                continue
+            seen.append(cell_id)
+            ax.plot(traces.frames, traces.of(cell_id), lw=1.0, label=f"cell {cell_id}")
+        self.plotted_ids = seen
+        ax.set_xlabel("frame")
+        ax.set_ylabel("signal")
+        if seen:
+            ax.legend(fontsize="small", loc="upper right")
+        self._frame_line = ax.axvline(self._current_frame(), color="0.5", lw=0.8, ls="--")
+        self.status.value = (f"{len(seen)} selected cell(s)" if chosen
+                             else f"{len(seen)} cell(s); select cells to choose")  # fmt: skip
+        self.canvas.draw_idle()
+
+    def _current_frame(self) -> float:
+        dims = self._viewer.dims
+        if dims.ndim and dims.axis_labels[0] == "frame":
+            return float(dims.point[0])
+        return 0.0
+
+    def _mark_frame(self, *_args) -> None:
+        line = getattr(self, "_frame_line", None)
+        if line is not None:
+            x = self._current_frame()
+            line.set_xdata([x, x])
+            self.canvas.draw_idle()

@@ -15,6 +15,9 @@ contributions:
     - id: lfmloc.localize_widget
       python_name: lfmloc.napari._widgets:LocalizeWidget
       title: Localize the cells
+    - id: lfmloc.traces_widget
+      python_name: lfmloc.napari._widgets:TracesWidget
+      title: Traces of the selected cells
   readers:
     - command: lfmloc.get_reader
       filename_patterns: ["*.tif", "*.tiff", "*.TIF", "*.TIFF", "*.csv"]
@@ -28,3 +31,5 @@ contributions:
       display_name: Calibrate
     - command: lfmloc.localize_widget
       display_name: Localize
+    - command: lfmloc.traces_widget
+      display_name: Traces
