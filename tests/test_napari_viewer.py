@@ -73,16 +73,19 @@ def _start_xvfb() -> str | None:
     return display if probe.returncode == 0 else None
 
 
-@pytest.fixture(scope="session", autouse=True)
+# Started when this module is collected, before anything in the process touches Qt or
+# OpenGL (the Qt application binds to the display it finds when it is created).
+_DISPLAY = os.environ.get("DISPLAY")
+if not _DISPLAY and shutil.which("Xvfb") is not None:
+    _DISPLAY = _start_xvfb() or _start_xvfb()  # a second try
+    if _DISPLAY is not None:
+        os.environ["DISPLAY"] = _DISPLAY
+
+
+@pytest.fixture(scope="session")
 def _x_display():
-    """A private X server for OpenGL (where Xvfb is installed and no display is set)."""
-    if os.environ.get("DISPLAY") or shutil.which("Xvfb") is None:
-        yield os.environ.get("DISPLAY")
-        return
-    display = _start_xvfb() or _start_xvfb()  # a second try
-    if display is not None:
-        os.environ["DISPLAY"] = display
-    yield display
+    """The X display for OpenGL, or None."""
+    return _DISPLAY
 
 
 @pytest.fixture
