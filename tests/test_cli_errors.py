@@ -21,7 +21,9 @@ def simulated(cli_sim):
 
 
 def _one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
+    """The one error line on standard error (warnings said before it are separate lines)."""
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines()
+           if not ln.startswith("warning: ")]  # fmt: skip
     assert len(err) == 1 and err[0].startswith("lfmloc: error:"), err
     return err[0]
 
@@ -154,8 +156,8 @@ def test_python_warnings_are_one_warning_line(simulated, tmp_path, capsys):
     printed as the CLI's own ``warning:`` line, not as Python's file:line and source."""
     assert _localize(simulated, tmp_path / "c.csv", "--offset-adu", "110") == 0
     out = capsys.readouterr()
-    lines = [ln for ln in out.out.splitlines() if "below the camera offset" in ln]
-    assert len(lines) == 1 and lines[0].startswith("warning: "), out.out
+    lines = [ln for ln in out.err.splitlines() if "below the camera offset" in ln]
+    assert len(lines) == 1 and lines[0].startswith("warning: "), out.err
     assert "CameraWarning" not in out.err + out.out and ".py:" not in out.err + out.out
 
 
@@ -240,7 +242,7 @@ def test_a_bad_frame_in_a_stack_is_recorded_and_skipped(simulated, tmp_path, cap
     assert main(["localize", str(stack), "--grid", str(simulated / "grid.json"), "--out",
                  str(cells), "--depths-um", "-20", "20", "1", "--offset-adu", "100",
                  "--quiet"]) == 0  # fmt: skip
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "frame 1 skipped" in out and "all zero" in out
     t = lio.read_table(cells)
     assert sorted(set(t["frame"].astype(int))) == [0, 2]

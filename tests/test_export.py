@@ -59,7 +59,9 @@ def _export(src, to, out, *extra):
 
 
 def _one_error_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
+    """The one error line on standard error (warnings said before it are separate lines)."""
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines()
+           if not ln.startswith("warning: ")]  # fmt: skip
     assert len(err) == 1 and err[0].startswith("lfmloc: error:"), err
     return err[0]
 
@@ -158,7 +160,7 @@ def test_missing_sigmas_are_nan_with_a_warning(tmp_path, capsys):
     src = tmp_path / "paper.csv"  # as localize --paper / --no-refine writes it
     rows = _write_cells(src, n=4, sigmas=False)
     assert _export(src, "thunderstorm", tmp_path / "ts.csv") == 0
-    out = capsys.readouterr().out
+    out = capsys.readouterr().err
     assert "warning:" in out and "x_sig_um" in out and "brightness_sig" in out
     with open(tmp_path / "ts.csv", newline="") as fh:
         got = list(csv.DictReader(fh))
@@ -166,7 +168,7 @@ def test_missing_sigmas_are_nan_with_a_warning(tmp_path, capsys):
     assert all(r["uncertainty_xy [nm]"] == r["uncertainty_z [nm]"] == "NaN" for r in got)
     assert [Decimal(r["x [nm]"]) for r in got] == [_nm(r["x_um"]) for r in rows]
     assert _export(src, "decode", tmp_path / "d.h5") == 0
-    assert "warning:" in capsys.readouterr().out
+    assert "warning:" in capsys.readouterr().err
     with h5py.File(tmp_path / "d.h5", "r") as f:
         assert f["data/xyz_sig"].shape == (4, 3) and np.all(np.isnan(f["data/xyz_sig"][()]))
         assert np.all(np.isnan(f["data/phot_sig"][()]))

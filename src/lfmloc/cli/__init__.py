@@ -64,7 +64,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     text = _one_line(message)
     if text not in _SHOWN:
         _SHOWN.add(text)
-        print(f"warning: {text}")
+        print(f"warning: {text}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import warnings
 from pathlib import Path
 
@@ -264,4 +265,6 @@ def report_names(directory: str | Path, names: tuple[str, ...]) -> list[Path]:
 
 
 def warn(message: str) -> None:
-    print(f"warning: {message}")
+    """One ``warning:`` line on standard error (standard output stays the command's result,
+    e.g. ``evaluate --json``)."""
+    print(f"warning: {message}", file=sys.stderr)

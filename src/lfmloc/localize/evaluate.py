@@ -104,9 +104,12 @@ def match(
         raise InputError(f"max_dist_um = {max_dist_um} must be > 0")
     if len(e) == 0 or len(t) == 0:
         return np.zeros(0, int), np.zeros(0, int)
-    d = np.linalg.norm(e[:, None, :] - t[None, :, :], axis=2)
-    big = 1e6 * (max_dist_um + d.max() + 1.0)
-    cost = np.where(d <= max_dist_um, d, big)  # gated pairs: never worth taking
+    with np.errstate(over="ignore", invalid="ignore"):  # absurd coordinates: inf, gated out
+        d = np.linalg.norm(e[:, None, :] - t[None, :, :], axis=2)
+    # gated pairs cost more than all allowed ones together: the assignment takes as many
+    # allowed pairs as it can, then the closest (finite even when d overflows)
+    big = (min(len(e), len(t)) + 1.0) * max_dist_um + 1.0
+    cost = np.where(d <= max_dist_um, d, big)
     r, c = linear_sum_assignment(cost)
     keep = d[r, c] <= max_dist_um
     return r[keep], c[keep]
