@@ -28,6 +28,7 @@ __all__ = [
     "read_image",
     "iter_frames",
     "write_tiff",
+    "write_stack",
     "write_table",
     "read_table",
     "write_json",
@@ -315,6 +316,63 @@ def write_tiff(
         if description:
             md["lfmloc"] = json.dumps(description)
         tifffile.imwrite(tmp, data, imagej=True, metadata=md, **kwargs)
+        os.chmod(tmp, _default_mode())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def write_stack(
+    path: str | Path,
+    frames: Iterator[np.ndarray],
+    n_frames: int,
+    shape: tuple[int, int],
+    dtype: np.dtype | type,
+    pixel_size_um: float | None = None,
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Write ``n_frames`` frames from an iterator as one ImageJ TIFF stack (axes TYX).
+
+    Frames are written as the iterator yields them, so memory is one frame
+    whatever the length of the recording; the file appears (atomically) only
+    when every frame is written. ``dtype``: uint8, uint16 or float32.
+
+    >>> import numpy as np, tempfile
+    >>> path = tempfile.mktemp(suffix=".tif")
+    >>> _ = write_stack(path, (np.full((4, 5), i, np.uint16) for i in range(3)), 3, (4, 5),
+    ...                 np.uint16)
+    >>> src = FrameSource(path)
+    >>> len(src), float(src[2][0, 0])
+    (3, 2.0)
+    """
+    path = check_writable(path, overwrite)
+    dtype = np.dtype(dtype)
+    if dtype not in (np.uint8, np.uint16, np.float32):
+        raise InputError(f"a stack is written as uint8, uint16 or float32, not {dtype}")
+    kwargs: dict[str, Any] = {}
+    md: dict[str, Any] = {"axes": "TYX"}
+    if pixel_size_um is not None:
+        kwargs["resolution"] = (1.0 / pixel_size_um, 1.0 / pixel_size_um)
+        md["unit"] = "um"
+
+    def checked() -> Iterator[np.ndarray]:
+        for i, f in enumerate(frames):
+            if i >= n_frames:
+                raise InputError(f"more than the {n_frames} frames announced")
+            f = np.asarray(f)
+            if f.shape != tuple(shape):
+                raise InputError(f"frame {i} has shape {f.shape}, not {tuple(shape)}")
+            yield f.astype(dtype, copy=False)
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tif.tmp")
+    os.close(fd)
+    try:
+        tifffile.imwrite(tmp, checked(), shape=(n_frames, *shape), dtype=dtype, imagej=True,
+                         metadata=md, **kwargs)  # fmt: skip
         os.chmod(tmp, _default_mode())
         os.replace(tmp, path)
     finally:

@@ -1,4 +1,16 @@
-"""``lfmloc simulate``: a raw light-field image, its white image and the ground truth."""
+"""``lfmloc simulate``: a raw light-field image, its white image and the ground truth.
+
+With ``--frames N`` (N > 1) it simulates a recording instead: ``raw.tif`` is an
+N-frame stack in which every cell fires Poisson spikes seen through a
+calcium indicator (:mod:`lfmloc.forward.activity`), each cell's light field
+is rendered once and scaled per frame, the scattering background (with
+``--scattering``) drifts slowly, and every frame has its own camera noise.
+``truth_traces.csv`` holds each cell's detected photons per frame (``frame``,
+then ``cell_<i>``, ``i`` the row of ``truth.csv``; frame ``n`` is at
+``n / frame_rate_hz`` s) and
+``truth_spikes.csv`` the spikes (``cell``, ``time_s``, ``frame``: the first
+frame at or after the spike).
+"""
 
 from __future__ import annotations
 
@@ -16,6 +28,7 @@ from ..optics import Microscope
 from . import _common as c
 
 OUTPUTS = ("raw", "white", "truth", "grid", "sidecar")
+RECORDING_OUTPUTS = ("traces", "spikes")
 
 
 def add_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
@@ -55,8 +68,34 @@ def add_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
     p.add_argument("--cell-level", choices=("fine", "pixel"), default="fine",
                    help="render cells on the wave-optics grid (fine) or, 9x faster and "
                         "blurrier, on the lenslet-aligned pixel grid")  # fmt: skip
+    if not demo:
+        add_recording_arguments(p)
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def add_recording_arguments(p: argparse.ArgumentParser) -> None:
+    from ..forward.activity import Activity
+
+    d = Activity()
+    g = p.add_argument_group(
+        "recording", "with --frames N > 1: a stack of N frames of spiking cells (GCaMP6f-like "
+        "defaults; see lfmloc.forward.activity)",
+    )  # fmt: skip
+    g.add_argument("--frames", type=c.positive_int, default=1, help="frames to record")
+    g.add_argument("--frame-rate-hz", type=c.positive_float, default=d.frame_rate_hz,
+                   help="frames per second")  # fmt: skip
+    g.add_argument("--spike-rate-hz", type=c.nonnegative_float, default=d.spike_rate_hz,
+                   help="mean Poisson firing rate of every cell (spikes/s)")  # fmt: skip
+    g.add_argument("--dff-per-spike", type=c.nonnegative_float, default=d.dff_per_spike,
+                   help="dF/F of one spike at its peak")  # fmt: skip
+    g.add_argument("--tau-rise-s", type=c.positive_float, default=d.tau_rise_s,
+                   help="the indicator's rise time constant (s)")  # fmt: skip
+    g.add_argument("--tau-decay-s", type=c.positive_float, default=d.tau_decay_s,
+                   help="the indicator's decay time constant (s)")  # fmt: skip
+    g.add_argument("--background-drift", type=c.nonnegative_float, default=0.1,
+                   help="relative standard deviation of the background's slow drift (10 s "
+                        "time scale; with --scattering)")  # fmt: skip
 
 
 def add(sub) -> None:
@@ -65,11 +104,14 @@ def add(sub) -> None:
     p.set_defaults(func=run)
 
 
-def output_names(out: Path) -> dict[str, Path]:
-    return {
+def output_names(out: Path, recording: bool = False) -> dict[str, Path]:
+    names = {
         "raw": out / "raw.tif", "white": out / "white.tif", "truth": out / "truth.csv",
         "grid": out / "grid.json", "sidecar": out / "simulation.json",
     }  # fmt: skip
+    if recording:
+        names.update(traces=out / "truth_traces.csv", spikes=out / "truth_spikes.csv")
+    return names
 
 
 def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Path]:
@@ -82,8 +124,23 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise LfmlocError(f"--out {out} is a file; give a directory for the outputs")
-    names = output_names(out)
+    n_frames = getattr(args, "frames", 1)
+    recording = n_frames > 1
+    names = output_names(out, recording)
     lio.check_outputs(names.values(), args.force)
+    activity = None
+    if recording:
+        from ..errors import InputError
+        from ..forward.activity import Activity
+
+        try:
+            activity = Activity(
+                frame_rate_hz=args.frame_rate_hz, spike_rate_hz=args.spike_rate_hz,
+                dff_per_spike=args.dff_per_spike, tau_rise_s=args.tau_rise_s,
+                tau_decay_s=args.tau_decay_s,
+            )  # fmt: skip
+        except InputError as exc:
+            raise LfmlocError(f"--tau-rise-s / --tau-decay-s: {exc}") from None
     if args.background is not None and not args.scattering:
         raise LfmlocError("--background-photons-per-px needs --scattering (it is its background)")
     shape = (args.sensor_px, args.sensor_px) if args.sensor_px else scope.sensor_shape_px
@@ -111,14 +168,22 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
     background = 5.0 if args.background is None else args.background
     scattering = Scattering(background_photons_per_px=background) if args.scattering else None
     t0 = time.perf_counter()
-    result = simulate(
-        scope, scene, rng, grid=grid, sensor_shape_px=tuple(shape), camera=camera,
-        scattering=scattering, cell_level=args.cell_level, progress=not args.quiet,
-    )  # fmt: skip
+    if recording:
+        parameters, record = _recording(args, sized, scene, grid, camera, scattering, activity,
+                                        rng, names)  # fmt: skip
+    else:
+        result = simulate(
+            scope, scene, rng, grid=grid, sensor_shape_px=tuple(shape), camera=camera,
+            scattering=scattering, cell_level=args.cell_level, progress=not args.quiet,
+        )  # fmt: skip
+        parameters = result.parameters
     white = white_image(scope, grid, rng, sensor_shape_px=tuple(shape), camera=camera)
-    elapsed = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
-    lio.write_tiff(names["raw"], result.raw, scope.pixel_size_um, overwrite=args.force)
+    if recording:
+        record()
+    else:
+        lio.write_tiff(names["raw"], result.raw, scope.pixel_size_um, overwrite=args.force)
+    elapsed = time.perf_counter() - t0
     lio.write_tiff(names["white"], white, scope.pixel_size_um, overwrite=args.force)
     lio.write_table(names["truth"], scene.table(), overwrite=args.force)
     lio.write_json(names["grid"], grid.to_dict(), overwrite=args.force)
@@ -138,19 +203,95 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
             "min_separation_um": args.min_separation_um,
         },
         "noise": not args.no_noise,
-        "simulation": result.parameters,
+        "simulation": parameters,
+        "recording": None if activity is None else {
+            "frames": n_frames, **activity.to_dict(),
+            "background_drift": args.background_drift if scattering is not None else None,
+            "background_timescale_s": BACKGROUND_TIMESCALE_S,
+        },
         "elapsed_s": round(elapsed, 3),
         "files": {k: p.name for k, p in names.items() if k != "sidecar"},
     }
     lio.write_json(names["sidecar"], sidecar, overwrite=args.force)
-    print(f"simulated {len(scene)} sources on a {shape[0]} x {shape[1]} sensor in {elapsed:.1f} s")
+    what = f"{n_frames} frames of " if recording else ""
+    print(f"simulated {what}{len(scene)} sources on a {shape[0]} x {shape[1]} sensor in "
+          f"{elapsed:.1f} s")  # fmt: skip
     return names
+
+
+#: Time scale (s) of the background's slow drift in a simulated recording.
+BACKGROUND_TIMESCALE_S = 10.0
+
+
+def _recording(args, sized, scene, grid, camera, scattering, activity, rng, names):
+    """The recording's truth (computed now) and a function writing its frames and tables.
+
+    Cells' light fields are rendered once (:func:`~lfmloc.forward.simulate.cell_footprints`)
+    and scaled per frame; the random generator draws, in order, the spikes, the background
+    volume, the background's drift and then each frame's noise.
+    """
+    from dataclasses import replace
+
+    from ..forward.activity import recording_frame, slow_background
+    from ..forward.simulate import background_image, cell_footprints
+
+    n_frames = args.frames
+    shape = tuple(sized.sensor_shape_px)
+    spikes = activity.spike_times(len(scene), n_frames, rng)
+    dff = activity.dff(spikes, n_frames)
+    traces = activity.traces(scene.brightness, dff)
+    footprints = cell_footprints(
+        sized, scene, grid=grid, scattering=scattering, cell_level=args.cell_level,
+        progress=not args.quiet,
+    )  # fmt: skip
+    background, drift = None, np.ones(n_frames)
+    params = {"sensor_shape_px": list(shape), "cell_level": args.cell_level,
+              "camera": None if camera is None else camera.to_dict()}  # fmt: skip
+    if scattering is not None:
+        slab = scattering.slab_um
+        if slab is None and len(scene):
+            slab = (float(np.min(scene.z_um)) - 20.0, float(np.max(scene.z_um)) + 20.0)
+        scat = replace(scattering, slab_um=slab) if slab is not None else scattering
+        background = background_image(sized, scat, rng, grid=grid)
+        drift = slow_background(n_frames, activity.frame_rate_hz, rng,
+                                timescale_s=BACKGROUND_TIMESCALE_S,
+                                amplitude=args.background_drift)  # fmt: skip
+        params["scattering"] = {k: v for k, v in vars(scat).items()}
+    else:
+        params["scattering"] = None
+
+    def frames():
+        index = range(n_frames)
+        if not args.quiet:
+            from tqdm import tqdm
+
+            index = tqdm(index, desc="frames", unit="frame")
+        for f in index:
+            img = recording_frame(footprints, background, traces[f], drift[f])
+            yield img if camera is None else camera.record(img, rng)
+
+    def record() -> None:
+        dtype = np.float32 if camera is None else np.uint16
+        lio.write_stack(names["raw"], frames(), n_frames, shape, dtype, sized.pixel_size_um,
+                        overwrite=args.force)  # fmt: skip
+        cols = {"frame": np.arange(n_frames)}
+        cols.update({f"cell_{i}": traces[:, i] for i in range(len(scene))})
+        lio.write_table(names["traces"], cols, overwrite=args.force)
+        cell = np.concatenate([np.full(len(s), i) for i, s in enumerate(spikes)] or [[]])
+        ts = np.concatenate(spikes or [[]]).astype(float)
+        frame = np.ceil(ts * activity.frame_rate_hz - 1e-9).astype(int)
+        lio.write_table(names["spikes"], {"cell": cell.astype(int), "time_s": ts,
+                                          "frame": frame}, overwrite=args.force)  # fmt: skip
+        params["background_factor_min_max"] = [float(drift.min()), float(drift.max())]
+
+    return params, record
 
 
 def run(args: argparse.Namespace) -> int:
     scope = c.load_optics(args)
     print(c.optics_line(args, scope))
     names = simulate_to_dir(args, scope)
-    for k in OUTPUTS:
-        print(f"{k:>8}: {names[k]}")
+    for k in OUTPUTS + RECORDING_OUTPUTS:
+        if k in names:
+            print(f"{k:>8}: {names[k]}")
     return 0

@@ -4,6 +4,9 @@
   function (Broxton et al. 2013; Song et al. 2020, supplement A), pattern
   stacks over depths and sub-lenslet offsets, balls;
 * :mod:`~lfmloc.forward.simulate` - scenes of cells and beads, raw and white
-  images, scattering, camera noise;
+  images, scattering, camera noise; each cell's footprint alone
+  (``cell_footprints``) for recordings;
+* :mod:`~lfmloc.forward.activity` - spikes, a calcium indicator's response and a
+  slowly drifting background over the frames of a recording;
 * :mod:`~lfmloc.forward.crlb` - the Cramer-Rao bound of the camera likelihood.
 """

@@ -53,6 +53,8 @@ __all__ = [
     "Simulation",
     "simulate",
     "white_image",
+    "cell_footprints",
+    "background_image",
 ]
 
 
@@ -609,3 +611,86 @@ def white_image(
     if camera is None:
         return img
     return camera.record(img, rng)
+
+
+def cell_footprints(
+    optics: Microscope,
+    scene: Scene,
+    *,
+    grid: LensletGrid | None = None,
+    sensor_shape_px: tuple[int, int] | None = None,
+    scattering: Scattering | None = None,
+    cell_level: str = "fine",
+    sampling: psf.Sampling | None = None,
+    cache: bool = True,
+    progress: bool = False,
+) -> np.ndarray:
+    """Each source's expected image per detected photon, rendered alone.
+
+    The light field of source ``i`` (at its brightness, with its scattered
+    halo under ``scattering``; the random background is left out) divided by
+    its brightness: ``footprints[i].sum()`` is about 1 when all its light falls
+    on the sensor. A recording is then ``sum_i footprints[i] * photons_i(t)``
+    plus a background (:func:`lfmloc.forward.activity.recording_frame`), so the
+    wave optics run once per cell, not once per frame.
+
+    Parameters
+    ----------
+    optics, scene, grid, sensor_shape_px, cell_level, sampling, cache
+        As for :func:`simulate`.
+    scattering : Scattering, optional
+        Ballistic loss and halos; its background is ignored here (see
+        :func:`background_image`).
+    progress : bool
+        A progress bar over the sources.
+
+    Returns
+    -------
+    ndarray, shape (len(scene), rows, cols), float32
+        Photons per pixel per detected photon of each source.
+    """
+    shape = tuple(optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px)
+    if scattering is not None:
+        from dataclasses import replace as _replace
+
+        scattering = _replace(scattering, background_photons_per_px=0.0)
+    out = np.zeros((len(scene), *shape), dtype=np.float32)
+    index = range(len(scene))
+    if progress and len(scene):
+        from tqdm import tqdm
+
+        index = tqdm(index, desc="cell light fields", unit="cell")
+    for i in index:
+        if scene.brightness[i] <= 0:
+            continue
+        one = Scene(
+            [scene.x_um[i]], [scene.y_um[i]], [scene.z_um[i]], [scene.radius_um[i]], [1.0],
+            axes=scene.axes[i : i + 1],
+        )  # fmt: skip
+        sim = simulate(
+            optics, one, 0, grid=grid, sensor_shape_px=shape, camera=None, scattering=scattering,
+            cell_level=cell_level, sampling=sampling, cache=cache,
+        )  # fmt: skip
+        out[i] = sim.expected
+    return out
+
+
+def background_image(
+    optics: Microscope,
+    scattering: Scattering,
+    rng: np.random.Generator | int | None,
+    *,
+    grid: LensletGrid | None = None,
+    sensor_shape_px: tuple[int, int] | None = None,
+    sampling: psf.Sampling | None = None,
+    cache: bool = True,
+) -> np.ndarray:
+    """The scattering background alone (expected photons per pixel, float32): the random
+    emitting volume of ``scattering`` (set ``slab_um`` to the scene's depths), forward-
+    projected as in :func:`simulate`."""
+    empty = Scene(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
+    sim = simulate(
+        optics, empty, rng, grid=grid, sensor_shape_px=sensor_shape_px, camera=None,
+        scattering=scattering, sampling=sampling, cache=cache,
+    )  # fmt: skip
+    return sim.expected
