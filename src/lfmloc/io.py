@@ -178,9 +178,69 @@ def _check_size(path: Path, shape: tuple[int, ...]) -> None:
         )
 
 
-def image_info(path: str | Path) -> ImageInfo:
-    """Frames, shape, dtype and pixel size of an image file without reading the pixels."""
+#: File names a folder of single-frame TIFFs is read from (case-insensitive suffixes).
+TIFF_SUFFIXES = (".tif", ".tiff")
+
+
+def _natural_key(name: str) -> list:
+    """Sort key that orders ``frame2`` before ``frame10``."""
+    import re
+
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def folder_frames(path: str | Path) -> list[Path]:
+    """The TIFF files of a folder in natural order (``f2.tif`` before ``f10.tif``); hidden
+    files are skipped."""
     path = Path(path)
+    files = [
+        p for p in path.iterdir()
+        if p.is_file() and p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith(".")
+    ]  # fmt: skip
+    return sorted(files, key=lambda p: _natural_key(p.name))
+
+
+def _tiff_layout(tif: tifffile.TiffFile, path: Path) -> tuple[int, tuple[int, ...], np.dtype, bool]:
+    """(frames, shape of the first series, dtype, whether frame i is page i).
+
+    A stack whose pages are all single-channel 2-D images is read page by page,
+    even when a page of another size or type splits it into several series (that
+    page then fails alone); otherwise frames are the first series' leading axes
+    flattened (a single-page 3-D array, OME-TIFF T/Z/C planes).
+    """
+    series = tif.series[0] if tif.series else None
+    n_pages = len(tif.pages)
+    if series is None or n_pages == 0:
+        raise InputError(f"{path} holds no frames")
+    shape = tuple(int(v) for v in series.shape)
+    page = tif.pages[0]
+    spp = getattr(page, "samplesperpixel", 1)
+    dtype = np.dtype(series.dtype)
+    if spp > 1 or (len(shape) == 3 and shape[-1] in (3, 4) and n_pages == 1):
+        raise InputError(f"{path} is a colour image; give a single-channel camera frame")
+    if len(shape) < 2:
+        raise InputError(f"{path} has shape {shape}; expected 2-D frames (rows, cols)")
+    n_series = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
+    pagewise = n_pages > 1 and len(getattr(page, "shape", ())) == 2 and (
+        n_series == n_pages or len(tif.series) > 1
+    )
+    return (n_pages if pagewise else n_series), shape, dtype, pagewise
+
+
+def image_info(path: str | Path) -> ImageInfo:
+    """Frames, shape, dtype and pixel size of an image file (or a folder of single-frame
+    TIFFs) without reading the pixels."""
+    path = Path(path)
+    if path.is_dir():
+        files = folder_frames(path)
+        if not files:
+            raise InputError(f"{path} is a folder without TIFF files (*.tif, *.tiff)")
+        first = image_info(files[0])
+        if first.n_frames != 1:
+            raise InputError(
+                f"{files[0]} holds {first.n_frames} frames; a folder is read as one frame per file"
+            )
+        return ImageInfo(path, len(files), first.shape, first.dtype, first.pixel_size_um)
     if path.suffix.lower() == ".npy":
         if not path.exists():
             raise InputError(f"{path} does not exist")
@@ -194,41 +254,33 @@ def image_info(path: str | Path) -> ImageInfo:
         return ImageInfo(path, n, tuple(shape), arr.dtype, None)
     with _open_tiff(path) as tif:
         try:
-            series = tif.series[0] if tif.series else None
-            n_pages = len(tif.pages)
-            if series is None or n_pages == 0:
-                raise InputError(f"{path} holds no frames")
-            shape = tuple(int(v) for v in series.shape)
-            page = tif.pages[0]
-            spp = getattr(page, "samplesperpixel", 1)
-            dtype = np.dtype(series.dtype)
+            n, shape, dtype, _ = _tiff_layout(tif, path)
             pixel = _pixel_size(tif)
         except InputError:
             raise
         except Exception as e:  # a corrupt file can make tifffile raise almost anything
             raise InputError(f"{path} is not a readable TIFF image ({_short(e)})") from None
-        if spp > 1 or (len(shape) == 3 and shape[-1] in (3, 4) and n_pages == 1):
-            raise InputError(f"{path} is a colour image; give a single-channel camera frame")
-        if len(shape) < 2:
-            raise InputError(f"{path} has shape {shape}; expected 2-D frames (rows, cols)")
         _check_size(path, shape)
-        n = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
         return ImageInfo(path, n, tuple(shape[-2:]), dtype, pixel)
 
 
 class FrameSource:
-    """The frames of a TIFF stack (or a ``.npy`` array), read one at a time.
+    """The frames of a recording, read one at a time: a TIFF stack (multi-page, ImageJ or
+    OME-TIFF), a folder of single-frame TIFFs (natural order of the names), or a ``.npy``.
 
     ``len(source)`` frames; ``source[i]`` reads frame ``i`` as float64 and
     raises :class:`InputError` for that frame alone when it cannot be
-    decoded or is not finite, so a recording with one bad frame can skip it.
-    Memory is one frame, whatever the length of the recording.
+    decoded, is not finite or has another size than the first frame, so a
+    recording with one bad frame can skip it. The file stays open between
+    frames (a stack's pages are indexed once, not once per frame) and only the
+    frame asked for is read: memory is one frame, whatever the length of the
+    recording. :meth:`close` (or ``with``) releases the file.
 
     >>> import numpy as np, tempfile, tifffile
     >>> path = tempfile.mktemp(suffix=".tif")
     >>> tifffile.imwrite(path, np.arange(30, dtype=np.uint16).reshape(2, 3, 5))
-    >>> src = FrameSource(path)
-    >>> len(src), src[1].shape, float(src[1][0, 0])
+    >>> with FrameSource(path) as src:
+    ...     len(src), src[1].shape, float(src[1][0, 0])
     (2, (3, 5), 15.0)
     """
 
@@ -237,15 +289,49 @@ class FrameSource:
         self.info = image_info(self.path)
         if self.info.n_frames == 0:
             raise InputError(f"{self.path} holds no frames")
-        self._npy = self.path.suffix.lower() == ".npy"
+        self._npy = self.path.suffix.lower() == ".npy" and not self.path.is_dir()
+        self._files = folder_frames(self.path) if self.path.is_dir() else None
+        self._tif: tifffile.TiffFile | None = None
+        self._pagewise = False
 
     def __len__(self) -> int:
         return self.info.n_frames
+
+    def __enter__(self) -> FrameSource:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Close the open file (reading a frame again reopens it)."""
+        if self._tif is not None:
+            self._tif.close()
+            self._tif = None
+
+    def _open(self) -> tifffile.TiffFile:
+        if self._tif is None:
+            self._tif = tifffile.TiffFile(self.path)
+            self._pagewise = _tiff_layout(self._tif, self.path)[3]
+        return self._tif
 
     def __getitem__(self, index: int) -> np.ndarray:
         if not 0 <= index < len(self):
             raise IndexError(index)
         where = f"{self.path} frame {index}" if len(self) > 1 else str(self.path)
+        if self._files is not None:
+            f = self._files[index]
+            where = f"{self.path} frame {index} ({f.name})"
+            try:
+                with tifffile.TiffFile(f) as tif:
+                    if len(tif.pages) != 1:
+                        raise InputError(f"{where} holds {len(tif.pages)} pages, not one frame")
+                    arr = tif.pages[0].asarray()
+            except InputError:
+                raise
+            except Exception as e:  # a corrupt file can make tifffile raise almost anything
+                raise InputError(f"{where} cannot be decoded ({_short(e)})") from None
+            return self._sized(_checked(arr, where), where)
         if self._npy:
             try:
                 arr = np.load(self.path, mmap_mode="r", allow_pickle=False)
@@ -254,19 +340,57 @@ class FrameSource:
                 raise InputError(f"{where} cannot be read ({_short(e)})") from None
             return _checked(arr, where)
         try:
-            with tifffile.TiffFile(self.path) as tif:
-                arr = tif.series[0].asarray(key=index) if len(tif.pages) > 1 else tif.asarray()
-                if arr.ndim > 2 and len(tif.pages) == 1:
+            tif = self._open()
+            if self._pagewise:
+                arr = tif.pages[index].asarray()
+            elif len(tif.pages) > 1:
+                arr = tif.series[0].asarray(key=index)
+            else:
+                arr = tif.asarray()
+                if arr.ndim > 2:
                     arr = arr.reshape((-1,) + arr.shape[-2:])[index]
+        except InputError:
+            raise
         except Exception as e:  # a corrupt file can make tifffile raise almost anything
+            self.close()
             raise InputError(
                 f"{where} cannot be decoded ({_short(e)}); the file may be truncated"
             ) from None
-        return _checked(arr, where)
+        return self._sized(_checked(arr, where), where)
+
+    def _sized(self, arr: np.ndarray, where: str) -> np.ndarray:
+        if arr.shape != tuple(self.info.shape):
+            raise InputError(
+                f"{where} is {arr.shape[0]} x {arr.shape[1]} px, not "
+                f"{self.info.shape[0]} x {self.info.shape[1]} like the first frame"
+            )
+        return arr
 
     def __iter__(self) -> Iterator[np.ndarray]:
         for i in range(len(self)):
             yield self[i]
+
+    def chunks(self, size: int) -> Iterator[tuple[range, list[np.ndarray | InputError]]]:
+        """The frames in consecutive blocks of ``size``: ``(indices, frames)`` where a frame
+        that cannot be read is its :class:`InputError` instead. Memory: one block.
+
+        >>> import numpy as np, tempfile, tifffile
+        >>> path = tempfile.mktemp(suffix=".tif")
+        >>> tifffile.imwrite(path, np.ones((5, 6, 7), np.uint16))
+        >>> [(list(r), len(b)) for r, b in FrameSource(path).chunks(2)]
+        [([0, 1], 2), ([2, 3], 2), ([4], 1)]
+        """
+        if size < 1:
+            raise InputError(f"chunk size {size} must be >= 1")
+        for start in range(0, len(self), size):
+            idx = range(start, min(start + size, len(self)))
+            block: list[np.ndarray | InputError] = []
+            for i in idx:
+                try:
+                    block.append(self[i])
+                except InputError as exc:
+                    block.append(exc)
+            yield idx, block
 
 
 def iter_frames(path: str | Path) -> Iterator[np.ndarray]:
