@@ -13,7 +13,7 @@ import numpy as np
 
 from .decode.lightfield import LightField
 
-__all__ = ["views_figure", "atoms_figure", "report_figures", "REPORT_FIGURES"]
+__all__ = ["views_figure", "atoms_figure", "report_figures", "REPORT_FIGURES", "traces_figure"]
 
 #: The files :func:`report_figures` writes (checked free before a run starts).
 REPORT_FIGURES = ("detections.png", "epis.png", "coefficients.png", "cells3d.png")
@@ -245,3 +245,79 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     a3.set_title(f"{len(result)} cells (sensor frame)")
     _save(fig, names[3], 80)
     return names
+
+
+def traces_figure(
+    cells: dict[str, np.ndarray],
+    traces: np.ndarray,
+    dff: np.ndarray,
+    frame_rate_hz: float,
+    path: str | Path,
+    *,
+    summary: np.ndarray | None = None,
+    extent_um: list[float] | None = None,
+    n_show: int = 6,
+) -> Path:
+    """The cells and their activity: positions over the summary image (x-y) and in depth
+    (x-z), a heat map of every cell's ΔF/F, and the traces (photons) of the
+    ``n_show`` most active cells.
+
+    ``cells``: ``id, x_um, y_um, z_um`` columns; ``traces`` and ``dff`` (n_frames,
+    n_cells) in cells' order; ``summary`` (rows, cols) drawn under the x-y panel
+    with ``extent_um`` ``[x0, x1, y1, y0]``.
+    """
+    plt = _plt()
+    n_frames, n_cells = traces.shape
+    t = np.arange(n_frames) / frame_rate_hz
+    fig = plt.figure(figsize=(15, 9), layout="constrained")
+    grid = fig.add_gridspec(2, 3, height_ratios=[1.0, 1.0], width_ratios=[1.5, 1.0, 1.4])
+    ax_xy = fig.add_subplot(grid[0, 0])
+    ax_xz = fig.add_subplot(grid[0, 1])
+    ax_heat = fig.add_subplot(grid[0, 2])
+    ax_tr = fig.add_subplot(grid[1, :])
+    ids = cells["id"].astype(int)
+    if summary is not None and extent_um is not None:
+        im = ax_xy.imshow(summary, cmap="gray", extent=extent_um)
+        fig.colorbar(im, ax=ax_xy, fraction=0.046, label="mean photons per pixel per frame")
+    sc = ax_xy.scatter(cells["x_um"], cells["y_um"], c=cells["z_um"], cmap="coolwarm", s=50,
+                       edgecolors="k", label="cells")  # fmt: skip
+    for i, x, y in zip(ids, cells["x_um"], cells["y_um"], strict=True):
+        ax_xy.annotate(str(i), (x, y), xytext=(4, 4), textcoords="offset points", color="y",
+                       fontsize=8)  # fmt: skip
+    if summary is None:
+        ax_xy.invert_yaxis()
+    ax_xy.set(xlabel="x (um)", ylabel="y (um)", title="cells over the mean image", aspect="equal")
+    fig.colorbar(sc, ax=ax_xy, fraction=0.046, label="z (um, > 0 deeper)")
+    ax_xz.scatter(cells["x_um"], cells["z_um"], c=cells["z_um"], cmap="coolwarm", s=50,
+                  edgecolors="k")  # fmt: skip
+    for i, x, z in zip(ids, cells["x_um"], cells["z_um"], strict=True):
+        ax_xz.annotate(str(i), (x, z), xytext=(4, 4), textcoords="offset points", fontsize=8)
+    ax_xz.invert_yaxis()
+    ax_xz.set(xlabel="x (um)", ylabel="z (um, > 0 deeper)", title="cells in depth")
+    finite = dff[np.isfinite(dff)]
+    vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
+    hm = ax_heat.imshow(dff.T, aspect="auto", cmap="magma", vmin=min(0.0, vmax), vmax=vmax,
+                        extent=[t[0], t[-1] + 1 / frame_rate_hz, n_cells - 0.5, -0.5],
+                        interpolation="nearest")  # fmt: skip
+    ax_heat.set(xlabel="time (s)", ylabel="cell (row of cells.csv)", title="ΔF/F of every cell")
+    fig.colorbar(hm, ax=ax_heat, fraction=0.046, label="ΔF/F")
+    spread = np.nanstd(dff, axis=0) if n_frames > 1 else np.zeros(n_cells)
+    order = np.argsort(-np.nan_to_num(spread))[: min(n_show, n_cells)]
+    offset = 0.0
+    for j in order[::-1]:
+        tr = traces[:, j]
+        ok = np.isfinite(tr)
+        if not ok.any():
+            continue
+        lo, hi = float(np.nanmin(tr)), float(np.nanmax(tr))
+        norm = (tr - lo) / (hi - lo) if hi > lo else tr * 0
+        ax_tr.plot(t, norm + offset, lw=1.0, label=f"cell {ids[j]} ({lo:.3g}-{hi:.3g} photons)")
+        bad = ~ok
+        if bad.any():
+            ax_tr.plot(t[bad], np.full(int(bad.sum()), offset), "rx", ms=5)
+        offset += 1.2
+    ax_tr.set(xlabel="time (s)", ylabel="photons, each trace scaled to its range",
+              title=f"the {len(order)} most active cells (red x: frames that failed)")  # fmt: skip
+    ax_tr.set_yticks([])
+    ax_tr.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
+    return _save(fig, path)

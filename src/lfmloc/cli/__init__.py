@@ -1,8 +1,8 @@
 """Command-line interface, one module per command.
 
 ``lfmloc optics | simulate | calibrate | views | dictionary | localize |
-render | fit-psf | evaluate | export | cache | demo``. Errors a user can cause are printed
-as one line (``lfmloc: error: ...``) with exit status 2, before any work where they can
+traces | render | fit-psf | evaluate | export | cache | demo``. Errors a user can cause are
+printed as one line (``lfmloc: error: ...``) with exit status 2, before any work where they can
 be known before; nothing a user wrote is overwritten without ``--force``.
 """
 
@@ -29,14 +29,15 @@ from . import (
     optics,
     render,
     simulate,
+    traces,
     views,
 )  # fmt: skip
 
 __all__ = ["main", "build_parser"]
 
 COMMANDS = (
-    optics, simulate, calibrate, views, dictionary, localize, render, fit_psf, evaluate, export,
-    cache, demo,
+    optics, simulate, calibrate, views, dictionary, localize, traces, render, fit_psf, evaluate,
+    export, cache, demo,
 )  # fmt: skip
 
 

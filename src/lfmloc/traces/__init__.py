@@ -1,0 +1,30 @@
+"""Traces: every cell's position and activity from a light-field recording.
+
+The flow (``lfmloc traces``), one module each:
+
+* :mod:`~lfmloc.traces.summary` - one pass over the recording for its mean and
+  standard deviation over time (a chunk of frames in memory at a time);
+* positions: the summary image localized with the single-frame pipeline
+  (:func:`lfmloc.localize.localize`), see :func:`~lfmloc.traces.summary.summary_frame`;
+* :mod:`~lfmloc.traces.demix` - each cell's footprint from the forward model at
+  its fitted position, a smooth background basis, and per frame the
+  non-negative least-squares weights of all of them (the Gram matrix built once);
+* :mod:`~lfmloc.traces.dff` - ΔF/F against a running low percentile.
+
+>>> from lfmloc.traces import Demixer, dff     # doctest: +SKIP
+"""
+
+from .demix import Demixer, background_basis
+from .dff import DFF_PERCENTILE, DFF_WINDOW_S, dff
+from .summary import Summary, summarize, summary_frame
+
+__all__ = [
+    "Demixer",
+    "background_basis",
+    "dff",
+    "DFF_PERCENTILE",
+    "DFF_WINDOW_S",
+    "Summary",
+    "summarize",
+    "summary_frame",
+]

@@ -1,0 +1,300 @@
+"""Per-frame non-negative demixing of known cells and a smooth background.
+
+Once every cell's position is known, a frame ``y`` (detected photons per pixel)
+is modelled as
+
+    y = sum_i a_i(t) f_i + sum_k b_k(t) g_k + noise,   a, b >= 0,
+
+with ``f_i`` the footprint of cell ``i`` (its light field per detected photon,
+rendered by the forward model at its fitted position,
+:func:`lfmloc.forward.simulate.cell_footprints`) and ``g_k`` a smooth
+background basis: the instrument's white image (the pupil's image behind every
+lenslet, no vignetting) times Gaussian bumps on a square lattice of
+``spacing_px`` over the sensor (:func:`background_basis`), so the background
+keeps the micro-image structure that scattered light has and varies over
+lengths no shorter than the spacing. ``a_i(t)`` is cell ``i``'s detected
+photons in the frame: its trace.
+
+The weights minimise the weighted squared error ``sum_p w_p (y_p - model_p)^2``
+with ``w = 1 / (mean photons + read variance)`` (the recording's noise per
+pixel, fixed over time so that the Gram matrix ``G = A W A^T`` is built once).
+Per frame only ``b = A W y`` is new; the non-negative problem
+``min x^T G x - 2 b^T x, x >= 0`` is solved on the Cholesky factor of the
+(diagonally scaled) Gram matrix with :func:`scipy.optimize.nnls` (exact,
+``solver="nnls"``) or by accelerated projected gradient on all frames of a chunk
+at once (``solver="fista"``; see :meth:`Demixer.solve`).
+
+Footprints are stored cropped to the box where they exceed
+:data:`FOOTPRINT_CROP` of their peak, and the background basis is separable
+(rows x columns), so memory is the cells' boxes and a few frames, not
+``cells x pixels``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, solve_triangular
+from scipy.optimize import nnls
+
+from ..errors import InputError
+
+__all__ = ["Footprint", "crop_footprint", "Demixer", "background_basis", "SOLVERS",
+           "FOOTPRINT_CROP"]  # fmt: skip
+
+#: Footprints are cropped to the box of the pixels above this fraction of their peak.
+FOOTPRINT_CROP = 1e-4
+#: The per-frame solvers of :meth:`Demixer.solve`.
+SOLVERS = ("nnls", "fista")
+
+
+@dataclass(frozen=True, eq=False)
+class Footprint:
+    """A cell's image per detected photon on the box ``rows[r0:r1], cols[c0:c1]``."""
+
+    box: tuple[int, int, int, int]
+    data: np.ndarray  # (r1 - r0, c1 - c0) float32
+
+    @property
+    def photons(self) -> float:
+        """The fraction of the cell's light on the sensor (the footprint's sum)."""
+        return float(self.data.sum(dtype=np.float64))
+
+
+def crop_footprint(image: np.ndarray, rel: float = FOOTPRINT_CROP) -> Footprint:
+    """The box of ``image`` (a full-sensor footprint) where it exceeds ``rel`` of its peak.
+
+    >>> import numpy as np
+    >>> img = np.zeros((6, 7), np.float32); img[2:4, 3:5] = 1.0
+    >>> crop_footprint(img).box
+    (2, 4, 3, 5)
+    """
+    img = np.asarray(image, dtype=np.float32)
+    peak = float(img.max()) if img.size else 0.0
+    if not peak > 0:
+        return Footprint((0, 0, 0, 0), np.zeros((0, 0), np.float32))
+    rows = np.nonzero((img > rel * peak).any(axis=1))[0]
+    cols = np.nonzero((img > rel * peak).any(axis=0))[0]
+    r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    return Footprint((r0, r1, c0, c1), np.ascontiguousarray(img[r0:r1, c0:c1]))
+
+
+def background_basis(shape: tuple[int, int], spacing_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Separable smooth bumps over the sensor: ``(B_rows (n_r, rows), B_cols (n_c, cols))``.
+
+    Gaussian bumps of sigma ``spacing_px`` (px) centred on a lattice of that
+    spacing that spans the sensor with its edges, so their sum is nearly flat;
+    component ``(i, j)`` of the background is ``white * outer(B_rows[i], B_cols[j])``.
+    ``spacing_px = 0`` gives one flat component.
+
+    >>> br, bc = background_basis((100, 60), 40.0)
+    >>> br.shape, bc.shape
+    ((4, 100), (3, 60))
+    """
+    rows, cols = shape
+    if spacing_px < 0 or not math.isfinite(spacing_px):
+        raise InputError(f"background spacing {spacing_px} px must be >= 0")
+
+    def axis(n: int) -> np.ndarray:
+        if spacing_px == 0 or spacing_px >= n:
+            return np.ones((1, n)) if spacing_px == 0 else _bumps(n, np.array([(n - 1) / 2]))
+        k = int(math.ceil((n - 1) / spacing_px))
+        return _bumps(n, np.linspace(0, n - 1, k + 1))
+
+    def _bumps(n: int, centres: np.ndarray) -> np.ndarray:
+        x = np.arange(n, dtype=float)
+        s = spacing_px if spacing_px > 0 else float(n)
+        return np.exp(-0.5 * ((x[None, :] - centres[:, None]) / s) ** 2)
+
+    return axis(rows), axis(cols)
+
+
+class Demixer:
+    """The non-negative weights of cells' footprints and a smooth background in each frame.
+
+    Parameters
+    ----------
+    footprints : list of Footprint
+        One per cell (:func:`crop_footprint` of
+        :func:`lfmloc.forward.simulate.cell_footprints`), per detected photon.
+    white : ndarray, shape (rows, cols)
+        The background's micro-image pattern (the model's white image; its
+        scale does not matter).
+    weights : ndarray, shape (rows, cols)
+        ``1 / variance`` of each pixel (photons^-2), fixed over time.
+    spacing_px : float
+        Lattice of the background bumps (px); 0 for one flat component.
+
+    Examples
+    --------
+    Two cells and a flat background on a 20 x 20 sensor, recovered exactly from
+    a noise-free frame:
+
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> imgs = np.zeros((2, 20, 20), np.float32)
+    >>> imgs[0, 2:9, 3:10] = rng.random((7, 7)); imgs[1, 6:15, 8:16] = rng.random((9, 8))
+    >>> fps = [crop_footprint(i / i.sum()) for i in imgs]
+    >>> dm = Demixer(fps, np.ones((20, 20)), np.ones((20, 20)), 0.0)
+    >>> frame = 300 * imgs[0] / imgs[0].sum() + 50 * imgs[1] / imgs[1].sum() + 2.0
+    >>> x = dm.solve(frame[None])
+    >>> np.round(x[0], 3).tolist()
+    [300.0, 50.0, 2.0]
+    """
+
+    def __init__(
+        self,
+        footprints: list[Footprint],
+        white: np.ndarray,
+        weights: np.ndarray,
+        spacing_px: float,
+    ) -> None:
+        white = np.asarray(white, dtype=np.float64)
+        w = np.asarray(weights, dtype=np.float64)
+        if white.ndim != 2 or w.shape != white.shape:
+            raise InputError("white and weights must be 2-D images of the same shape")
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0)):
+            raise InputError("weights must be finite and >= 0")
+        self.shape = white.shape
+        self.footprints = list(footprints)
+        self.white = (white / max(float(white.mean()), 1e-30)).astype(np.float32)
+        self.weights = w.astype(np.float32)
+        self.b_rows, self.b_cols = background_basis(self.shape, spacing_px)
+        self.b_rows = self.b_rows.astype(np.float32)
+        self.b_cols = self.b_cols.astype(np.float32)
+        self.n_cells = len(self.footprints)
+        self.n_background = self.b_rows.shape[0] * self.b_cols.shape[0]
+        self.n = self.n_cells + self.n_background
+        self._gram()
+
+    # ------------------------------------------------------------------ set-up
+    def _gram(self) -> None:
+        nc, nr_, ncb = self.n_cells, self.b_rows.shape[0], self.b_cols.shape[0]
+        g = np.zeros((self.n, self.n))
+        w = self.weights.astype(np.float64)
+        wf = [w[r0:r1, c0:c1] * f.data for f, (r0, r1, c0, c1) in
+              ((f, f.box) for f in self.footprints)]  # fmt: skip
+        self._wf = [x.astype(np.float32) for x in wf]
+        for i, (fi, wfi) in enumerate(zip(self.footprints, wf, strict=True)):
+            r0, r1, c0, c1 = fi.box
+            for j in range(i, nc):
+                s0, s1, d0, d1 = self.footprints[j].box
+                a0, a1, b0, b1 = max(r0, s0), min(r1, s1), max(c0, d0), min(c1, d1)
+                if a0 >= a1 or b0 >= b1:
+                    continue
+                v = float(np.sum(wfi[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0]
+                                 * self.footprints[j].data[a0 - s0 : a1 - s0, b0 - d0 : b1 - d0]))
+                g[i, j] = g[j, i] = v
+            q = wfi * self.white[r0:r1, c0:c1]
+            cross = self.b_rows[:, r0:r1].astype(np.float64) @ q @ self.b_cols[:, c0:c1].T
+            g[i, nc:] = g[nc:, i] = cross.ravel()
+        q = w * self.white.astype(np.float64) ** 2
+        br = self.b_rows.astype(np.float64)
+        bc = self.b_cols.astype(np.float64)
+        pr = (br[:, None, :] * br[None, :, :]).reshape(nr_ * nr_, -1)
+        pc = (bc[:, None, :] * bc[None, :, :]).reshape(ncb * ncb, -1)
+        t = (pr @ q @ pc.T).reshape(nr_, nr_, ncb, ncb).transpose(0, 2, 1, 3)
+        g[nc:, nc:] = t.reshape(self.n_background, self.n_background)
+        d = np.sqrt(np.clip(np.diag(g), 0.0, None))
+        self.active = d > 1e-12 * max(float(d.max()), 1e-300)
+        self.scale = np.where(self.active, d, 1.0)
+        gs = g / np.outer(self.scale, self.scale)
+        gs[~self.active, :] = 0.0
+        gs[:, ~self.active] = 0.0
+        gs[np.diag_indices(self.n)] = np.where(self.active, 1.0, 1.0)
+        gs[np.diag_indices(self.n)] += 1e-9  # a ridge far below the noise keeps it definite
+        self.gram = g
+        self._gs = gs
+        self._chol = cho_factor(gs, lower=True)[0]
+        self._chol = np.tril(self._chol)
+        self._lipschitz = float(np.linalg.eigvalsh(gs)[-1])
+
+    # ------------------------------------------------------------------ per frame
+    def rhs(self, frames: np.ndarray) -> np.ndarray:
+        """``b = A W y`` of each frame, shape (m, n): ``frames`` (m, rows, cols) in photons."""
+        y = np.asarray(frames, dtype=np.float32)
+        if y.ndim != 3 or y.shape[1:] != self.shape:
+            raise InputError(f"frames have shape {y.shape}; expected (m, {self.shape[0]}, "
+                             f"{self.shape[1]})")  # fmt: skip
+        m = y.shape[0]
+        out = np.zeros((m, self.n))
+        for i, (f, wf) in enumerate(zip(self.footprints, self._wf, strict=True)):
+            r0, r1, c0, c1 = f.box
+            if r1 > r0 and c1 > c0:
+                out[:, i] = y[:, r0:r1, c0:c1].reshape(m, -1) @ wf.ravel()
+        yw = y * (self.weights * self.white)[None]
+        t1 = np.tensordot(yw, self.b_cols, axes=([2], [1]))  # (m, rows, n_c)
+        t2 = np.tensordot(t1, self.b_rows, axes=([1], [1]))  # (m, n_c, n_r)
+        out[:, self.n_cells :] = t2.transpose(0, 2, 1).reshape(m, -1)
+        return out
+
+    def solve(
+        self, frames: np.ndarray, solver: str = "nnls", *, iterations: int = 300,
+        start: np.ndarray | None = None,
+    ) -> np.ndarray:  # fmt: skip
+        """Non-negative weights of every component in each frame.
+
+        Parameters
+        ----------
+        frames : ndarray, shape (m, rows, cols)
+            Detected photons.
+        solver : {"nnls", "fista"}
+            ``"nnls"``: :func:`scipy.optimize.nnls` per frame on the Gram system's
+            Cholesky factor (exact active set). ``"fista"``: accelerated projected
+            gradient on all ``m`` frames at once (matrix products only),
+            ``iterations`` steps from ``start`` (default the unconstrained
+            solution clipped at 0).
+        iterations : int
+            FISTA steps.
+        start : ndarray, shape (m, n), optional
+            FISTA's starting weights (e.g. the previous frames').
+
+        Returns
+        -------
+        ndarray, shape (m, n)
+            Cells first (photons of each cell, in footprint order), then the
+            background's weights.
+        """
+        if solver not in SOLVERS:
+            raise InputError(f"solver {solver!r} must be one of {', '.join(SOLVERS)}")
+        b = self.rhs(frames) / self.scale[None, :]
+        b[:, ~self.active] = 0.0
+        if solver == "nnls":
+            lt = self._chol.T
+            z = solve_triangular(self._chol, b.T, lower=True).T  # L^-1 b
+            xs = np.empty_like(b)
+            for k in range(b.shape[0]):
+                xs[k] = nnls(lt, z[k], maxiter=50 * self.n)[0]
+        else:
+            xs = self._fista(b, iterations, None if start is None else start * self.scale)
+        return xs / self.scale[None, :]
+
+    def _fista(self, b: np.ndarray, iterations: int, start: np.ndarray | None) -> np.ndarray:
+        gs = self._gs
+        step = 1.0 / self._lipschitz
+        if start is None:
+            from scipy.linalg import cho_solve
+
+            start = np.clip(cho_solve((self._chol, True), b.T).T, 0.0, None)
+        x = start.copy()
+        yk = x.copy()
+        tk = 1.0
+        for _ in range(iterations):
+            x_new = np.clip(yk - step * (yk @ gs - b), 0.0, None)
+            t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * tk * tk))
+            yk = x_new + ((tk - 1.0) / t_new) * (x_new - x)
+            x, tk = x_new, t_new
+        return x
+
+    def model(self, coefficients: np.ndarray) -> np.ndarray:
+        """The model image (rows, cols) of one frame's weights (n,)."""
+        c = np.asarray(coefficients, dtype=np.float64)
+        img = np.zeros(self.shape)
+        for f, a in zip(self.footprints, c[: self.n_cells], strict=True):
+            r0, r1, c0, c1 = f.box
+            img[r0:r1, c0:c1] += a * f.data
+        bg = c[self.n_cells :].reshape(self.b_rows.shape[0], self.b_cols.shape[0])
+        img += self.white * (self.b_rows.T @ bg @ self.b_cols)
+        return img
