@@ -282,8 +282,8 @@ def traces_figure(
     sc = ax_xy.scatter(cells["x_um"], cells["y_um"], c=cells["z_um"], cmap="coolwarm", s=50,
                        edgecolors="k", label="cells")  # fmt: skip
     for i, x, y in zip(ids, cells["x_um"], cells["y_um"], strict=True):
-        ax_xy.annotate(str(i), (x, y), xytext=(4, 4), textcoords="offset points", color="y",
-                       fontsize=8)  # fmt: skip
+        ax_xy.annotate(str(i), (x, y), xytext=(4, 4), textcoords="offset points", fontsize=8,
+                       color="y" if summary is not None else "k")  # fmt: skip
     if summary is None:
         ax_xy.invert_yaxis()
     ax_xy.set(xlabel="x (um)", ylabel="y (um)", title="cells over the mean image", aspect="equal")
@@ -293,14 +293,15 @@ def traces_figure(
     for i, x, z in zip(ids, cells["x_um"], cells["z_um"], strict=True):
         ax_xz.annotate(str(i), (x, z), xytext=(4, 4), textcoords="offset points", fontsize=8)
     ax_xz.invert_yaxis()
-    ax_xz.set(xlabel="x (um)", ylabel="z (um, > 0 deeper)", title="cells in depth")
+    ax_xz.set(xlabel="x (um)", ylabel="z (um, > 0 deeper)", title="cells in depth (x-z)")
+    ax_xz.set_box_aspect(1.0)
     finite = dff[np.isfinite(dff)]
     vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
     hm = ax_heat.imshow(dff.T, aspect="auto", cmap="magma", vmin=min(0.0, vmax), vmax=vmax,
                         extent=[t[0], t[-1] + 1 / frame_rate_hz, n_cells - 0.5, -0.5],
                         interpolation="nearest")  # fmt: skip
     ax_heat.set(xlabel="time (s)", ylabel="cell (row of cells.csv)", title="ΔF/F of every cell")
-    fig.colorbar(hm, ax=ax_heat, fraction=0.046, label="ΔF/F")
+    fig.colorbar(hm, ax=ax_heat, label="ΔF/F", shrink=0.9, pad=0.01)
     spread = np.nanstd(dff, axis=0) if n_frames > 1 else np.zeros(n_cells)
     order = np.argsort(-np.nan_to_num(spread))[: min(n_show, n_cells)]
     offset = 0.0
@@ -319,5 +320,6 @@ def traces_figure(
     ax_tr.set(xlabel="time (s)", ylabel="photons, each trace scaled to its range",
               title=f"the {len(order)} most active cells (red x: frames that failed)")  # fmt: skip
     ax_tr.set_yticks([])
-    ax_tr.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8)
+    ax_tr.legend(loc="upper left", fontsize=8, framealpha=0.8, ncols=min(3, max(1, len(order))))
+    ax_tr.set_ylim(-0.2, max(offset, 1.2) + 0.5)
     return _save(fig, path)
