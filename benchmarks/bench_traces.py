@@ -1,0 +1,138 @@
+"""Traces: frames per second of the demixing once positions are known, against per-frame
+localize, with peak memory (issue 12, section 4).
+
+    python benchmarks/bench_traces.py                  # 512 x 512, 15 cells, 200 frames
+    python benchmarks/bench_traces.py --side 1024 --cells 40 --frames 400
+
+A recording is simulated in memory (the paper's optics, 10 um cells at
+-15..15 um, 2e4-1e5 photons, Poisson spikes at 1 Hz through the GCaMP6f-like
+kernel, a scattering background of 5 photons per pixel, camera noise per
+frame). The cells' footprints are rendered at their true positions (what
+``lfmloc traces`` does at the fitted ones) and every frame is demixed by each
+solver; the time counts ADU to photons, the right-hand side and the solve,
+not the making of the frames. Peak memory (traced) is measured over two
+recording lengths to show it does not grow with the number of frames. For
+comparison a few frames are localized one by one with ``lfmloc.localize``
+(the models built beforehand), whose brightness would be the per-frame
+localize trace.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+sys.path[:0] = [str(Path(__file__).parent)]
+from _util import print_table  # noqa: E402
+
+from lfmloc import localize as lz  # noqa: E402
+from lfmloc.camera import Camera  # noqa: E402
+from lfmloc.decode.grid import LensletGrid  # noqa: E402
+from lfmloc.forward.activity import Activity, recording_frame  # noqa: E402
+from lfmloc.forward.simulate import (  # noqa: E402
+    Scattering,
+    Scene,
+    background_image,
+    cell_footprints,
+    random_scene,
+    white_image,
+)
+from lfmloc.optics import Microscope  # noqa: E402
+from lfmloc.traces.demix import Demixer, crop_footprint  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--side", type=int, default=512, help="sensor side (px)")
+    ap.add_argument("--cells", type=int, default=15)
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--chunk", type=int, default=64, help="frames demixed together")
+    ap.add_argument("--localize-frames", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=3)
+    a = ap.parse_args()
+
+    scope = Microscope.preset("song2020")
+    shape = (a.side, a.side)
+    sized = scope.replace(sensor_shape_px=shape)
+    grid = LensletGrid.from_optics(sized, rotation_deg=0.7, offset_px=(0.31, -0.17))
+    rng = np.random.default_rng(a.seed)
+    scene = random_scene(sized, rng, a.cells, depth_range_um=(-15.0, 15.0))
+    act = Activity(spike_rate_hz=1.0)
+    truth = act.traces(scene.brightness, act.dff(act.spike_times(a.cells, a.frames, rng),
+                                                 a.frames))  # fmt: skip
+    t = time.perf_counter()
+    scat = Scattering(slab_um=(-35.0, 35.0))
+    sim_fp = cell_footprints(sized, scene, grid=grid, scattering=scat)
+    bg = background_image(sized, scat, rng, grid=grid)
+    t_sim = time.perf_counter() - t
+    cam = Camera()
+
+    def frame(f: int) -> np.ndarray:
+        return cam.record(recording_frame(sim_fp, bg, truth[f % a.frames]), rng)
+
+    # the demixer from the true positions (ballistic model footprints, as lfmloc traces)
+    t = time.perf_counter()
+    unit = Scene(scene.x_um, scene.y_um, scene.z_um, scene.radius_um, np.ones(a.cells))
+    fps = [crop_footprint(img) for img in cell_footprints(sized, unit, grid=grid)]
+    mean = np.mean([recording_frame(sim_fp, bg, truth[f]) for f in range(0, a.frames, 10)], 0)
+    white = white_image(sized, grid, None, sensor_shape_px=shape, vignetting=0.0)
+    dm = Demixer(fps, white, 1.0 / (mean + 2.56), 4 * float(np.mean(grid.pitch_px)))
+    t_setup = time.perf_counter() - t
+    box_px = np.mean([f.data.size for f in fps])
+    print(f"{a.side} x {a.side} px, {a.cells} cells, {a.frames} frames; simulation {t_sim:.1f} s, "
+          f"footprints and Gram matrix {t_setup:.1f} s ({dm.n_background} background "
+          f"components, mean footprint box {box_px:.0f} px)")  # fmt: skip
+
+    def run(solver: str, n_frames: int) -> tuple[float, np.ndarray]:
+        out = np.zeros((n_frames, a.cells))  # traces: n_frames x cells, the only growth
+        spent = 0.0
+        for s in range(0, n_frames, a.chunk):
+            idx = range(s, min(s + a.chunk, n_frames))
+            raw = [frame(f) for f in idx]
+            t0 = time.perf_counter()
+            x = dm.solve(np.stack([cam.to_photons(r) for r in raw]), solver)
+            spent += time.perf_counter() - t0
+            out[list(idx)] = x[:, : a.cells]
+        return spent, out
+
+    rows = []
+    for solver in ("nnls", "fista"):
+        spent, out = run(solver, a.frames)
+        r = [np.corrcoef(out[:, i], truth[:, i])[0, 1] for i in range(a.cells)
+             if truth[:, i].std() > 0]  # fmt: skip
+        peaks = []
+        for n in (a.frames // 2, 2 * a.frames):
+            tracemalloc.start()
+            run(solver, n)
+            peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
+            tracemalloc.stop()
+        rows.append([f"demix ({solver})", f"{a.frames / spent:.0f}",
+                     f"{1e3 * spent / a.frames:.2f}", f"{peaks[0]:.0f} / {peaks[1]:.0f}",
+                     f"{np.median(r):.3f} (min {np.min(r):.3f})"])  # fmt: skip
+
+    settings = lz.Settings(depth_min_um=-20.0, depth_max_um=20.0)
+    models = lz.prepare(sized, settings)
+    times = []
+    tracemalloc.start()
+    for f in range(a.localize_frames):
+        raw = frame(f)
+        t0 = time.perf_counter()
+        lz.localize(raw, models, grid, cam)
+        times.append(time.perf_counter() - t0)
+    peak = tracemalloc.get_traced_memory()[1] / 1e6
+    tracemalloc.stop()
+    med = float(np.median(times))
+    rows.append(["per-frame localize", f"{1 / med:.2f}", f"{1e3 * med:.0f}", f"{peak:.0f}", "-"])
+    print_table(rows, ["method", "frames/s", "ms/frame",
+                       f"peak MB ({a.frames // 2} / {2 * a.frames} frames)",
+                       "trace correlation with truth (median)"])  # fmt: skip
+    print(f"demixing is {med * float(rows[0][1]):.0f}x cheaper per frame than localize (nnls)")
+
+
+if __name__ == "__main__":
+    main()
