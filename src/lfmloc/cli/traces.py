@@ -63,7 +63,7 @@ def add(sub) -> None:
     g = p.add_argument_group("traces")
     g.add_argument("--background-spacing-lenslets", type=c.nonnegative_float, default=4.0,
                    help="lattice of the smooth background's bumps (lenslets; 0: one flat "
-                        "component)")  # fmt: skip
+                        "component; 4 measured best of 2, 4, 8: lfmloc.traces.demix)")  # fmt: skip
     g.add_argument("--solver", choices=SOLVERS, default="nnls",
                    help="per-frame non-negative least squares (nnls: exact; fista: projected "
                         "gradient over a chunk)")  # fmt: skip
@@ -241,6 +241,7 @@ def run(args: argparse.Namespace) -> int:
         chunks = tqdm(chunks, total=-(-n_frames // args.chunk_frames), desc="traces",
                       unit="chunk")  # fmt: skip
     t_solve = 0.0
+    active_set = 0  # frames whose unconstrained solution had a negative weight
     with lio.TableWriter(names["traces.csv"], cols, overwrite=True) as table:
         for idx, block in chunks:
             good, photons = [], []
@@ -257,6 +258,7 @@ def run(args: argparse.Namespace) -> int:
                 ts = time.perf_counter()
                 x = demixer.solve(np.stack(photons), args.solver)
                 t_solve += time.perf_counter() - ts
+                active_set += getattr(demixer, "last_nnls_frames", 0)
                 traces[good] = x[:, :n_cells]
             rows = {"frame": np.array(list(idx))}
             rows.update({f"cell_{i}": traces[list(idx), i] for i in ids})
@@ -267,6 +269,7 @@ def run(args: argparse.Namespace) -> int:
     timings["demix_s"] = t_solve
     done = n_frames - len(sidecar["failed_frames"])
     timings["demix_frames_per_s"] = done / t_solve if t_solve > 0 else None
+    sidecar["nnls_active_set_frames"] = active_set if args.solver == "nnls" else None
 
     # ---- 3. dF/F, the figure, the sidecar
     d = dff_of(traces, args.frame_rate_hz, window_s=args.baseline_window_s,

@@ -24,6 +24,15 @@ Per frame only ``b = A W y`` is new; the non-negative problem
 ``solver="nnls"``) or by accelerated projected gradient on all frames of a chunk
 at once (``solver="fista"``; see :meth:`Demixer.solve`).
 
+The background's spacing was chosen by measurement: on two simulated 512 x 512
+px recordings (100 frames; 15 cells of 2e4-1e5 photons over 5 background
+photons per pixel, and 30 cells of 5e3-3e4 photons over 20), the median
+correlation of the found active cells' traces with the truth was 0.988 / 0.943
+at a spacing of 2 lenslets, 0.991 / 0.950 at 4 (the default of ``lfmloc
+traces``), 0.967 / 0.907 at 8 and 0.940 / 0.817 with one flat component: finer
+bumps start to absorb the cells' out-of-focus light, coarser ones leave the
+background's structure (correlated over 25 um, 5 lenslets) to the cells.
+
 Footprints are stored cropped to the box where they exceed
 :data:`FOOTPRINT_CROP` of their peak, and the background basis is separable
 (rows x columns), so memory is the cells' boxes and a few frames, not
@@ -167,6 +176,8 @@ class Demixer:
         self.n_cells = len(self.footprints)
         self.n_background = self.b_rows.shape[0] * self.b_cols.shape[0]
         self.n = self.n_cells + self.n_background
+        #: Frames of the last ``solve(..., "nnls")`` that needed the active-set solver.
+        self.last_nnls_frames = 0
         self._gram()
 
     # ------------------------------------------------------------------ set-up
@@ -203,12 +214,12 @@ class Demixer:
         gs = g / np.outer(self.scale, self.scale)
         gs[~self.active, :] = 0.0
         gs[:, ~self.active] = 0.0
-        gs[np.diag_indices(self.n)] = np.where(self.active, 1.0, 1.0)
-        gs[np.diag_indices(self.n)] += 1e-9  # a ridge far below the noise keeps it definite
+        # unit diagonal (active components are scaled to it; inactive ones get weight 0 from
+        # a zero right-hand side) plus a ridge far below the noise that keeps it definite
+        np.fill_diagonal(gs, 1.0 + 1e-9)
         self.gram = g
         self._gs = gs
-        self._chol = cho_factor(gs, lower=True)[0]
-        self._chol = np.tril(self._chol)
+        self._chol = np.tril(cho_factor(gs, lower=True)[0])
         self._lipschitz = float(np.linalg.eigvalsh(gs)[-1])
 
     # ------------------------------------------------------------------ per frame
@@ -241,8 +252,10 @@ class Demixer:
         frames : ndarray, shape (m, rows, cols)
             Detected photons.
         solver : {"nnls", "fista"}
-            ``"nnls"``: :func:`scipy.optimize.nnls` per frame on the Gram system's
-            Cholesky factor (exact active set). ``"fista"``: accelerated projected
+            ``"nnls"``: the unconstrained solution of every frame by two triangular
+            solves on the Gram matrix's Cholesky factor, and
+            :func:`scipy.optimize.nnls` on that factor (exact active set) for the
+            frames where it has a negative weight. ``"fista"``: accelerated projected
             gradient on all ``m`` frames at once (matrix products only),
             ``iterations`` steps from ``start`` (default the unconstrained
             solution clipped at 0).
@@ -263,10 +276,15 @@ class Demixer:
         b[:, ~self.active] = 0.0
         if solver == "nnls":
             lt = self._chol.T
-            z = solve_triangular(self._chol, b.T, lower=True).T  # L^-1 b
-            xs = np.empty_like(b)
-            for k in range(b.shape[0]):
-                xs[k] = nnls(lt, z[k], maxiter=50 * self.n)[0]
+            z = solve_triangular(self._chol, b.T, lower=True)  # L^-1 b, (n, m)
+            # the unconstrained solutions of all frames at once; where one is non-negative
+            # it is the non-negative solution too (the KKT conditions hold with zero
+            # multipliers), so the active-set solver runs only on the other frames
+            xs = solve_triangular(lt, z, lower=False).T
+            self.last_nnls_frames = 0
+            for k in np.nonzero((xs < 0).any(axis=1))[0]:
+                xs[k] = nnls(lt, z[:, k], maxiter=50 * self.n)[0]
+                self.last_nnls_frames += 1
         else:
             xs = self._fista(b, iterations, None if start is None else start * self.scale)
         return xs / self.scale[None, :]
