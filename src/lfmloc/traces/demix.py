@@ -173,6 +173,7 @@ class Demixer:
         self.b_rows, self.b_cols = background_basis(self.shape, spacing_px)
         self.b_rows = self.b_rows.astype(np.float32)
         self.b_cols = self.b_cols.astype(np.float32)
+        self._ww = self.weights * self.white  # (rows, cols) float32
         self.n_cells = len(self.footprints)
         self.n_background = self.b_rows.shape[0] * self.b_cols.shape[0]
         self.n = self.n_cells + self.n_background
@@ -233,12 +234,14 @@ class Demixer:
         out = np.zeros((m, self.n))
         for i, (f, wf) in enumerate(zip(self.footprints, self._wf, strict=True)):
             r0, r1, c0, c1 = f.box
-            if r1 > r0 and c1 > c0:
-                out[:, i] = y[:, r0:r1, c0:c1].reshape(m, -1) @ wf.ravel()
-        yw = y * (self.weights * self.white)[None]
-        t1 = np.tensordot(yw, self.b_cols, axes=([2], [1]))  # (m, rows, n_c)
-        t2 = np.tensordot(t1, self.b_rows, axes=([1], [1]))  # (m, n_c, n_r)
-        out[:, self.n_cells :] = t2.transpose(0, 2, 1).reshape(m, -1)
+            if r1 > r0 and c1 > c0:  # einsum reads the box in place (no copy of the slice)
+                out[:, i] = np.einsum("mij,ij->m", y[:, r0:r1, c0:c1], wf)
+        # the background, frame by frame into one buffer (a chunk-sized temporary costs
+        # more in page faults than the products)
+        buf = np.empty(self.shape, dtype=np.float32)
+        for k in range(m):
+            np.multiply(y[k], self._ww, out=buf)
+            out[k, self.n_cells :] = (self.b_rows @ (buf @ self.b_cols.T)).ravel()
         return out
 
     def solve(
