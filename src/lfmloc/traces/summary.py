@@ -35,6 +35,7 @@ fired, through their shot noise, but at a ``sqrt`` of their light.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,7 +69,13 @@ class Summary:
     failed: list[dict] = field(default_factory=list)
 
 
-def summarize(source, camera: Camera, *, check=None, progress: bool = False) -> Summary:
+def summarize(
+    source: Sequence[np.ndarray],
+    camera: Camera,
+    *,
+    check: Callable[[np.ndarray, Camera], np.ndarray | None] | None = None,
+    progress: bool = False,
+) -> Summary:
     """One pass over ``source`` (a :class:`lfmloc.io.FrameSource` or a sequence of frames in
     ADU) for the mean and standard deviation of the detected photons per pixel.
 
