@@ -31,12 +31,17 @@ def recording(tmp_path_factory, session_cache):
             if i == BAD_SHAPE:
                 f = f[:200]
             tw.write(f, photometric="minisblack")
+    folder = out / "frames"
+    folder.mkdir()
+    with lio.FrameSource(out / "raw.tif") as src:
+        for i in range(len(src)):
+            tifffile.imwrite(folder / f"f{i}.tif", src[i].astype(np.uint16))
     return out
 
 
 def _traces(rec, out, stack="raw.tif", *extra):
     return main(["traces", str(rec / stack), "--grid", str(rec / "grid.json"), "--depths-um",
-                 "-15", "15", "1", "--offset-adu", "100", "--out", str(out), "--quiet",
+                 "-12", "12", "1", "--offset-adu", "100", "--out", str(out), "--quiet",
                  *extra])  # fmt: skip
 
 
@@ -82,6 +87,22 @@ def test_cells_are_found_and_traces_follow_the_truth(recording, tmp_path):
     for col in ("id", "x_um", "y_um", "z_um", "x_sig_um", "y_sig_um", "z_sig_um",
                 "brightness", "brightness_sig"):  # fmt: skip
         assert col in cells and np.all(np.isfinite(cells[col]))
+
+
+def test_a_folder_of_frames_with_the_other_summary_and_solver(recording, tmp_path):
+    out = tmp_path / "tr"
+    assert _traces(recording, out, "frames", "--summary", "std", "--solver", "fista",
+                   "--chunk-frames", "7") == 0  # fmt: skip
+    cells, nearest, dist = _match(recording, out)
+    assert np.all(dist < 2.0)
+    truth = lio.read_table(recording / "truth_traces.csv")
+    traces = lio.read_table(out / "traces.csv")
+    assert len(traces["frame"]) == N_FRAMES  # 8 chunks of 7 frames, the last one short
+    for i, j in enumerate(nearest):
+        got = traces[f"cell_{int(cells['id'][j])}"]
+        assert np.corrcoef(truth[f"cell_{i}"], got)[0, 1] >= 0.9
+    s = lio.read_json(out / "traces.json")["settings"]
+    assert (s["summary"], s["solver"], s["chunk_frames"]) == ("std", "fista", 7)
 
 
 def test_outputs_are_checked_before_work(recording, tmp_path, capsys):
