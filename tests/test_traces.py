@@ -138,14 +138,17 @@ def test_demixing_solvers_agree_and_stay_non_negative():
         imgs[k] /= imgs[k].sum()
     fps = [crop_footprint(i) for i in imgs]
     white = 1.0 + 0.5 * rng.random(shape)
-    dm = Demixer(fps, white, np.ones(shape), 20.0)
     a = np.array([[5e4, 0.0, 1.2e4], [4e3, 3e4, 0.0]])
     frames = np.einsum("mk,kij->mij", a, imgs) + 3.0 * white
     frames = rng.poisson(frames).astype(np.float32)
-    x_nnls = dm.solve(frames, "nnls")
-    x_fista = dm.solve(frames, "fista", iterations=3000)
-    assert np.all(x_nnls >= 0) and np.all(x_fista >= 0)
-    assert np.allclose(x_nnls, x_fista, atol=0.05 * np.abs(x_nnls).max())
-    assert np.allclose(x_nnls[:, :3], a, atol=1500)
+    for nonneg in (False, True):
+        dm = Demixer(fps, white, np.ones(shape), 20.0, nonnegative_background=nonneg)
+        x_nnls = dm.solve(frames, "nnls")
+        x_fista = dm.solve(frames, "fista", iterations=3000)
+        bounded = slice(None) if nonneg else slice(0, 3)  # the cells, or every weight
+        assert np.all(x_nnls[:, bounded] >= 0) and np.all(x_fista[:, bounded] >= 0)
+        assert np.allclose(x_nnls, x_fista, atol=0.05 * np.abs(x_nnls).max())
+        assert np.allclose(x_nnls[:, :3], a, atol=1500)
+        assert dm.last_nnls_frames >= 1  # the absent cells made the bounded solver run
     model = dm.model(x_nnls[0])
     assert model.shape == shape and abs(model.sum() - frames[0].sum()) < 0.05 * frames[0].sum()

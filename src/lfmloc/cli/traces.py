@@ -7,7 +7,7 @@
 2. Each cell's footprint is rendered by the forward model at its fitted
    position, a smooth background basis is added (the white image times
    bumps every ``--background-spacing-lenslets``), and every frame is
-   demixed by non-negative least squares (:mod:`lfmloc.traces.demix`).
+   demixed by least squares with the cells' weights >= 0 (:mod:`lfmloc.traces.demix`).
 3. ΔF/F against a running low percentile (:mod:`lfmloc.traces.dff`).
 
 Writes into DIR: ``cells.csv`` (``id``, positions, standard errors,
@@ -64,8 +64,11 @@ def add(sub) -> None:
     g.add_argument("--background-spacing-lenslets", type=c.nonnegative_float, default=4.0,
                    help="lattice of the smooth background's bumps (lenslets; 0: one flat "
                         "component; 4 measured best of 2, 4, 8: lfmloc.traces.demix)")  # fmt: skip
+    g.add_argument("--nonnegative-background", action="store_true",
+                   help="constrain the background's weights to >= 0 too (default: only the "
+                        "cells'; measured no better, and slower)")  # fmt: skip
     g.add_argument("--solver", choices=SOLVERS, default="nnls",
-                   help="per-frame non-negative least squares (nnls: exact; fista: projected "
+                   help="per-frame bounded least squares (nnls: exact; fista: projected "
                         "gradient over a chunk)")  # fmt: skip
     g.add_argument("--frame-rate-hz", type=c.positive_float, default=20.0,
                    help="frames per second (the baseline's window and the time axis)")
@@ -186,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
     white = white_image(sized, grid, None, sensor_shape_px=shape, vignetting=0.0)
     weights = 1.0 / (np.clip(summ.mean, 0.0, None) + max(camera.read_variance_photons, 1.0))
     spacing_px = args.background_spacing_lenslets * float(np.mean(grid.pitch_px))
-    demixer = Demixer(footprints, white, weights, spacing_px)
+    demixer = Demixer(footprints, white, weights, spacing_px,
+                      nonnegative_background=args.nonnegative_background)  # fmt: skip
     timings["footprints_s"] = time.perf_counter() - t
 
     # ---- outputs: cells.csv now, traces.csv as chunks finish
@@ -221,6 +225,7 @@ def run(args: argparse.Namespace) -> int:
             "background_spacing_lenslets": args.background_spacing_lenslets,
             "background_components": demixer.n_background,
             "solver": args.solver,
+            "nonnegative_background": args.nonnegative_background,
             "frame_rate_hz": args.frame_rate_hz,
             "baseline_window_s": args.baseline_window_s,
             "baseline_percentile": args.baseline_percentile,
@@ -241,7 +246,7 @@ def run(args: argparse.Namespace) -> int:
         chunks = tqdm(chunks, total=-(-n_frames // args.chunk_frames), desc="traces",
                       unit="chunk")  # fmt: skip
     t_solve = 0.0
-    active_set = 0  # frames whose unconstrained solution had a negative weight
+    active_set = 0  # frames whose unconstrained solution broke a bound
     with lio.TableWriter(names["traces.csv"], cols, overwrite=True) as table:
         for idx, block in chunks:
             good, photons = [], []

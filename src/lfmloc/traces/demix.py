@@ -3,7 +3,7 @@
 Once every cell's position is known, a frame ``y`` (detected photons per pixel)
 is modelled as
 
-    y = sum_i a_i(t) f_i + sum_k b_k(t) g_k + noise,   a, b >= 0,
+    y = sum_i a_i(t) f_i + sum_k b_k(t) g_k + noise,   a >= 0,
 
 with ``f_i`` the footprint of cell ``i`` (its light field per detected photon,
 rendered by the forward model at its fitted position,
@@ -18,20 +18,23 @@ photons in the frame: its trace.
 The weights minimise the weighted squared error ``sum_p w_p (y_p - model_p)^2``
 with ``w = 1 / (mean photons + read variance)`` (the recording's noise per
 pixel, fixed over time so that the Gram matrix ``G = A W A^T`` is built once).
-Per frame only ``b = A W y`` is new; the non-negative problem
-``min x^T G x - 2 b^T x, x >= 0`` is solved on the Cholesky factor of the
-(diagonally scaled) Gram matrix with :func:`scipy.optimize.nnls` (exact,
-``solver="nnls"``) or by accelerated projected gradient on all frames of a chunk
-at once (``solver="fista"``; see :meth:`Demixer.solve`).
+Per frame only ``b = A W y`` is new; the bounded problem
+``min x^T G x - 2 b^T x`` with the cells' weights ``>= 0`` (the background's
+free by default, or ``>= 0`` too) is solved on the Cholesky factor of the
+(diagonally scaled) Gram matrix: all frames' unconstrained solutions by two
+triangular solves, an exact bounded solver only for a frame where one breaks a
+bound (``solver="nnls"``), or by accelerated projected gradient on all frames
+of a chunk at once (``solver="fista"``; see :meth:`Demixer.solve`).
 
 The background's spacing was chosen by measurement: on two simulated 512 x 512
 px recordings (100 frames; 15 cells of 2e4-1e5 photons over 5 background
 photons per pixel, and 30 cells of 5e3-3e4 photons over 20), the median
-correlation of the found active cells' traces with the truth was 0.988 / 0.943
-at a spacing of 2 lenslets, 0.991 / 0.950 at 4 (the default of ``lfmloc
-traces``), 0.967 / 0.907 at 8 and 0.940 / 0.817 with one flat component: finer
-bumps start to absorb the cells' out-of-focus light, coarser ones leave the
-background's structure (correlated over 25 um, 5 lenslets) to the cells.
+correlation of the found active cells' traces with the truth was 0.987 / 0.930
+at a spacing of 2 lenslets, 0.991 / 0.945 at 4 (the default of ``lfmloc
+traces``), 0.990 / 0.948 at 8 and 0.941 / (undefined: a flat trace) with one
+flat component: finer bumps start to absorb the cells' out-of-focus light,
+one flat component leaves the background's structure (correlated over 25 um,
+5 lenslets) to the cells; 4 and 8 are equal within the noise.
 
 Footprints are stored cropped to the box where they exceed
 :data:`FOOTPRINT_CROP` of their peak, and the background basis is separable
@@ -46,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_factor, solve_triangular
-from scipy.optimize import nnls
+from scipy.optimize import lsq_linear, nnls
 
 from ..errors import InputError
 
@@ -121,7 +124,7 @@ def background_basis(shape: tuple[int, int], spacing_px: float) -> tuple[np.ndar
 
 
 class Demixer:
-    """The non-negative weights of cells' footprints and a smooth background in each frame.
+    """The weights (cells >= 0) of cells' footprints and a smooth background in each frame.
 
     Parameters
     ----------
@@ -135,6 +138,15 @@ class Demixer:
         ``1 / variance`` of each pixel (photons^-2), fixed over time.
     spacing_px : float
         Lattice of the background bumps (px); 0 for one flat component.
+    nonnegative_background : bool
+        Constrain the background's weights to >= 0 as well. Default ``False``:
+        only the cells are constrained; the background's bumps may take
+        negative weights (their sum is what must be smooth). Measured on three
+        simulated recordings, the same cells demixed both ways: the same median
+        correlation with the truth (0.949 against 0.950, 0.991 against 0.992,
+        0.995 and 0.995) and a better worst cell (0.854 against 0.763 on the dim,
+        crowded one), and since the cells' unconstrained weights were then
+        positive in every frame, no bounded solve at all.
 
     Examples
     --------
@@ -159,6 +171,8 @@ class Demixer:
         white: np.ndarray,
         weights: np.ndarray,
         spacing_px: float,
+        *,
+        nonnegative_background: bool = False,
     ) -> None:
         white = np.asarray(white, dtype=np.float64)
         w = np.asarray(weights, dtype=np.float64)
@@ -177,6 +191,11 @@ class Demixer:
         self.n_cells = len(self.footprints)
         self.n_background = self.b_rows.shape[0] * self.b_cols.shape[0]
         self.n = self.n_cells + self.n_background
+        self.nonnegative_background = bool(nonnegative_background)
+        #: Lower bound of every weight: 0 for the cells, -inf for a free background.
+        self.lower = np.zeros(self.n)
+        if not self.nonnegative_background:
+            self.lower[self.n_cells :] = -np.inf
         #: Frames of the last ``solve(..., "nnls")`` that needed the active-set solver.
         self.last_nnls_frames = 0
         self._gram()
@@ -248,7 +267,8 @@ class Demixer:
         self, frames: np.ndarray, solver: str = "nnls", *, iterations: int = 300,
         start: np.ndarray | None = None,
     ) -> np.ndarray:  # fmt: skip
-        """Non-negative weights of every component in each frame.
+        """Weights of every component in each frame: cells >= 0, the background free (or
+        >= 0 with ``nonnegative_background``).
 
         Parameters
         ----------
@@ -256,12 +276,13 @@ class Demixer:
             Detected photons.
         solver : {"nnls", "fista"}
             ``"nnls"``: the unconstrained solution of every frame by two triangular
-            solves on the Gram matrix's Cholesky factor, and
-            :func:`scipy.optimize.nnls` on that factor (exact active set) for the
-            frames where it has a negative weight. ``"fista"``: accelerated projected
+            solves on the Gram matrix's Cholesky factor, and for the frames where
+            it breaks a bound an exact bounded solve on that factor
+            (:func:`scipy.optimize.lsq_linear`'s BVLS, or :func:`scipy.optimize.nnls`
+            when every weight is constrained). ``"fista"``: accelerated projected
             gradient on all ``m`` frames at once (matrix products only),
             ``iterations`` steps from ``start`` (default the unconstrained
-            solution clipped at 0).
+            solution clipped at the bounds).
         iterations : int
             FISTA steps.
         start : ndarray, shape (m, n), optional
@@ -280,13 +301,17 @@ class Demixer:
         if solver == "nnls":
             lt = self._chol.T
             z = solve_triangular(self._chol, b.T, lower=True)  # L^-1 b, (n, m)
-            # the unconstrained solutions of all frames at once; where one is non-negative
-            # it is the non-negative solution too (the KKT conditions hold with zero
-            # multipliers), so the active-set solver runs only on the other frames
+            # the unconstrained solutions of all frames at once; where one is within the
+            # bounds it is the bounded solution too (the KKT conditions hold with zero
+            # multipliers), so the bounded solver runs only on the other frames
             xs = solve_triangular(lt, z, lower=False).T
+            lower = self.lower * self.scale  # 0 or -inf: the scale does not change them
             self.last_nnls_frames = 0
-            for k in np.nonzero((xs < 0).any(axis=1))[0]:
-                xs[k] = nnls(lt, z[:, k], maxiter=50 * self.n)[0]
+            for k in np.nonzero((xs < lower[None, :]).any(axis=1))[0]:
+                if self.nonnegative_background:
+                    xs[k] = nnls(lt, z[:, k], maxiter=50 * self.n)[0]
+                else:
+                    xs[k] = lsq_linear(lt, z[:, k], bounds=(lower, np.inf), method="bvls").x
                 self.last_nnls_frames += 1
         else:
             xs = self._fista(b, iterations, None if start is None else start * self.scale)
@@ -298,12 +323,12 @@ class Demixer:
         if start is None:
             from scipy.linalg import cho_solve
 
-            start = np.clip(cho_solve((self._chol, True), b.T).T, 0.0, None)
+            start = np.maximum(cho_solve((self._chol, True), b.T).T, self.lower[None, :])
         x = start.copy()
         yk = x.copy()
         tk = 1.0
         for _ in range(iterations):
-            x_new = np.clip(yk - step * (yk @ gs - b), 0.0, None)
+            x_new = np.maximum(yk - step * (yk @ gs - b), self.lower[None, :])
             t_new = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * tk * tk))
             yk = x_new + ((tk - 1.0) / t_new) * (x_new - x)
             x, tk = x_new, t_new
