@@ -17,19 +17,20 @@ construction:
 
 Measured (``lfmloc simulate --frames 100 --spike-rate-hz 0.5 --scattering``,
 512 x 512 px, depths -15..15 um, ``lfmloc traces --depths-um -20 20 1``,
-matched within 5 um by ``lfmloc evaluate``):
+matched within 5 um by ``lfmloc evaluate``; cells found / false / 3D rms):
 
-======================================================  ===============  ===============
-recording                                               mean image       std image
-======================================================  ===============  ===============
-15 cells, 2e4-1e5 photons, background 5 photons/px      15/15, 0.18 um   15/15, 0.22 um
-30 cells >= 12 um apart, 5e3-3e4 photons, 20 photons/px 17/30, 0.45 um   11/30, 1.03 um
-======================================================  ===============  ===============
+======================================================  ==================  ==================
+recording                                               mean image          std image
+======================================================  ==================  ==================
+15 cells, 2e4-1e5 photons, background 5 photons/px      15/15, 2, 0.18 um   15/15, 0, 0.23 um
+30 cells >= 12 um apart, 5e3-3e4 photons, 20 photons/px 19/30, 0, 0.43 um   16/30, 0, 0.92 um
+======================================================  ==================  ==================
 
-(cells found, 3D rms error). Where both find every cell the mean is more
-precise; where cells are dim under a bright background the mean finds more
-(no false positives with either). The std image still shows cells that never
-fired, through their shot noise, but at a ``sqrt`` of their light.
+Where cells are dim under a bright background the mean finds more of them,
+and it is more precise everywhere; its two false cells on the first recording
+are dim (6e3 and 1.6e3 photons per frame against at least 1.5e4 for the true
+cells), so a brightness cut removes them. The std image still shows cells that
+never fired, through their shot noise, but at a ``sqrt`` of their light.
 """
 
 from __future__ import annotations
