@@ -268,3 +268,26 @@ def warn(message: str) -> None:
     """One ``warning:`` line on standard error (standard output stays the command's result,
     e.g. ``evaluate --json``)."""
     print(f"warning: {message}", file=sys.stderr)
+
+
+def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings):
+    """The frames of ``path`` (lazily), checked against the lenslet grid (``--grid`` or
+    ``--white``, one of the two), the depths (with the cells' radius) and the camera flags,
+    before any work. Returns ``(frames, sized optics, grid, grid source, camera, camera
+    source)``."""
+    from .. import io as lio
+    from ..forward import psf
+
+    frames = lio.FrameSource(path)
+    shape = tuple(frames.info.shape)
+    if (args.white is None) == (args.grid is None):
+        raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
+    sized = scope.replace(sensor_shape_px=shape)
+    reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.radius_um
+    psf.check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
+    if args.grid is not None:
+        grid, grid_source = load_grid(args.grid, shape, scope), str(args.grid)
+    else:
+        grid, grid_source = calibrated_grid(args.white, shape, scope), str(args.white)
+    camera, camera_source = load_camera(args, frames.info.dtype)
+    return frames, sized, grid, grid_source, camera, camera_source

@@ -118,7 +118,6 @@ def run(args: argparse.Namespace) -> int:
     from ..figures import REPORT_FIGURES, report_figures
 
     report_files = REPORT_FIGURES + ("model.tif", "residual.tif")
-    from ..forward import psf
     from ..localize import localize, prepare
 
     scope = c.load_optics(args)
@@ -142,18 +141,9 @@ def run(args: argparse.Namespace) -> int:
     lio.check_outputs(outputs, args.force)
     if out.suffix.lower() != ".csv":
         raise LfmlocError(f"--out {out}: cells are written as CSV; name the file *.csv")
-    frames = lio.FrameSource(args.raw)
+    frames, sized, grid, grid_source, camera, camera_source = c.open_data(
+        args, args.raw, scope, settings)
     shape = tuple(frames.info.shape)
-    if (args.white is None) == (args.grid is None):
-        raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
-    sized = scope.replace(sensor_shape_px=shape)
-    reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.radius_um
-    psf.check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
-    if args.grid is not None:
-        grid, grid_source = c.load_grid(args.grid, shape, scope), str(args.grid)
-    else:
-        grid, grid_source = c.calibrated_grid(args.white, shape, scope), str(args.white)
-    camera, camera_source = c.load_camera(args, frames.info.dtype)
     mismatch = []
     if len(frames) == 1:  # a frame that cannot be localized is refused before the models
         from ..decode.lightfield import rectify

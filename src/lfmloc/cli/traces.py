@@ -109,7 +109,6 @@ def _versions() -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..forward import psf
     from ..forward.simulate import Scene, cell_footprints, white_image
     from ..localize import localize, prepare
     from ..localize.pipeline import check_frame
@@ -129,19 +128,10 @@ def run(args: argparse.Namespace) -> int:
     lio.check_outputs(names.values(), args.force)
     if args.baseline_percentile > 100:
         raise LfmlocError(f"--baseline-percentile {args.baseline_percentile:g}: at most 100")
-    frames = lio.FrameSource(args.stack)
+    frames, sized, grid, grid_source, camera, camera_source = c.open_data(
+        args, args.stack, scope, settings)
     shape = tuple(frames.info.shape)
     n_frames = len(frames)
-    if (args.white is None) == (args.grid is None):
-        raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
-    sized = scope.replace(sensor_shape_px=shape)
-    reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.radius_um
-    psf.check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
-    if args.grid is not None:
-        grid, grid_source = c.load_grid(args.grid, shape, scope), str(args.grid)
-    else:
-        grid, grid_source = c.calibrated_grid(args.white, shape, scope), str(args.white)
-    camera, camera_source = c.load_camera(args, frames.info.dtype)
     print(c.optics_line(args, scope))
     for line in c.camera_lines(camera, camera_source):
         print(line)
