@@ -220,8 +220,8 @@ def check_structure(lf: LightField, max_ratio: float = 0.5) -> None:
     the objective's pupil (a disc filling 80 % of the lenslet for the paper);
     the corners outside it stay dark. With no lenslet structure or a grid that
     does not fit the image, the mean micro-image's corners are about as
-    bright as its centre (above its darkest 5 %, so that a uniform pedestal,
-    stray light or an offset error, does not count).
+    bright as its centre (above its darkest 5 % when that is positive, so that a
+    uniform pedestal, stray light or an offset error, does not count).
     """
     n = lf.n_angular
     prof = lf.data[:, :, lf.mask].mean(axis=2)
@@ -229,7 +229,9 @@ def check_structure(lf: LightField, max_ratio: float = 0.5) -> None:
     ii, jj = np.meshgrid(np.arange(n) - c, np.arange(n) - c, indexing="ij")
     rad = np.hypot(ii, jj) / (n / 2.0)
     fill = min(lf.optics.micro_image_fill, 1.0)
-    floor = float(np.percentile(prof, 5))  # a uniform pedestal (stray light, offset error)
+    # a uniform pedestal (stray light, offset error); never below zero, where it is only the
+    # noise of a dim frame (3e3-photon cells: the corners' noise against a faint pupil)
+    floor = max(float(np.percentile(prof, 5)), 0.0)
     inner = prof[rad <= 0.6 * fill].mean() - floor
     outer = prof[rad >= min(fill + 0.25, 1.3)].mean() - floor
     if not inner > 0:
