@@ -220,8 +220,12 @@ def check_structure(lf: LightField, max_ratio: float = 0.5) -> None:
     the objective's pupil (a disc filling 80 % of the lenslet for the paper);
     the corners outside it stay dark. With no lenslet structure or a grid that
     does not fit the image, the mean micro-image's corners are about as
-    bright as its centre (above its darkest 5 % when that is positive, so that a
-    uniform pedestal, stray light or an offset error, does not count).
+    bright as its centre, both as they are and above the mean micro-image's
+    darkest 5 % (a uniform pedestal: stray light, or an offset error of either
+    sign). A frame is refused only when both say so: the pedestal-free test
+    alone would call a dim frame structureless (its darkest 5 % is noise,
+    against a faint pupil: 3e3-photon cells), the plain one a frame whose
+    offset was given too high.
     """
     n = lf.n_angular
     prof = lf.data[:, :, lf.mask].mean(axis=2)
@@ -229,19 +233,21 @@ def check_structure(lf: LightField, max_ratio: float = 0.5) -> None:
     ii, jj = np.meshgrid(np.arange(n) - c, np.arange(n) - c, indexing="ij")
     rad = np.hypot(ii, jj) / (n / 2.0)
     fill = min(lf.optics.micro_image_fill, 1.0)
-    # a uniform pedestal (stray light, offset error); never below zero, where it is only the
-    # noise of a dim frame (3e3-photon cells: the corners' noise against a faint pupil)
-    floor = max(float(np.percentile(prof, 5)), 0.0)
-    inner = prof[rad <= 0.6 * fill].mean() - floor
-    outer = prof[rad >= min(fill + 0.25, 1.3)].mean() - floor
-    if not inner > 0:
+    inner_raw = float(prof[rad <= 0.6 * fill].mean())
+    outer_raw = float(prof[rad >= min(fill + 0.25, 1.3)].mean())
+    floor = float(np.percentile(prof, 5))
+    inner, outer = inner_raw - floor, outer_raw - floor
+    if not (inner > 0 or inner_raw > 0):
         raise InputError(
             "the micro-images hold no light inside the pupil; check the grid, the camera "
             "offset and the optics"
         )
-    if outer > max_ratio * inner:
+    flat = not inner > 0 or outer > max_ratio * inner
+    flat_raw = not inner_raw > 0 or outer_raw > max_ratio * inner_raw
+    if flat and flat_raw:
+        ratio = outer / inner if inner > 0 else outer_raw / inner_raw
         raise InputError(
-            f"the frame shows no micro-images on this grid (corners {outer / inner:.0%} as "
+            f"the frame shows no micro-images on this grid (corners {ratio:.0%} as "
             "bright as the pupil); check the grid or white image, and the camera offset"
         )
 
