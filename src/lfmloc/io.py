@@ -109,6 +109,21 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def _write_tiff_atomically(path: Path, write) -> None:
+    """Call ``write(tmp)`` on a temporary TIFF beside ``path``, then move it into place: a
+    reader, or an interrupted run, sees the old file or the whole new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tif.tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, _default_mode())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def _pixel_size(tif: tifffile.TiffFile) -> float | None:
     try:
         ij = tif.imagej_metadata or {}
@@ -433,18 +448,11 @@ def write_tiff(
         md["unit"] = "um"
     if data.dtype not in (np.uint8, np.uint16, np.float32):
         data = data.astype(np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tif.tmp")
-    os.close(fd)
-    try:
-        if description:
-            md["lfmloc"] = json.dumps(description)
-        tifffile.imwrite(tmp, data, imagej=True, metadata=md, **kwargs)
-        os.chmod(tmp, _default_mode())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    if description:
+        md["lfmloc"] = json.dumps(description)
+    _write_tiff_atomically(
+        path, lambda tmp: tifffile.imwrite(tmp, data, imagej=True, metadata=md, **kwargs)
+    )
     return path
 
 
@@ -491,17 +499,9 @@ def write_stack(
                 raise InputError(f"frame {i} has shape {f.shape}, not {tuple(shape)}")
             yield f.astype(dtype, copy=False)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tif.tmp")
-    os.close(fd)
-    try:
-        tifffile.imwrite(tmp, checked(), shape=(n_frames, *shape), dtype=dtype, imagej=True,
-                         metadata=md, **kwargs)  # fmt: skip
-        os.chmod(tmp, _default_mode())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    _write_tiff_atomically(path, lambda tmp: tifffile.imwrite(
+        tmp, checked(), shape=(n_frames, *shape), dtype=dtype, imagej=True, metadata=md,
+        **kwargs))  # fmt: skip
     return path
 
 

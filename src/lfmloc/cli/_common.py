@@ -291,3 +291,9 @@ def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings):
         grid, grid_source = calibrated_grid(args.white, shape, scope), str(args.white)
     camera, camera_source = load_camera(args, frames.info.dtype)
     return frames, sized, grid, grid_source, camera, camera_source
+
+
+def data_record(sized: Microscope, grid, grid_source: str, camera, camera_source: dict) -> dict:
+    """The sidecar's record of what a run's data were read with: grid, optics, camera."""
+    return {"grid_source": grid_source, "grid": grid.to_dict(), "optics": sized.to_dict(),
+            "camera": camera.to_dict(), "camera_source": camera_source}  # fmt: skip

@@ -203,11 +203,7 @@ def run(args: argparse.Namespace) -> int:
         "complete": False,
         "frames_done": 0,
         "failed_frames": [],
-        "grid_source": grid_source,
-        "grid": grid.to_dict(),
-        "optics": sized.to_dict(),
-        "camera": camera.to_dict(),
-        "camera_source": camera_source,
+        **c.data_record(sized, grid, grid_source, camera, camera_source),
         "settings": {
             "localize": settings.to_dict(),
             "summary": args.summary,
