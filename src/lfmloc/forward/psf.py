@@ -115,6 +115,10 @@ _CACHE_VERSION = 2
 #: Samples per side of the largest propagation grid (0.6 GB per complex128 copy); it sets
 #: the largest depth the model computes (:func:`max_depth_um`).
 _MAX_GRID = 6144
+
+#: Threads of each FFT (-1: all cores); worker processes of a parallel build use 1
+#: (:mod:`lfmloc.parallel`).
+FFT_WORKERS = -1
 #: The most memory one pattern stack may take (bytes).
 MAX_STACK_BYTES = 8e9
 #: The largest ball the source lattices are made for (um).
@@ -668,6 +672,18 @@ class _Propagator:
         The source sits at lenslet-frame ``(x_um, y_um)`` relative to the
         centre of the middle lenslet of an odd ``n_lenslets`` wide square.
         """
+        return self._to_sensor(self.native_field(profile_r, profile_u, x_um, y_um, n_lenslets))
+
+    def native_field(
+        self,
+        profile_r: np.ndarray,
+        profile_u: np.ndarray,
+        x_um: float,
+        y_um: float,
+        n_lenslets: int,
+    ) -> np.ndarray:
+        """The field at the native image plane on the padded grid of :meth:`sensor_intensity`,
+        from the radial profile (a cubic spline of it)."""
         o = self.optics
         s = self.sampling
         pad = s.pad_lenslets
@@ -680,8 +696,9 @@ class _Propagator:
         r = np.sqrt(dy[:, None] + dx[None, :])
         if r.max() > profile_r[-1]:
             raise RuntimeError("radial profile too short for the grid")  # internal invariant
-        field = spline(r) / m
-        return self._to_sensor(field)
+        field = spline(r)
+        field /= m
+        return field
 
     def _to_sensor(self, field: np.ndarray) -> np.ndarray:
         """Lenslet phase, Fresnel propagation and intensity of a native-image-plane field
@@ -692,10 +709,10 @@ class _Propagator:
         x, lens, tf = self.axis(n)
         field *= lens[:, None]
         field *= lens[None, :]
-        spec = scipy.fft.fft2(field, workers=-1, overwrite_x=True)
+        spec = scipy.fft.fft2(field, workers=FFT_WORKERS, overwrite_x=True)
         spec *= tf[:, None]
         spec *= tf[None, :]
-        out = scipy.fft.ifft2(spec, workers=-1, overwrite_x=True)
+        out = scipy.fft.ifft2(spec, workers=FFT_WORKERS, overwrite_x=True)
         c = pad * s.samples_per_lenslet
         out = out[c : n - c, c : n - c]
         inten = out.real**2 + out.imag**2
@@ -778,7 +795,7 @@ class _Propagator:
         full = np.zeros((n, n), dtype=np.complex128)
         idx = p % n
         full[np.ix_(idx, idx)] = self._depth * ey[:, None] * ex[None, :]
-        field = scipy.fft.ifft2(full, workers=-1, overwrite_x=True)
+        field = scipy.fft.ifft2(full, workers=FFT_WORKERS, overwrite_x=True)
         # 2 pi C / (M (k0 n)^2 delta^2): the sum's d^2 kappa = (2 pi / (n delta))^2 and
         # ifft2's 1 / n^2; 1 / M from the specimen to the native image plane
         field *= 2 * math.pi * _debye_norm(o) / (o.magnification * kn**2 * delta**2)
@@ -1065,6 +1082,11 @@ def _depth_key(optics: Microscope, sampling: Sampling, level: str, n_offsets: in
     )
 
 
+def _depth_path(optics: Microscope, sampling: Sampling, level: str, n_offsets: int, z: float):
+    """Where the cache keeps one depth's patterns."""
+    return _cache.cache_dir() / "psf" / f"{_depth_key(optics, sampling, level, n_offsets, z)}.npz"
+
+
 def _cache_load(path, key: str, n_unique: int, side: int) -> np.ndarray | None:
     arr = _cache.load_array(path, key)
     if (
@@ -1122,7 +1144,6 @@ class PatternComputer:
         offsets = lattice_offsets_um(optics, n_offsets)
         radial = pupil_is_radial(optics)
         pairs = stored_offset_pairs(optics, n_offsets)
-        step = optics.lenslet_pitch_specimen_um / n_offsets
         q = sampling.samples_per_lenslet // binf
         radii = np.array([_crop_radius_lenslets(optics, z, sampling) for z in depths], dtype=int)
         nbytes = 4.0 * len(pairs) * float(np.sum(((2 * radii + 1) * q) ** 2.0))
@@ -1137,46 +1158,112 @@ class PatternComputer:
             + 1.0
         )
         z_all = float(np.max(np.abs(_model_depth(optics, depths))))
-        unique: list[np.ndarray] = []
-        iterator = range(len(depths))
-        if progress:
+        unique: list[np.ndarray | None] = [None] * len(depths)
+        missing = []
+        for m, z in enumerate(depths):
+            side = (2 * int(radii[m]) + 1) * q
+            key = _depth_key(optics, sampling, level, n_offsets, float(z))
+            arr = _cache_load(_depth_path(optics, sampling, level, n_offsets, float(z)), key,
+                              len(pairs), side) if cache else None  # fmt: skip
+            if arr is None:
+                missing.append(m)
+            unique[m] = arr
+        engine = self._engine_for(z_all, r_all) if missing and radial else None
+        # depths computed together: opposite model depths share their field when nothing
+        # but defocus is complex in the pupil
+        units: list[list[int]] = []
+        mirror = engine is not None and not _terms(optics)
+        model = {round(float(_model_depth(optics, depths[m])), 6): m for m in missing}
+        paired: set[int] = set()
+        for m in missing:
+            if m in paired:
+                continue
+            zm = round(float(_model_depth(optics, depths[m])), 6)
+            other = model.get(-zm) if mirror and zm != 0 else None
+            if other is not None and other not in paired and radii[other] == radii[m]:
+                units.append([m, other])
+                paired.add(other)
+            else:
+                units.append([m])
+            paired.add(m)
+        bar = None
+        if missing and progress:
             from tqdm import tqdm
 
-            iterator = tqdm(iterator, desc="light-field patterns", unit="depth")
-        for m in iterator:
-            z = float(depths[m])
-            nl = 2 * int(radii[m]) + 1
-            side = nl * q
-            key = _depth_key(optics, sampling, level, n_offsets, z)
-            path = _cache.cache_dir() / "psf" / f"{key}.npz"
-            arr = _cache_load(path, key, len(pairs), side) if cache else None
-            if arr is None:
-                z_model = float(_model_depth(optics, z))
-                if radial:
-                    half = (nl + 2 * sampling.pad_lenslets) / 2.0
-                    r_need = math.sqrt(2.0) * (half * p + p / 2.0) + 1.0
-                    engine = self._engine_for(z_all, r_all)
-                    r, u = engine.profile(z_model, r_need)
-                arr = np.empty((len(pairs), side, side), dtype=np.float32)
-                pix = None
-                if level == "fine" and cache:
-                    q_pix = sampling.pixels_per_lenslet
-                    pix = np.empty((len(pairs), nl * q_pix, nl * q_pix), dtype=np.float32)
-                for i, (ua, ub) in enumerate(pairs):
-                    if radial:
-                        inten = self._prop.sensor_intensity(r, u, ub * step, ua * step, nl)
-                    else:
-                        inten = self._prop.sensor_intensity_pupil(z_model, ub * step, ua * step, nl)
-                    arr[i] = _bin(inten, binf)
-                    if pix is not None:
-                        pix[i] = _bin(inten, sampling.oversampling)
-                if cache:
-                    _cache.save_array(path, key, arr)
-                    if pix is not None:  # the pixel level comes for free: keep it too
-                        pkey = _depth_key(optics, sampling, "pixel", n_offsets, z)
-                        _cache.save_array(_cache.cache_dir() / "psf" / f"{pkey}.npz", pkey, pix)
-            unique.append(arr)
-        return PatternStack(optics, sampling, level, depths, offsets, radii, unique)
+            bar = tqdm(total=len(missing), desc="one-time build: point patterns", unit="depth")
+
+        def compute(group: list[list[int]], prop: _Propagator) -> None:
+            for unit in group:
+                arrs = self._depths([float(depths[m]) for m in unit], int(radii[unit[0]]),
+                                    n_offsets, level, cache, engine, prop)  # fmt: skip
+                for m, arr in zip(unit, arrs, strict=True):
+                    unique[m] = arr
+                if bar is not None:
+                    bar.update(len(unit))
+
+        from .. import parallel
+
+        workers = min(parallel.n_workers(), len(units))
+        try:
+            if workers > 1:  # each thread its own grids; a depth's cost grows with its area
+                cost = [len(u) * float(2 * radii[u[0]] + 3) ** 2 for u in units]
+                groups = parallel.split(cost, workers, contiguous=False)
+                parallel.run(compute, [([units[i] for i in g], _Propagator(optics, sampling))
+                                       for g in groups], workers)  # fmt: skip
+            elif units:
+                compute(units, self._prop)
+        finally:
+            if bar is not None:
+                bar.close()
+        return PatternStack(optics, sampling, level, depths, offsets, radii, unique)  # type: ignore
+
+    def _depths(self, zs: list[float], radius: int, n_offsets: int, level: str, cache: bool,
+                engine: _DebyeEngine | None, prop: _Propagator) -> list[np.ndarray]:  # fmt: skip
+        """The patterns (every stored offset pair) at one depth, or at two whose model depths
+        are opposite on an aberration-free instrument; computed and cached.
+
+        At opposite depths the Debye field is the complex conjugate
+        (``exp(-i k n z (1 - cos t))`` the only complex factor), so the
+        native-plane field is evaluated once for both; the light fields differ,
+        as the lenslets and their propagation to the sensor are not symmetric
+        about the native plane.
+        """
+        optics, sampling = self.optics, self.sampling
+        binf = _levels(sampling, level)
+        pairs = stored_offset_pairs(optics, n_offsets)
+        step = optics.lenslet_pitch_specimen_um / n_offsets
+        p = optics.lenslet_pitch_specimen_um
+        nl = 2 * radius + 1
+        side = nl * (sampling.samples_per_lenslet // binf)
+        z_model = float(_model_depth(optics, zs[0]))
+        if engine is not None:
+            half = (nl + 2 * sampling.pad_lenslets) / 2.0
+            r, u = engine.profile(z_model, math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)
+        arrs = [np.empty((len(pairs), side, side), dtype=np.float32) for _ in zs]
+        pixs: list[np.ndarray | None] = [None] * len(zs)
+        if level == "fine" and cache:
+            q_pix = sampling.pixels_per_lenslet
+            pixs = [np.empty((len(pairs), nl * q_pix, nl * q_pix), dtype=np.float32) for _ in zs]
+        for i, (ua, ub) in enumerate(pairs):
+            if engine is not None:
+                field = prop.native_field(r, u, ub * step, ua * step, nl)
+                fields = [field] + [np.conj(field) for _ in zs[1:]]
+            else:
+                fields = [prop.pupil_field(z_model, ub * step, ua * step, nl)]
+            for arr, pix, field in zip(arrs, pixs, fields, strict=True):
+                inten = prop._to_sensor(field)
+                arr[i] = _bin(inten, binf)
+                if pix is not None:
+                    pix[i] = _bin(inten, sampling.oversampling)
+        if cache:
+            for z, arr, pix in zip(zs, arrs, pixs, strict=True):
+                key = _depth_key(optics, sampling, level, n_offsets, z)
+                _cache.save_array(_depth_path(optics, sampling, level, n_offsets, z), key, arr)
+                if pix is not None:  # the pixel level comes for free: keep it too
+                    pkey = _depth_key(optics, sampling, "pixel", n_offsets, z)
+                    path = _depth_path(optics, sampling, "pixel", n_offsets, z)
+                    _cache.save_array(path, pkey, pix)
+        return arrs
 
 
 def pattern_stack(
@@ -1267,6 +1354,29 @@ def ball_weights(
         Depth index, row and column offset indices, lenslet (k, l) the
         lattice point lies in, and weight; the weights sum to 1.
     """
+    raw, total = ball_weights_raw(optics, depths_um, n_offsets, x_um, y_um, z_um, radius_um, axes)
+    return [(m, a, b, k, l, w / total) for (m, a, b, k, l, w) in raw]
+
+
+def ball_weights_raw(
+    optics: Microscope,
+    depths_um: np.ndarray,
+    n_offsets: int,
+    x_um: float,
+    y_um: float,
+    z_um: float,
+    radius_um: float,
+    axes: tuple[float, float, float] = (1.0, 1.0, 1.0),
+) -> tuple[list[tuple[int, int, int, int, int, float]], float]:
+    """:func:`ball_weights` before normalisation, and their sum.
+
+    The raw weight of a lattice point is the fraction of its cell inside the
+    ball (1 inside, a ramp across the surface), so it depends only on the
+    point's position relative to the centre: balls whose centres differ by
+    whole lattice steps share them, which :func:`lfmloc.localize.dictionary.source_stack`
+    uses to render each depth slice of a ball once for all the balls that
+    contain it.
+    """
     if radius_um < 0 or not np.isfinite(radius_um):
         raise InputError(f"radius_um = {radius_um} must be finite and >= 0")
     if radius_um > MAX_BALL_RADIUS_UM:
@@ -1316,10 +1426,8 @@ def ball_weights(
                     w = wz * wy * wx
                     if w > 0:
                         pts.append((iz0 + ddz, iy0 + ddy, ix0 + ddx, w))
-        out = []
-        for iz, iy, ix, w in pts:
-            out.append((iz, iy % n, ix % n, iy // n, ix // n, w))
-        return out
+        out = [(iz, iy % n, ix % n, iy // n, ix // n, w) for iz, iy, ix, w in pts]
+        return out, 1.0
 
     ax, ay, az = (float(a) for a in axes)
     if not all(np.isfinite(a) and 0 < a <= 10 for a in (ax, ay, az)):
@@ -1350,7 +1458,7 @@ def ball_weights(
             total += float(w[a_, b_])
     if total <= 0:
         raise InputError(f"radius_um = {radius_um} is too small for the stack's lattice")
-    return [(m, a, b, k, l, w / total) for (m, a, b, k, l, w) in out]
+    return out, total
 
 
 def render_weights(
@@ -1382,8 +1490,12 @@ def render_weights(
         if r1 <= r0 or c1 <= c0:
             continue
         dst = image[r0:r1, c0:c1]
+        src = pat[r0 - top : r1 - top, c0 - left : c1 - left]
+        if scale * wt == 1.0:  # the inside of a ball: no product to form
+            dst += src
+            continue
         tmp = scratch[: dst.size].reshape(dst.shape)
-        np.multiply(pat[r0 - top : r1 - top, c0 - left : c1 - left], scale * wt, out=tmp)
+        np.multiply(src, scale * wt, out=tmp)
         dst += tmp
 
 

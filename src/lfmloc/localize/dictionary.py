@@ -280,39 +280,114 @@ def source_stack(
             points = psf.PatternComputer(optics, sampling).stack(
                 need, n_offsets, level="pixel", cache=cache, progress=progress
             )
-        iterator = todo
+        bar = None
         if progress:
             from tqdm import tqdm
 
-            iterator = tqdm(todo, desc="ball light fields", unit="depth")
-        for m in iterator:
-            z = float(depths[m])
-            ws = [
-                psf.ball_weights(
-                    optics, points.depths_um, n_offsets, ub * step, ua * step, z, radius_um
+            bar = tqdm(total=len(todo), desc="one-time build: balls", unit="depth")
+
+        def render(run: list[int]) -> None:  # neighbouring depths share their balls' slices
+            slices = _BallSlices(points, n_offsets, step, radius_um)
+            for m in run:
+                z = float(depths[m])
+                arr, reach = _trim(slices.balls(z, pairs), q, slices.last_reach)
+                unique[m] = arr
+                radii[m] = reach
+                if cache:
+                    key = _source_key(optics, sampling, radius_um, n_offsets, z)
+                    _cache.save_array(_cache.cache_dir() / "sources" / f"{key}.npz", key, arr)
+                if bar is not None:
+                    bar.update()
+
+        from .. import parallel
+
+        workers = min(parallel.n_workers(), len(todo))
+        try:
+            if workers > 1:
+                reach = psf.footprint_radius_lenslets(
+                    optics, depths[todo] - optics.native_plane_offset_um
                 )
-                for ua, ub in pairs
-            ]
-            reach = max(
-                int(points.radius_lenslets[w[0]]) + max(abs(w[3]), abs(w[4]))
-                for wl in ws
-                for w in wl
-            )
-            nl = 2 * reach + 1
-            arr = np.zeros((len(pairs), nl * q, nl * q), dtype=np.float32)
-            for i, wl in enumerate(ws):
-                img = np.zeros((nl * q, nl * q))
-                psf.render_weights(points, wl, img, (-reach, -reach))
-                arr[i] = _blur(img)
-            arr, reach = _trim(arr, q, reach)
-            unique[m] = arr
-            radii[m] = reach
-            if cache:
-                key = _source_key(optics, sampling, radius_um, n_offsets, z)
-                _cache.save_array(_cache.cache_dir() / "sources" / f"{key}.npz", key, arr)
+                cost = list((2 * reach + 3) ** 2)  # a ball's cost grows with its window's area
+                runs = parallel.split(cost, 2 * workers, contiguous=True)
+                parallel.run(render, [([todo[i] for i in r],) for r in runs], workers)
+            else:
+                render(todo)
+        finally:
+            if bar is not None:
+                bar.close()
     return psf.PatternStack(
         optics, sampling, "pixel", depths, offsets, radii, [u for u in unique]  # type: ignore
     )
+
+
+class _BallSlices:
+    """Renders balls centred on source-lattice nodes, each depth slice once for all balls.
+
+    A ball's raw lattice weights (:func:`lfmloc.forward.psf.ball_weights_raw`)
+    on the point lattice's depth ``p`` depend only on the lateral offset of the
+    centre and on ``|p - z|``: the slice of a ball at depth ``z`` is the slice
+    of the ball at ``z + 2 (p - z)`` too, and of every other ball at that
+    distance. So the slices (sums of point patterns over the ball's lateral
+    cross-section, float32) are kept keyed by ``(p, |p - z|, offset)`` while a
+    ball still to come, in increasing ``z``, can use them: about half the
+    pattern additions of rendering each ball by itself, for the same sums
+    (float32 rounding, about 1e-7 relative).
+    """
+
+    def __init__(self, points: psf.PatternStack, n_offsets: int, step_um: float,
+                 radius_um: float) -> None:  # fmt: skip
+        self.points, self.n, self.step, self.radius = points, n_offsets, step_um, radius_um
+        self.q = points.samples_per_lenslet
+        self._slices: dict[tuple[int, float, tuple[float, float]], tuple[np.ndarray, int]] = {}
+        self.last_reach = 0
+
+    def _slice(
+        self, mp: int, d: float, pair: tuple[float, float], entries: list[tuple]
+    ) -> tuple[np.ndarray, int]:
+        key = (mp, d, pair)
+        hit = self._slices.get(key)
+        if hit is None:
+            reach = int(self.points.radius_lenslets[mp]) + max(
+                max(abs(e[3]), abs(e[4])) for e in entries
+            )
+            img = np.zeros(((2 * reach + 1) * self.q,) * 2, dtype=np.float32)
+            psf.render_weights(self.points, entries, img, (-reach, -reach))
+            hit = self._slices[key] = (img, reach)
+        return hit
+
+    def balls(self, z: float, pairs: list[tuple[float, float]]) -> np.ndarray:
+        """The balls at depth ``z`` centred on each offset pair, rectification-blurred:
+        ``(len(pairs), side, side)`` float32, ``last_reach`` lenslets from the middle."""
+        depths = self.points.depths_um
+        # slices no ball at this depth or deeper can use: p + |p - z'| < z for all z' >= z
+        for key in [k for k in self._slices if depths[k[0]] + k[1] < z - 1e-6]:
+            del self._slices[key]
+        rendered = []
+        for ua, ub in pairs:
+            raw, total = psf.ball_weights_raw(
+                self.points.optics, depths, self.n, ub * self.step, ua * self.step, z,
+                self.radius,
+            )  # fmt: skip
+            by_depth: dict[int, list] = {}
+            for e in raw:
+                by_depth.setdefault(e[0], []).append(e)
+            parts = [
+                self._slice(mp, round(abs(float(depths[mp]) - z), 6), (ua, ub), entries)
+                for mp, entries in by_depth.items()
+            ]
+            rendered.append((parts, total))
+        reach = max(r for parts, _ in rendered for _, r in parts)
+        side = (2 * reach + 1) * self.q
+        arr = np.empty((len(pairs), side, side), dtype=np.float32)
+        for i, (parts, total) in enumerate(rendered):
+            img = np.zeros((side, side), dtype=np.float32)
+            for part, r in parts:
+                o = (reach - r) * self.q
+                img[o : o + part.shape[0], o : o + part.shape[1]] += part
+            img *= np.float32(1.0 / total)
+            arr[i] = _blur(img)
+        self.last_reach = reach
+        return arr
 
 
 def _trim(arr: np.ndarray, q: int, reach: int, rel: float = 5e-4) -> tuple[np.ndarray, int]:

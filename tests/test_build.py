@@ -1,0 +1,86 @@
+"""The one-time model build: the shortcuts that make it fast give the same models.
+
+Threads (lfmloc.parallel), opposite depths sharing their native-plane field,
+and ball slices shared between balls must not change a single number beyond
+float32 rounding; an aberration that breaks the mirror symmetry must not take
+the shortcut."""
+
+import numpy as np
+import pytest
+
+from lfmloc import parallel
+from lfmloc.errors import InputError
+from lfmloc.forward import psf
+from lfmloc.localize import dictionary as dic
+
+
+def _rel(a, b):
+    return float(np.linalg.norm(a.astype(float) - b) / np.linalg.norm(b))
+
+
+def test_opposite_depths_share_their_field_and_give_each_depths_own_patterns(scope):
+    depths = np.array([-4.0, -1.0, 0.0, 1.0, 4.0])
+    together = psf.pattern_stack(scope, depths, 3, cache=False)
+    for m, z in enumerate(depths):
+        alone = psf.pattern_stack(scope, np.array([z]), 3, cache=False)
+        assert np.array_equal(together.unique[m], alone.unique[0])
+    # the light field is not symmetric about the native plane: the shortcut shares the
+    # field, not the patterns
+    assert _rel(together.unique[0], together.unique[4]) > 0.1
+    # spherical aberration (complex in the pupil) breaks U(-z) = conj(U(z)): no sharing
+    sph = scope.replace(zernike_rad=((11, 0.8),))
+    together = psf.pattern_stack(sph, np.array([-4.0, 4.0]), 3, cache=False)
+    alone = psf.pattern_stack(sph, np.array([4.0]), 3, cache=False)
+    assert np.array_equal(together.unique[1], alone.unique[0])
+
+
+def test_threads_give_the_serial_build(scope, monkeypatch, tmp_path):
+    depths = np.arange(-3.0, 3.5, 1.0)
+    stacks = {}
+    for workers in ("1", "2"):
+        monkeypatch.setenv("LFMLOC_WORKERS", workers)
+        monkeypatch.setenv("LFMLOC_CACHE_DIR", str(tmp_path / workers))
+        points = psf.pattern_stack(scope, depths, 3)
+        balls = dic.source_stack(scope, depths, 2.0, 3)
+        stacks[workers] = (points, balls)
+    for a, b in zip(stacks["1"], stacks["2"], strict=True):
+        assert np.array_equal(a.radius_lenslets, b.radius_lenslets)
+        for u, v in zip(a.unique, b.unique, strict=True):
+            assert np.array_equal(u, v)
+    assert psf.FFT_WORKERS == -1  # restored after the threads
+
+
+def test_shared_slices_give_each_ball_rendered_alone(scope):
+    # balls on every lattice depth (sharing slices) and at half steps (sharing none),
+    # against each ball summed directly from its weights
+    n = 3
+    step = scope.lenslet_pitch_specimen_um / n
+    for depths in (np.arange(-2.0, 2.5, 1.0), np.arange(-1.5, 2.0, 0.5)):
+        stack = dic.source_stack(scope, depths, 2.0, n, cache=False)
+        points = psf.pattern_stack(scope, dic.stack_depths(depths, 2.0, 1.0), n, cache=False)
+        q = stack.samples_per_lenslet
+        for m, z in enumerate(depths):
+            reach = int(stack.radius_lenslets[m])
+            for i, (ua, ub) in enumerate(psf.stored_offset_pairs(scope, n)):
+                w = psf.ball_weights(scope, points.depths_um, n, ub * step, ua * step, z, 2.0)
+                img = np.zeros(((2 * reach + 1) * q,) * 2)
+                psf.render_weights(points, w, img, (-reach, -reach))
+                assert _rel(stack.unique[m][i], dic._blur(img)) < 1e-5
+
+
+@pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
+def test_a_bad_worker_count_is_refused(monkeypatch, value):
+    monkeypatch.setenv("LFMLOC_WORKERS", value)
+    with pytest.raises(InputError, match="LFMLOC_WORKERS"):
+        parallel.n_workers()
+
+
+def test_split_balances_and_keeps_runs():
+    costs = [9.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 9.0]
+    for contiguous in (True, False):
+        groups = parallel.split(costs, 2, contiguous)
+        assert sorted(i for g in groups for i in g) == list(range(len(costs)))
+        totals = [sum(costs[i] for i in g) for g in groups]
+        assert max(totals) - min(totals) <= 2.0
+        if contiguous:
+            assert all(g == list(range(g[0], g[-1] + 1)) for g in groups)
