@@ -5,6 +5,7 @@ manifest)."""
 
 import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -129,6 +130,24 @@ def test_reader_declines_what_it_does_not_read(tmp_path):
         assert _reader.get_reader(str(tmp_path / name)) is None, name
     assert _reader.get_reader([str(tmp_path / "notes.txt")]) is None
     assert _reader.get_reader(str(tmp_path)) is None  # a directory
+
+
+def test_reader_opens_an_ome_zarr_recording_lazily(tmp_path):
+    zarr = pytest.importorskip("zarr")
+    pytest.importorskip("dask")
+    path = Path(__file__).parent / "data" / "tyx-v04.ome.zarr"  # 6 frames of 12 x 16 px
+    [(data, kw, kind)] = _reader.get_reader(str(path))(str(path))
+    assert kind == "image" and kw["name"] == "tyx-v04 (px)"
+    assert kw["axis_labels"] == ("frame", "y", "x") and data.shape == (6, 12, 16)
+    assert not isinstance(data, np.ndarray)  # lazy: napari decodes the frames it shows
+    assert np.array_equal(np.asarray(data[4]), 4000 + 16 * np.arange(12)[:, None]
+                          + np.arange(16) + 1)  # fmt: skip
+    group = zarr.open_group(str(tmp_path / "c2.zarr"), mode="w")  # two channels: declined
+    group.create_array("0", shape=(2, 2, 8, 8), dtype=np.uint16)
+    group.attrs["ome"] = {"version": "0.5", "multiscales": [{"datasets": [{"path": "0"}], "axes": [
+        {"name": "t", "type": "time"}, {"name": "c", "type": "channel"}, {"name": "y"},
+        {"name": "x"}]}]}  # fmt: skip
+    assert _reader.get_reader(str(tmp_path / "c2.zarr")) is None
 
 
 def test_reader_reads_several_files_dropped_at_once(tmp_path):

@@ -1,6 +1,10 @@
-"""Reading recordings lazily: stacks page by page, OME-TIFF, folders of frames, bad frames."""
+"""Reading recordings lazily: stacks page by page, OME-TIFF, folders of frames, OME-Zarr, bad
+frames."""
 
+import shutil
+import sys
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -72,3 +76,107 @@ def test_memory_is_one_frame_not_the_recording(tmp_path, rng):
     assert total == sum(range(n))
     recording = n * shape[0] * shape[1] * 8  # the whole recording as float64: 13 MB
     assert peak < recording / 10
+
+
+# ----------------------------------------------------------------------------- OME-Zarr
+DATA = Path(__file__).parent / "data"
+
+
+def _fixture_pixels(n_frames: int) -> np.ndarray:
+    """The frames of tests/data/*.ome.zarr (benchmarks/ome_zarr_fixtures.py): pixel (t, y, x)
+    is 1000 t + 16 y + x + 1."""
+    t, y, x = np.meshgrid(np.arange(n_frames), np.arange(12), np.arange(16), indexing="ij")
+    return (1000 * t + 16 * y + x + 1).astype(np.uint16)
+
+
+def _write_ngff(path, data, axes, chunks):
+    """A minimal OME-NGFF 0.5 image (Zarr v3): one resolution level, array "0"."""
+    zarr = pytest.importorskip("zarr")
+    group = zarr.open_group(str(path), mode="w", zarr_format=3)
+    arr = group.create_array("0", shape=data.shape, chunks=chunks, dtype=data.dtype)
+    arr[...] = data
+    group.attrs["ome"] = {"version": "0.5", "multiscales": [{
+        "axes": [{"name": a, "type": {"t": "time", "c": "channel"}.get(a, "space")}
+                 for a in axes],
+        "datasets": [{"path": "0", "coordinateTransformations": [
+            {"type": "scale", "scale": [1.0] * len(axes)}]}]}]}  # fmt: skip
+    return path
+
+
+@pytest.mark.parametrize(
+    "name, n, pixel_um",
+    [("tyx-v04.ome.zarr", 6, 0.26), ("tczyx-v05.ome.zarr", 5, 0.325)],
+)
+def test_ome_zarr_of_the_reference_writer_reads_as_its_frames(name, n, pixel_um):
+    pytest.importorskip("zarr")
+    want = _fixture_pixels(n)
+    with lio.FrameSource(DATA / name) as src:
+        # the full-resolution level (12 x 16), not the half-size one; axes from the metadata
+        assert len(src) == n and src.info.shape == (12, 16) and src.info.dtype == np.uint16
+        assert src.info.pixel_size_um == pytest.approx(pixel_um)  # 325 nanometer is 0.325 um
+        for i in [n - 1, 0, 3, 4, 2, 1]:  # out of order, across the v0.4 file's 4-frame chunks
+            assert i >= n or np.array_equal(src[i], want[i]), i
+        blocks = list(src.chunks(4))
+    assert [list(r) for r, _ in blocks] == [list(range(4)), list(range(4, n))]
+    assert all(np.array_equal(f, want[i]) for r, b in blocks for i, f in zip(r, b, strict=True))
+    assert lio.image_info(DATA / name).n_frames == n
+
+
+def test_ome_zarr_refuses_channels_and_planes_saying_which_axis(tmp_path, monkeypatch):
+    pytest.importorskip("zarr")
+    data = np.ones((3, 2, 8, 10), np.uint16)
+    with pytest.raises(InputError, match=r"has 2 channels \(axis c\).*light-field channel alone"):
+        lio.FrameSource(_write_ngff(tmp_path / "c2.zarr", data, "tcyx", (1, 1, 8, 10)))
+    with pytest.raises(InputError, match="has 2 planes along z.*not a volume"):
+        lio.FrameSource(_write_ngff(tmp_path / "z2.ome.zarr", data, "tzyx", (1, 1, 8, 10)))
+    with pytest.raises(InputError, match=r"axes \(t, x, y\).*last two axes are y, x"):
+        lio.FrameSource(_write_ngff(tmp_path / "xy.zarr", data[:, 0], "txy", (1, 8, 10)))
+    one = lio.FrameSource(_write_ngff(tmp_path / "yx.zarr", data[0, 0] * 7, "yx", (8, 10)))
+    assert len(one) == 1 and float(one[0][3, 4]) == 7.0 and one.info.pixel_size_um is None
+    import zarr
+
+    zarr.save_array(str(tmp_path / "bare.zarr"), data)  # a Zarr array, no NGFF metadata
+    with pytest.raises(InputError, match="no OME-NGFF multiscales metadata"):
+        lio.FrameSource(tmp_path / "bare.zarr")
+    monkeypatch.setitem(sys.modules, "zarr", None)  # as without the zarr extra
+    with pytest.raises(InputError, match=r"pip install 'lfmloc\[zarr\]'") as err:
+        lio.FrameSource(DATA / "tyx-v04.ome.zarr")
+    assert "\n" not in str(err.value)
+
+
+def test_ome_zarr_memory_is_one_chunk_not_the_recording(tmp_path):
+    pytest.importorskip("zarr")
+    n, shape = 400, (64, 64)
+    data = (np.arange(n, dtype=np.uint16)[:, None, None] * np.ones(shape, np.uint16))
+    path = _write_ngff(tmp_path / "long.ome.zarr", data, "tyx", (4, *shape))
+    tracemalloc.start()
+    total = 0.0
+    with lio.FrameSource(path) as src:
+        for f in src:
+            total += float(f[0, 0]) + float(f[-1, -1])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert total == 2 * sum(range(n))
+    recording = n * shape[0] * shape[1] * 8  # the whole recording as float64: 13 MB
+    assert peak < recording / 10
+
+
+def test_a_corrupt_zarr_chunk_fails_its_frame_alone_and_a_missing_one_is_blank(tmp_path):
+    pytest.importorskip("zarr")
+    from lfmloc.camera import Camera
+    from lfmloc.localize.pipeline import check_frame
+
+    path = tmp_path / "r.ome.zarr"
+    shutil.copytree(DATA / "tczyx-v05.ome.zarr", path)  # a frame per chunk
+    (path / "s0/c/2/0/0/0/0").write_bytes(b"not zstd")
+    (path / "s0/c/3/0/0/0/0").unlink()
+    want = _fixture_pixels(5)
+    with lio.FrameSource(path) as src:
+        with pytest.raises(InputError, match="frame 2 cannot be decoded"):
+            src[2]
+        assert np.array_equal(src[1], want[1]) and np.array_equal(src[4], want[4])
+        _, block = next(src.chunks(5))
+        assert isinstance(block[2], InputError) and np.array_equal(block[0], want[0])
+        assert not np.any(block[3])  # a missing chunk is the fill value (0), as Zarr defines
+    with pytest.raises(InputError, match="all zero"):
+        check_frame(block[3], Camera())

@@ -1,7 +1,9 @@
-"""Reading and writing files: TIFF images, CSV tables, JSON sidecars.
+"""Reading and writing files: TIFF images, OME-Zarr recordings, CSV tables, JSON sidecars.
 
-The only module that touches the file system (besides the pattern cache).
-Writers never overwrite an existing file unless ``overwrite=True``.
+The only module that reads recordings and writes tables and sidecars (besides the pattern
+cache, and :mod:`lfmloc.traces.nwb`'s NWB files). Writers never overwrite an existing file
+unless ``overwrite=True``. OME-Zarr needs the optional ``zarr`` package
+(``pip install 'lfmloc[zarr]'``), imported only when a ``.zarr`` is opened.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ from .optics import MAX_SENSOR_PX
 __all__ = [
     "ImageInfo",
     "FrameSource",
+    "ZarrLayout",
+    "is_zarr",
+    "open_ome_zarr",
     "MAX_FRAME_PX",
     "read_image",
     "iter_frames",
@@ -242,10 +247,233 @@ def _tiff_layout(tif: tifffile.TiffFile, path: Path) -> tuple[int, tuple[int, ..
     return (n_pages if pagewise else n_series), shape, dtype, pagewise
 
 
+#: A folder read as OME-Zarr: its name ends with this (``.ome.zarr`` does too), or it holds
+#: Zarr metadata (``zarr.json`` for Zarr v3, ``.zattrs``/``.zgroup`` for v2).
+ZARR_SUFFIX = ".zarr"
+_ZARR_MARKERS = ("zarr.json", ".zattrs", ".zgroup")
+
+#: A Zarr chunk spanning several frames (along t) is decoded once and kept while its frames
+#: are read when it takes at most this many bytes; a larger one is read a frame at a time
+#: (each read decodes the chunks the frame touches).
+ZARR_BLOCK_BYTES = 64 * 2**20
+
+#: Micrometres per unit of the OME-NGFF length units a microscope image is given in (and a few
+#: spellings writers use instead of the specification's names).
+_NGFF_UM = {
+    "angstrom": 1e-4, "picometer": 1e-6, "nanometer": 1e-3, "micrometer": 1.0,
+    "millimeter": 1e3, "centimeter": 1e4, "decimeter": 1e5, "meter": 1e6,
+    "um": 1.0, "µm": 1.0, "micron": 1.0, "nm": 1e-3, "mm": 1e3,
+}  # fmt: skip
+
+
+def is_zarr(path: str | Path) -> bool:
+    """Whether ``path`` is read as an OME-Zarr recording: a name ending in ``.zarr``
+    (``.ome.zarr``), or a folder holding Zarr metadata. Nothing is imported or opened."""
+    p = Path(path)
+    if p.suffix.lower() == ZARR_SUFFIX:
+        return True
+    return p.is_dir() and any((p / m).is_file() for m in _ZARR_MARKERS)
+
+
+@dataclass(frozen=True)
+class ZarrLayout:
+    """Where the frames of an OME-Zarr image lie in its full-resolution array.
+
+    ``axes``: the axis names of the array (a subset of t, c, z, y, x in that order, the last
+    two y, x); ``frame_axis``: the index of t (frames), or None for a single frame;
+    ``dataset``: the array's path in the group; ``pixel_size_um``: the x scale of the
+    array's coordinate transformations in um, None when no length unit is given.
+    """
+
+    dataset: str
+    axes: tuple[str, ...]
+    shape: tuple[int, ...]
+    frame_axis: int | None
+    pixel_size_um: float | None
+
+    @property
+    def n_frames(self) -> int:
+        return 1 if self.frame_axis is None else self.shape[self.frame_axis]
+
+    def selection(self, frames: int | slice) -> tuple:
+        """The array index of ``frames`` (a frame or a range of frames along t), the first
+        (only) entry of every other axis but y and x."""
+        sel: list = [0] * (len(self.axes) - 2) + [slice(None), slice(None)]
+        if self.frame_axis is not None:
+            sel[self.frame_axis] = frames
+        return tuple(sel)
+
+
+def _ngff_axes(path: Path, axes, ndim: int) -> tuple[list[str], list[dict]]:
+    """The axis names and descriptions of a multiscales entry (v0.3: names; v0.4, v0.5:
+    dicts with ``name``, ``type``, ``unit``; v0.1, v0.2: none, t c z y x implied)."""
+    if axes is None:
+        if ndim != 5:
+            raise InputError(
+                f"{path}: the multiscales metadata names no axes and the array is {ndim}-D; "
+                "write the axes (t, y, x) into the metadata (OME-NGFF 0.4 or later)"
+            )
+        axes = ["t", "c", "z", "y", "x"]
+    if not isinstance(axes, list) or len(axes) != ndim:
+        raise InputError(
+            f"{path}: the multiscales metadata lists {len(axes) if isinstance(axes, list) else 0}"
+            f" axes for a {ndim}-D array; the OME-Zarr metadata is inconsistent"
+        )
+    meta = [a if isinstance(a, dict) else {"name": a} for a in axes]
+    names = [str(a.get("name", "")).lower() for a in meta]
+    if len(set(names)) != len(names) or names[-2:] != ["y", "x"]:
+        raise InputError(
+            f"{path} has axes ({', '.join(names)}); lfmloc reads frames whose last two axes "
+            "are y, x (rows, columns): write the recording with axes t, y, x"
+        )
+    return names, meta
+
+
+def _ngff_pixel_size(dataset: dict, multiscale: dict, x_axis: dict, ndim: int) -> float | None:
+    """The pixel size (um) along x of the full-resolution array: the product of its
+    ``scale`` transformations and the multiscale's, in the x axis's unit (None when the
+    unit is not a length or is missing: a scale without a unit says nothing in um)."""
+    try:
+        factor = _NGFF_UM.get(str(x_axis.get("unit", "")).lower())
+        if factor is None:
+            return None
+        value = 1.0
+        found = False
+        for transforms in (dataset.get("coordinateTransformations"),
+                           multiscale.get("coordinateTransformations")):  # fmt: skip
+            for t in transforms or []:
+                if isinstance(t, dict) and t.get("type") == "scale" and "scale" in t:
+                    scale = t["scale"]
+                    if len(scale) == ndim:
+                        value *= float(scale[-1])
+                        found = True
+        if not found or not (np.isfinite(value) and value > 0):
+            return None
+        return value * factor
+    except (TypeError, ValueError, AttributeError):  # malformed metadata only loses the size
+        return None
+
+
+def _refuse_axis(path: Path, name: str, kind: str, n: int) -> InputError:
+    if name == "c" or kind == "channel":
+        return InputError(
+            f"{path} has {n} channels (axis {name}); lfmloc reads one camera channel: write "
+            f"the light-field channel alone (axis {name} of size 1, or no {name} axis)"
+        )
+    if name == "z":
+        return InputError(
+            f"{path} has {n} planes along z; a light-field recording is one camera image per "
+            "frame: give the raw camera frames (z of size 1, or no z axis), not a volume"
+        )
+    return InputError(
+        f"{path} has {n} entries along axis {name}; lfmloc reads frames (axis t) of one y, x "
+        f"image: write one entry of {name} (size 1) or put the frames along t"
+    )
+
+
+def open_ome_zarr(path: str | Path):
+    """Open the full-resolution array of an OME-Zarr (OME-NGFF) image lazily.
+
+    The first image of the multiscales metadata (``zarr.json`` for OME-NGFF 0.5 on Zarr v3,
+    ``.zattrs`` for 0.4 and earlier on Zarr v2; a bioformats2raw folder's image ``0``), its
+    first (full-resolution) dataset; the axes from the metadata: frames along t, every
+    other axis but y, x of size 1 (a channel or a z axis with more is refused, saying which).
+    No pixel is read.
+
+    Returns
+    -------
+    (zarr.Array, ZarrLayout)
+
+    Raises
+    ------
+    InputError
+        Without the ``zarr`` package (saying how to install it), for a folder that is not
+        OME-Zarr, for axes lfmloc cannot read as frames, or for frames larger than
+        :data:`MAX_FRAME_PX`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path} does not exist")
+    if not path.is_dir():
+        raise InputError(
+            f"{path} is not a folder; an OME-Zarr recording is a folder with zarr.json or "
+            ".zattrs inside (unzip a zipped store first)"
+        )
+    try:
+        import zarr
+    except ImportError:
+        raise InputError(
+            f"{path} is an OME-Zarr recording; reading it needs zarr: pip install 'lfmloc[zarr]'"
+        ) from None
+    no_ngff = InputError(
+        f"{path} has no OME-NGFF multiscales metadata; write the recording as OME-Zarr "
+        "(axes t, y, x) or as a TIFF stack"
+    )
+    try:
+        group = zarr.open_group(str(path), mode="r")
+        attrs = group.attrs.asdict()
+        ome = attrs.get("ome", attrs)
+        if "multiscales" not in ome and "bioformats2raw.layout" in ome and "0" in group:
+            group = group["0"]
+            attrs = group.attrs.asdict()
+            ome = attrs.get("ome", attrs)
+    except Exception as exc:  # a bare array, broken JSON, a foreign folder: zarr raises several
+        if (path / ".zarray").is_file() or "array" in str(exc).lower():
+            raise no_ngff from None
+        raise InputError(
+            f"{path} is not a readable Zarr group ({_short(exc)}); give an OME-Zarr image"
+        ) from None
+    multiscales = ome.get("multiscales") if isinstance(ome, dict) else None
+    if not (isinstance(multiscales, list) and multiscales and isinstance(multiscales[0], dict)):
+        raise no_ngff
+    m = multiscales[0]
+    datasets = m.get("datasets")
+    if not (isinstance(datasets, list) and datasets and isinstance(datasets[0], dict)
+            and "path" in datasets[0]):  # fmt: skip
+        raise InputError(f"{path}: the multiscales metadata lists no datasets; the image is "
+                         "incomplete")  # fmt: skip
+    dataset = str(datasets[0]["path"])
+    try:
+        arr = group[dataset]
+        shape = tuple(int(s) for s in arr.shape)
+    except Exception as exc:  # a missing or unreadable array
+        raise InputError(
+            f"{path}: its full-resolution array {dataset!r} cannot be opened ({_short(exc)})"
+        ) from None
+    if not isinstance(arr, zarr.Array):
+        raise InputError(f"{path}: {dataset!r} is a group, not the image's array")
+    if len(shape) < 2:
+        raise InputError(f"{path} has shape {shape}; expected frames (t, y, x)")
+    names, meta = _ngff_axes(path, m.get("axes"), len(shape))
+    frame_axis = None
+    for i, (name, a) in enumerate(zip(names[:-2], meta[:-2], strict=True)):
+        if name == "t" or a.get("type") == "time":
+            if frame_axis is not None:
+                raise InputError(f"{path} has two time axes ({names[frame_axis]}, {name}); "
+                                 "write the frames along one axis t")  # fmt: skip
+            frame_axis = i
+        elif shape[i] != 1:
+            raise _refuse_axis(path, name, str(a.get("type", "")), shape[i])
+    _check_size(path, shape)
+    pixel = _ngff_pixel_size(datasets[0], m, meta[-1], len(shape))
+    return arr, ZarrLayout(dataset, tuple(names), shape, frame_axis, pixel)
+
+
+def _zarr_info(path: Path, arr, layout: ZarrLayout) -> ImageInfo:
+    try:
+        dtype = np.dtype(arr.dtype)
+    except TypeError:  # a Zarr v3 data type numpy does not know (strings, structs)
+        raise InputError(f"{path} has pixels of type {arr.dtype}; expected integer or real "
+                         "pixels") from None  # fmt: skip
+    return ImageInfo(path, layout.n_frames, tuple(layout.shape[-2:]), dtype, layout.pixel_size_um)
+
+
 def image_info(path: str | Path) -> ImageInfo:
     """Frames, shape, dtype and pixel size of an image file (or a folder of single-frame
-    TIFFs) without reading the pixels."""
+    TIFFs, or an OME-Zarr image: :func:`open_ome_zarr`) without reading the pixels."""
     path = Path(path)
+    if is_zarr(path):
+        return _zarr_info(path, *open_ome_zarr(path))
     if path.is_dir():
         files = folder_frames(path)
         if not files:
@@ -281,7 +509,8 @@ def image_info(path: str | Path) -> ImageInfo:
 
 class FrameSource:
     """The frames of a recording, read one at a time: a TIFF stack (multi-page, ImageJ or
-    OME-TIFF), a folder of single-frame TIFFs (natural order of the names), or a ``.npy``.
+    OME-TIFF), a folder of single-frame TIFFs (natural order of the names), a ``.npy``, or
+    an OME-Zarr image (``.zarr`` / ``.ome.zarr`` folder: :func:`open_ome_zarr`).
 
     ``len(source)`` frames; ``source[i]`` reads frame ``i`` as float64 and
     raises :class:`InputError` for that frame alone when it cannot be
@@ -290,6 +519,14 @@ class FrameSource:
     frames (a stack's pages are indexed once, not once per frame) and only the
     frame asked for is read: memory is one frame, whatever the length of the
     recording. :meth:`close` (or ``with``) releases the file.
+
+    OME-Zarr: memory is one Zarr chunk. A chunk holding several frames (along t) is
+    decoded once and its frames served from it (up to :data:`ZARR_BLOCK_BYTES`; a
+    larger one is read a frame at a time); a chunk that cannot be decoded fails its
+    frames alone. A chunk missing from the store reads as the array's fill value, as
+    the Zarr specification defines (writers leave out chunks that are all fill value):
+    a frame without any chunk is uniform, which the pipelines refuse as blank for that
+    frame alone (:func:`lfmloc.localize.pipeline.check_frame`).
 
     >>> import numpy as np, tempfile, tifffile
     >>> path = tempfile.mktemp(suffix=".tif")
@@ -301,11 +538,20 @@ class FrameSource:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.info = image_info(self.path)
+        self._is_zarr = is_zarr(self.path)
+        self._zarr: tuple[Any, ZarrLayout] | None = None
+        self._block: tuple[int, np.ndarray] | None = None  # (first frame, decoded frames)
+        if self._is_zarr:
+            self._zarr = open_ome_zarr(self.path)
+            self.info = _zarr_info(self.path, *self._zarr)
+        else:
+            self.info = image_info(self.path)
         if self.info.n_frames == 0:
             raise InputError(f"{self.path} holds no frames")
         self._npy = self.path.suffix.lower() == ".npy" and not self.path.is_dir()
-        self._files = folder_frames(self.path) if self.path.is_dir() else None
+        self._files = (
+            folder_frames(self.path) if self.path.is_dir() and not self._is_zarr else None
+        )
         self._tif: tifffile.TiffFile | None = None
         self._pagewise = False
 
@@ -323,6 +569,7 @@ class FrameSource:
         if self._tif is not None:
             self._tif.close()
             self._tif = None
+        self._zarr = self._block = None
 
     def _open(self) -> tifffile.TiffFile:
         if self._tif is None:
@@ -347,6 +594,8 @@ class FrameSource:
             except Exception as e:  # a corrupt file can make tifffile raise almost anything
                 raise InputError(f"{where} cannot be decoded ({_short(e)})") from None
             return self._sized(_checked(arr, where), where)
+        if self._is_zarr:
+            return self._sized(_checked(self._zarr_frame(index, where), where), where)
         if self._npy:
             try:
                 arr = np.load(self.path, mmap_mode="r", allow_pickle=False)
@@ -372,6 +621,38 @@ class FrameSource:
                 f"{where} cannot be decoded ({_short(e)}); the file may be truncated"
             ) from None
         return self._sized(_checked(arr, where), where)
+
+    def _zarr_frame(self, index: int, where: str) -> np.ndarray:
+        """Frame ``index`` of the OME-Zarr array, from the decoded chunk row that holds it."""
+        if self._zarr is None:
+            self._zarr = open_ome_zarr(self.path)
+        arr, layout = self._zarr
+        if layout.frame_axis is None:
+            block_start, n_block = 0, 1
+        else:
+            try:
+                n_block = max(1, int(arr.chunks[layout.frame_axis]))
+            except Exception:  # a chunk grid without a regular chunk shape
+                n_block = 1
+            frame_bytes = layout.shape[-2] * layout.shape[-1] * self.info.dtype.itemsize
+            if n_block * frame_bytes > ZARR_BLOCK_BYTES:
+                n_block = 1
+            block_start = index - index % n_block
+        if self._block is None or self._block[0] != block_start:
+            self._block = None  # the previous chunk row goes before the next is decoded
+            stop = min(block_start + n_block, len(self))
+            try:
+                if layout.frame_axis is None:
+                    data = np.asarray(arr[layout.selection(0)])[None]
+                else:
+                    data = np.asarray(arr[layout.selection(slice(block_start, stop))])
+            except Exception as e:  # a corrupt chunk can make a codec raise almost anything
+                raise InputError(
+                    f"{where} cannot be decoded ({_short(e)}); a chunk of the Zarr store may "
+                    "be corrupt or truncated"
+                ) from None
+            self._block = (block_start, data)
+        return self._block[1][index - block_start]
 
     def _sized(self, arr: np.ndarray, where: str) -> np.ndarray:
         if arr.shape != tuple(self.info.shape):
@@ -409,7 +690,7 @@ class FrameSource:
 
 
 def iter_frames(path: str | Path) -> Iterator[np.ndarray]:
-    """Yield the frames of a TIFF stack (or ``.npy``) one at a time, as float64.
+    """Yield the frames of a TIFF stack (or ``.npy``, or OME-Zarr) one at a time, as float64.
 
     Raises :class:`InputError` for a missing or unreadable file, an empty
     stack, a colour image, or non-finite pixels (:class:`FrameSource` lets a

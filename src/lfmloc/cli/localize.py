@@ -26,7 +26,9 @@ def add(sub) -> None:
     p = c.subcommand(
         sub, "localize", "find the cells in a raw image (or every frame of a stack)", __doc__
     )
-    p.add_argument("raw", metavar="RAW.tif", help="a raw light-field frame or stack (TIFF, .npy)")
+    p.add_argument("raw", metavar="RAW.tif",
+                   help="a raw light-field frame or stack (TIFF, a folder of TIFFs, .npy, or an "
+                        "OME-Zarr folder: pip install 'lfmloc[zarr]')")  # fmt: skip
     p.add_argument("--white", default=None, help="white image to calibrate the grid from")
     p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
     c.add_optics(p)

@@ -1,7 +1,9 @@
-"""The napari reader: raw light-field TIFFs (with ``grid.json`` beside them) and cells tables.
+"""The napari reader: raw light-field TIFFs and OME-Zarr recordings (with ``grid.json`` beside
+them) and cells tables.
 
 :func:`get_reader` answers napari's question "can lfmloc open this path?":
-a function for a TIFF lfmloc can read (a frame or a stack), a ``cells.csv``
+a function for a TIFF lfmloc can read (a frame or a stack), an OME-Zarr folder
+lfmloc can read (``.zarr``, ``.ome.zarr``; read lazily), a ``cells.csv``
 or ``truth.csv`` (columns ``x_um, y_um, z_um``), a ``traces.csv`` (with its
 ``cells.csv`` beside it); ``None`` for anything else, so that napari asks another plugin.
 """
@@ -21,7 +23,7 @@ from ..errors import InputError
 from ._layers import LayerData, cells_layer, is_cells_table, lattice_layer, raw_layer
 from ._traces import is_traces_table, read_traces, traces_beside
 
-__all__ = ["get_reader", "read_tiff", "read_table"]
+__all__ = ["get_reader", "read_tiff", "read_zarr", "read_table"]
 
 TIFF_SUFFIXES = (".tif", ".tiff")
 
@@ -56,6 +58,12 @@ def get_reader(path: str | list[str]) -> Callable[[str], list[LayerData]] | None
 
 def _reader_of(path: str) -> Callable[[str], list[LayerData]] | None:
     p = Path(path)
+    if p.is_dir() and lio.is_zarr(p):
+        try:
+            lio.image_info(p)
+        except InputError:  # not OME-Zarr, axes lfmloc does not read, or no zarr package
+            return None
+        return read_zarr
     if not p.is_file():
         return None
     suffix = p.suffix.lower()
@@ -106,12 +114,32 @@ def read_tiff(path: str) -> list[LayerData]:
     data = data.reshape((-1,) + tuple(info.shape)) if data.ndim > 2 else data
     if data.ndim == 3 and data.shape[0] == 1:
         data = data[0]
-    layers = [raw_layer(data, f"{p.stem} (px)", str(p))]
+    return _with_lattice(raw_layer(data, f"{p.stem} (px)", str(p)), p, tuple(info.shape))
+
+
+def read_zarr(path: str) -> list[LayerData]:
+    """An OME-Zarr recording (:func:`lfmloc.io.open_ome_zarr`) as an Image layer of its
+    frames (px), read lazily (a dask array over the Zarr chunks: napari decodes the frames
+    it shows); with a ``grid.json`` beside it, the lattice too."""
+    import dask.array as da
+
+    p = Path(path)
+    arr, layout = lio.open_ome_zarr(p)
+    data = da.from_zarr(arr)[layout.selection(slice(None))]
+    if data.ndim == 3 and data.shape[0] == 1:
+        data = data[0]
+    name = p.name[: -len(".ome.zarr")] if p.name.lower().endswith(".ome.zarr") else p.stem
+    return _with_lattice(raw_layer(data, f"{name} (px)", str(p)), p, tuple(layout.shape[-2:]))
+
+
+def _with_lattice(raw: LayerData, p: Path, shape: tuple[int, int]) -> list[LayerData]:
+    """The raw layer, and the lattice of the ``grid.json`` beside ``p`` if it fits."""
+    layers = [raw]
     grid_path = p.parent / "grid.json"
     if grid_path.is_file():
-        grid = _fitting_grid(grid_path, tuple(info.shape))
+        grid = _fitting_grid(grid_path, shape)
         if grid is not None:
-            layers.append(lattice_layer(grid, tuple(info.shape), source=str(grid_path)))
+            layers.append(lattice_layer(grid, shape, source=str(grid_path)))
     return layers
 
 

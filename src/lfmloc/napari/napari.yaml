@@ -5,7 +5,7 @@ contributions:
   commands:
     - id: lfmloc.get_reader
       python_name: lfmloc.napari._reader:get_reader
-      title: Open light-field frames and lfmloc tables
+      title: Open light-field frames (TIFF, OME-Zarr) and lfmloc tables
     - id: lfmloc.make_sample
       python_name: lfmloc.napari._sample:make_sample
       title: A simulated light-field frame of three cells, with its truth
@@ -20,8 +20,8 @@ contributions:
       title: Traces of the selected cells
   readers:
     - command: lfmloc.get_reader
-      filename_patterns: ["*.tif", "*.tiff", "*.TIF", "*.TIFF", "*.csv"]
-      accepts_directories: false
+      filename_patterns: ["*.tif", "*.tiff", "*.TIF", "*.TIFF", "*.csv", "*.zarr"]
+      accepts_directories: true
   sample_data:
     - key: three_cells
       display_name: Light field, three cells (simulated)
