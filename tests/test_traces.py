@@ -1,5 +1,9 @@
 """lfmloc traces: cells found in a simulated recording, traces that follow the truth, bad frames
-recorded as NaN rows, outputs in the documented layout, refusals before work."""
+recorded as NaN rows, outputs in the documented layout (and NWB), an OME-Zarr recording,
+refusals before work."""
+
+import json
+import sys
 
 import numpy as np
 import pytest
@@ -127,6 +131,66 @@ def test_outputs_are_checked_before_work(recording, tmp_path, capsys):
     assert main(["traces", str(tmp_path / "missing.tif"), "--grid",
                  str(recording / "grid.json"), "--out", str(tmp_path / "g")]) == 2  # fmt: skip
     assert "does not exist" in one_line()
+
+
+def _as_ome_zarr(rec, path):
+    """raw.tif as an OME-Zarr image (NGFF 0.5, axes t, c, y, x; a frame per chunk)."""
+    zarr = pytest.importorskip("zarr")
+    with lio.FrameSource(rec / "raw.tif") as src:
+        group = zarr.open_group(str(path), mode="w", zarr_format=3)
+        arr = group.create_array("0", shape=(len(src), 1, *src.info.shape),
+                                 chunks=(1, 1, *src.info.shape), dtype=np.uint16)  # fmt: skip
+        for i in range(len(src)):
+            arr[i, 0] = src[i].astype(np.uint16)
+    group.attrs["ome"] = {"version": "0.5", "multiscales": [{
+        "axes": [{"name": "t", "type": "time"}, {"name": "c", "type": "channel"},
+                 {"name": "y", "type": "space"}, {"name": "x", "type": "space"}],
+        "datasets": [{"path": "0", "coordinateTransformations": [
+            {"type": "scale", "scale": [1.0, 1.0, 1.0, 1.0]}]}]}]}  # fmt: skip
+    return path
+
+
+def test_an_ome_zarr_recording_with_a_missing_chunk_and_its_nwb_file(recording, tmp_path):
+    pynwb = pytest.importorskip("pynwb")
+    path = _as_ome_zarr(recording, tmp_path / "raw.ome.zarr")
+    (path / "0" / "c" / str(BAD_BLANK) / "0" / "0" / "0").unlink()  # Zarr reads it as 0
+    out, nwb = tmp_path / "tr", tmp_path / "cells.nwb"
+    assert _traces(recording, out, path, "--nwb", str(nwb)) == 0
+    cells, nearest, dist = _match(recording, out)
+    assert np.all(dist < 2.0) and len(set(nearest)) == 4
+    side = lio.read_json(out / "traces.json")
+    [failed] = side["failed_frames"]
+    assert failed["frame"] == BAD_BLANK and "all zero" in failed["error"]
+    traces, dff = lio.read_table(out / "traces.csv"), lio.read_table(out / "dff.csv")
+    ids = cells["id"].astype(int)
+    with pynwb.NWBHDF5IO(str(nwb), "r") as io:
+        f = io.read()
+        table = f.processing["ophys"]["ImageSegmentation"]["cells"].to_dataframe()
+        series = f.processing["ophys"]["Fluorescence"]["traces"]
+        ratio = f.processing["ophys"]["DfOverF"]["dff"]
+        assert list(table.index) == list(ids)  # the ROIs are cells.csv's cells, same ids
+        for c in ("x_um", "y_um", "z_um", "z_sig_um", "brightness"):
+            assert np.allclose(table[c], cells[c], rtol=1e-5, atol=1e-4), c  # csv: 6 digits
+        for got, csv in ((series, traces), (ratio, dff)):
+            assert got.rate == 20.0 and got.data.shape == (N_FRAMES, len(ids))
+            want = np.column_stack([csv[f"cell_{i}"] for i in ids])
+            assert np.allclose(got.data[:], want, rtol=1e-5, atol=1e-6, equal_nan=True)
+        assert series.unit == "photons" and np.all(np.isnan(series.data[BAD_BLANK]))
+        assert json.loads(f.notes)["failed_frames"][0]["frame"] == BAD_BLANK
+        assert f.imaging_planes["light_field_volume"].optical_channel[0].emission_lambda == 520
+    assert pynwb.validate(path=str(nwb)) == []
+
+
+def test_nwb_output_is_checked_before_work(recording, tmp_path, capsys, monkeypatch):
+    nwb = tmp_path / "cells.nwb"
+    nwb.write_text("a user's file")
+    assert _traces(recording, tmp_path / "a", "raw.tif", "--nwb", str(nwb)) == 2
+    assert "cells.nwb exists" in capsys.readouterr().err and not (tmp_path / "a").exists()
+    monkeypatch.setitem(sys.modules, "pynwb", None)  # as without the nwb extra
+    assert _traces(recording, tmp_path / "b", "raw.tif", "--nwb", str(tmp_path / "n.nwb")) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install 'lfmloc[nwb]'" in err[0]
+    assert not (tmp_path / "b").exists() and nwb.read_text() == "a user's file"
 
 
 def test_demixing_solvers_agree_and_stay_non_negative():

@@ -80,6 +80,9 @@ def add(sub) -> None:
                    help="frames demixed and written together (memory: this many frames)")
     c.add_camera(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    p.add_argument("--nwb", metavar="FILE", default=None,
+                   help="also write the cells, traces and dF/F as a Neurodata Without Borders "
+                        "file (pip install 'lfmloc[nwb]'; layout: lfmloc.traces.nwb)")  # fmt: skip
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -114,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
     from ..localize.pipeline import check_frame
     from ..traces.demix import Demixer, crop_footprint
     from ..traces.dff import dff as dff_of
+    from ..traces.nwb import check_nwb_output, write_nwb
     from ..traces.summary import summarize, summary_frame
     t_start = time.perf_counter()
     scope = c.load_optics(args)
@@ -126,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
         raise LfmlocError(f"--out {out} is a file; give a directory for the outputs")
     names = {n: out / n for n in OUTPUTS}
     lio.check_outputs(names.values(), args.force)
+    nwb = check_nwb_output(args.nwb, args.force)
     if args.baseline_percentile > 100:
         raise LfmlocError(f"--baseline-percentile {args.baseline_percentile:g}: at most 100")
     frames, sized, grid, grid_source, camera, camera_source = c.open_data(
@@ -278,6 +283,10 @@ def run(args: argparse.Namespace) -> int:
     lio.write_json(names["traces.json"], {**sidecar, "timings": {
         k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()}},
         overwrite=True)  # fmt: skip
+    if nwb is not None:
+        write_nwb(nwb, cells, traces, d, args.frame_rate_hz, {
+            "session_description": f"lfmloc traces of {args.stack}", **sidecar},
+            overwrite=args.force)  # fmt: skip
     failed = len(sidecar["failed_frames"])
     rate = timings["demix_frames_per_s"]
     print(
@@ -288,4 +297,6 @@ def run(args: argparse.Namespace) -> int:
     )
     for k in OUTPUTS:
         print(f"wrote {names[k]}")
+    if nwb is not None:
+        print(f"wrote {nwb}")
     return 0

@@ -9,7 +9,9 @@ The flow (``lfmloc traces``), one module each:
 * :mod:`~lfmloc.traces.demix` - each cell's footprint from the forward model at
   its fitted position, a smooth background basis, and per frame the
   non-negative least-squares weights of all of them (the Gram matrix built once);
-* :mod:`~lfmloc.traces.dff` - ΔF/F against a running low percentile.
+* :mod:`~lfmloc.traces.dff` - ΔF/F against a running low percentile;
+* :mod:`~lfmloc.traces.nwb` - the cells, traces and ΔF/F as a Neurodata Without Borders
+  file (``--nwb``; the optional ``pynwb``, imported only there).
 
 >>> from lfmloc.traces import Demixer, dff     # doctest: +SKIP
 """

@@ -1,0 +1,284 @@
+"""The cells and their traces as a Neurodata Without Borders (NWB) file.
+
+:func:`write_nwb` writes what ``lfmloc traces`` finds into one NWB 2 file (HDF5, through
+``pynwb``; ``pip install 'lfmloc[nwb]'``), laid out as NWB readers expect optical
+physiology:
+
+* ``general/devices/light-field microscope``: a ``Device`` whose description is the
+  optics (objective magnification and NA, microlens pitch and focal length, camera pixel);
+* ``general/optophysiology/light_field_volume``: the ``ImagingPlane``, here the volume the
+  cells were localized in (x along the sensor's columns, y along its rows, z from the
+  native object plane, > 0 deeper: lfmloc's specimen frame, um), with an
+  ``OpticalChannel`` at the emission wavelength (nm) and the voxel grid of the cells'
+  masks (``origin_coords``, ``grid_spacing``, micrometers);
+* ``processing/ophys/ImageSegmentation/cells``: the ``PlaneSegmentation``, one row per
+  cell whose id is the id of ``cells.csv``; the positions and everything else of
+  ``cells.csv`` as columns (``x_um``, ``y_um``, ``z_um``, their standard errors
+  ``x_sig_um``..., ``brightness`` in photons per frame, ...), and, because NWB requires
+  a mask for each ROI, a ``voxel_mask``: the voxels of the grid whose centres lie within
+  the cell's radius of its fitted centre (weight 1; the positions themselves are the
+  columns, the mask only as fine as the grid);
+* ``processing/ophys/Fluorescence/traces``: a ``RoiResponseSeries`` of shape
+  (frames, cells), detected photons per frame (unit ``photons``), ``rate`` the frame
+  rate, starting at 0 s; a frame that could not be used is a row of NaN;
+* ``processing/ophys/DfOverF/dff``: the same for ΔF/F (unit ``n.a.``).
+
+The file is written beside its destination and moved into place when complete (an
+interrupted run leaves no partial file), and an existing file is refused unless
+``overwrite``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import uuid
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import __version__
+from ..errors import InputError
+from ..io import _default_mode, check_writable, json_safe
+
+__all__ = ["write_nwb", "check_nwb_output", "VOXEL_UM"]
+
+#: Spacing of the voxel grid of the cells' masks (um): fine enough to show a cell of radius
+#: 5 um as a ball of some 65 voxels, coarse enough to keep the masks small.
+VOXEL_UM = 2.0
+
+#: The columns of ``cells`` every cell must have (um).
+POSITION_COLUMNS = ("x_um", "y_um", "z_um")
+
+#: Descriptions of the columns ``lfmloc traces`` writes (others get a generic one).
+COLUMN_DOCS = {
+    "x_um": "fitted x of the cell's centre (um; along the sensor's columns, 0 on the axis)",
+    "y_um": "fitted y of the cell's centre (um; along the sensor's rows, 0 on the axis)",
+    "z_um": "fitted depth of the cell's centre (um; from the native object plane, > 0 deeper)",
+    "x_sig_um": "standard error of x_um (um)",
+    "y_sig_um": "standard error of y_um (um)",
+    "z_sig_um": "standard error of z_um (um)",
+    "brightness": "detected photons per frame of the cell in the summary image",
+    "brightness_sig": "standard error of brightness (photons per frame)",
+    "score": "the detection's response relative to the strongest",
+    "explained": "fraction of the summary image's signal the cell's model explains",
+    "model_radius_um": "radius of the cell's model (um); the voxel mask is the ball of it",
+    "on_sensor": "fraction of the cell's light that falls on the sensor",
+}
+
+
+def _pynwb():
+    try:
+        import pynwb
+    except ImportError:
+        raise InputError("writing NWB needs pynwb: pip install 'lfmloc[nwb]'") from None
+    return pynwb
+
+
+def check_nwb_output(path: str | Path | None, overwrite: bool) -> Path | None:
+    """Before any work: that pynwb is installed and ``path`` can be written (None: no NWB
+    output, nothing checked). One-line :class:`InputError` otherwise."""
+    if path is None:
+        return None
+    _pynwb()
+    return check_writable(path, overwrite)
+
+
+def _voxel_masks(
+    pos: np.ndarray, radius: np.ndarray, voxel_um: float
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The grid's origin (um, x y z) and each cell's voxels ``(x, y, z, weight)``: the
+    voxel centres within the cell's radius of its centre, at least the nearest voxel."""
+    origin = np.floor((pos - radius[:, None]).min(axis=0) / voxel_um) * voxel_um - voxel_um
+    masks = []
+    for p, r in zip(pos, radius, strict=True):
+        centre = (p - origin) / voxel_um
+        reach = int(np.ceil(r / voxel_um)) + 1
+        lo = np.maximum(np.floor(centre).astype(int) - reach, 0)
+        axes = [np.arange(lo[k], int(np.ceil(centre[k])) + reach + 1) for k in range(3)]
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        inside = grid[np.linalg.norm(grid - centre, axis=1) * voxel_um <= r]
+        if len(inside) == 0:
+            inside = np.rint(centre)[None].astype(int)
+        masks.append(np.column_stack([inside, np.ones(len(inside))]))
+    return origin, masks
+
+
+def _optics_text(optics: dict) -> str:
+    def g(key, fmt="{:g}"):
+        v = optics.get(key)
+        return fmt.format(v) if isinstance(v, int | float) else "?"
+
+    return (
+        f"light-field microscope: {g('magnification')}x / NA {g('numerical_aperture')} "
+        f"objective (medium n {g('medium_index')}), microlens array of pitch "
+        f"{g('lenslet_pitch_um')} um and focal length {g('lenslet_focal_length_um')} um, "
+        f"camera pixel {g('pixel_size_um')} um (relay {g('relay_magnification')}x)"
+    )
+
+
+def write_nwb(
+    path: str | Path,
+    cells: dict[str, np.ndarray],
+    traces: np.ndarray,
+    dff: np.ndarray,
+    frame_rate_hz: float,
+    metadata: dict[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+    voxel_um: float = VOXEL_UM,
+) -> Path:
+    """Write the cells, their traces and ΔF/F as an NWB file (layout: the module's doc).
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.nwb`` file; refused if it exists, unless ``overwrite``.
+    cells : dict of str to ndarray, each shape (n_cells,)
+        ``cells.csv``'s columns: ``x_um``, ``y_um``, ``z_um`` (um) required; ``id``
+        (integers, the ROIs' ids; default 0..n_cells-1), ``model_radius_um`` (um, the
+        masks' radius; default 5) and any other numeric column (written as a column).
+    traces : ndarray, shape (n_frames, n_cells)
+        Detected photons per frame (NaN for a frame that could not be used).
+    dff : ndarray, shape (n_frames, n_cells)
+        ΔF/F of the traces.
+    frame_rate_hz : float
+        Frames per second (the series' ``rate``; time 0 is the first frame).
+    metadata : dict, optional
+        ``session_description`` (default: "lfmloc traces"), ``identifier`` (default: a
+        new UUID), ``session_start_time`` (datetime or ISO 8601 text; default: now, in
+        the local time zone), ``optics`` (:meth:`lfmloc.optics.Microscope.to_dict`),
+        ``indicator``, ``location``, ``excitation_lambda_nm`` (default "unknown",
+        "unknown", NaN: lfmloc does not know them); every other key is kept, as JSON,
+        in the file's ``notes`` (``lfmloc traces`` puts its ``traces.json`` there).
+    overwrite : bool
+        Replace an existing file.
+    voxel_um : float
+        Spacing of the masks' voxel grid (um).
+
+    Returns
+    -------
+    Path
+    """
+    pynwb = _pynwb()
+    from hdmf.backends.hdf5.h5_utils import H5DataIO
+    from pynwb.ophys import DfOverF, Fluorescence, ImageSegmentation, OpticalChannel
+
+    path = check_writable(path, overwrite)
+    md = dict(metadata or {})
+    traces = np.asarray(traces, dtype=np.float64)
+    dff = np.asarray(dff, dtype=np.float64)
+    missing = [c for c in POSITION_COLUMNS if c not in cells]
+    if missing:
+        raise InputError(f"the cells lack column(s) {', '.join(missing)}; give x_um, y_um, z_um")
+    pos = np.column_stack([np.asarray(cells[c], dtype=float) for c in POSITION_COLUMNS])
+    n_cells = len(pos)
+    if n_cells == 0:
+        raise InputError("no cells to write; an NWB segmentation needs at least one")
+    if traces.ndim != 2 or traces.shape[1] != n_cells or dff.shape != traces.shape:
+        raise InputError(
+            f"traces {traces.shape} and dF/F {dff.shape} must both be (n_frames, {n_cells})"
+        )
+    if not np.all(np.isfinite(pos)):
+        raise InputError("a cell's position is not finite; the NWB masks need finite positions")
+    if not (np.isfinite(frame_rate_hz) and frame_rate_hz > 0):
+        raise InputError(f"frame rate {frame_rate_hz} Hz must be > 0")
+    ids = np.asarray(cells.get("id", np.arange(n_cells)))
+    if not np.all(ids == np.round(ids)) or len(set(ids.tolist())) != n_cells:
+        raise InputError("cell ids must be distinct integers")
+    radius = np.asarray(cells.get("model_radius_um", np.full(n_cells, 5.0)), dtype=float)
+
+    start = md.pop("session_start_time", None)
+    if isinstance(start, str):
+        start = datetime.fromisoformat(start)
+    if start is None:
+        start = datetime.now().astimezone()
+    optics = md.pop("optics", None) or {}
+    description = str(md.pop("session_description", "lfmloc traces"))
+    identifier = str(md.pop("identifier", None) or uuid.uuid4())
+    excitation_nm = float(md.pop("excitation_lambda_nm", float("nan")))
+    indicator = str(md.pop("indicator", "unknown"))
+    location = str(md.pop("location", "unknown"))
+    nwb = pynwb.NWBFile(
+        session_description=description,
+        identifier=identifier,
+        session_start_time=start,
+        source_script=f"lfmloc {__version__} (lfmloc traces)",
+        source_script_file_name="lfmloc",
+        notes=json.dumps(json_safe(md), allow_nan=False) if md else None,
+    )
+    device = nwb.create_device(name="light-field microscope", description=_optics_text(optics))
+    wavelength = optics.get("wavelength_um")
+    channel = OpticalChannel(
+        name="emission",
+        description="fluorescence through the objective and the microlens array",
+        emission_lambda=float(wavelength) * 1000.0 if wavelength else float("nan"),
+    )
+    origin, masks = _voxel_masks(pos, radius, voxel_um)
+    plane = nwb.create_imaging_plane(
+        name="light_field_volume",
+        optical_channel=channel,
+        description="the volume the light-field microscope images in one camera frame; the "
+                    "cells are localized in 3D in it",  # fmt: skip
+        device=device,
+        excitation_lambda=excitation_nm,
+        indicator=indicator,
+        location=location,
+        origin_coords=origin.astype(float),
+        origin_coords_unit="micrometers",
+        grid_spacing=np.full(3, float(voxel_um)),
+        grid_spacing_unit="micrometers",
+        reference_frame="lfmloc's specimen frame: x along the camera's columns and y along "
+                        "its rows, 0 on the optical axis; z from the native object plane, > 0 "
+                        "deeper (away from the objective); voxel (i, j, k) is centred at "
+                        "origin_coords + grid_spacing * (i, j, k)",  # fmt: skip
+    )
+    ophys = nwb.create_processing_module(
+        name="ophys", description="cells localized in 3D and their activity (lfmloc traces)"
+    )
+    segmentation = ImageSegmentation(name="ImageSegmentation")
+    ophys.add(segmentation)
+    table = segmentation.create_plane_segmentation(
+        name="cells",
+        description="one row per cell of lfmloc's cells.csv (same ids); the positions are the "
+                    "columns x_um, y_um, z_um, the voxel mask a ball of the cell's radius",
+        imaging_plane=plane,
+    )  # fmt: skip
+    extra = [k for k in cells if k != "id"]
+    for k in extra:
+        table.add_column(name=k, description=COLUMN_DOCS.get(k, f"{k} from lfmloc's cells.csv"))
+    for i in range(n_cells):
+        row = {k: float(np.asarray(cells[k], dtype=float)[i]) for k in extra}
+        table.add_roi(voxel_mask=[tuple(v) for v in masks[i]], id=int(ids[i]), **row)
+    rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
+    fluorescence = Fluorescence(name="Fluorescence")
+    ratio = DfOverF(name="DfOverF")
+    ophys.add(fluorescence)
+    ophys.add(ratio)
+    fluorescence.create_roi_response_series(
+        name="traces", data=H5DataIO(traces, compression="gzip"), rois=rois, unit="photons",
+        rate=float(frame_rate_hz), starting_time=0.0,
+        description="detected photons of each cell per frame: the non-negative least-squares "
+                    "weight of its forward-model footprint; NaN for a frame that could not "
+                    "be used")  # fmt: skip
+    rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
+    ratio.create_roi_response_series(
+        name="dff", data=H5DataIO(dff, compression="gzip"), rois=rois, unit="n.a.",
+        rate=float(frame_rate_hz), starting_time=0.0,
+        description="(F - F0) / F0 of the traces, F0 a running low percentile")  # fmt: skip
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.nwb")
+    os.close(fd)
+    try:
+        with pynwb.NWBHDF5IO(tmp, mode="w") as io:
+            io.write(nwb)
+        os.chmod(tmp, _default_mode())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
