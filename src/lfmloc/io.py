@@ -37,6 +37,7 @@ __all__ = [
     "check_writable",
     "check_outputs",
     "TableWriter",
+    "as_written",
 ]
 
 #: The largest frame lfmloc reads (pixels; :data:`lfmloc.optics.MAX_SENSOR_PX`). A file
@@ -385,20 +386,26 @@ class FrameSource:
         for i in range(len(self)):
             yield self[i]
 
-    def chunks(self, size: int) -> Iterator[tuple[range, list[np.ndarray | InputError]]]:
-        """The frames in consecutive blocks of ``size``: ``(indices, frames)`` where a frame
-        that cannot be read is its :class:`InputError` instead. Memory: one block.
+    def chunks(
+        self, size: int, *, start: int = 0, stop: int | None = None
+    ) -> Iterator[tuple[range, list[np.ndarray | InputError]]]:
+        """The frames ``start .. stop - 1`` (default all) in consecutive blocks of ``size``:
+        ``(indices, frames)`` where a frame that cannot be read is its :class:`InputError`
+        instead. Memory: one block.
 
         >>> import numpy as np, tempfile, tifffile
         >>> path = tempfile.mktemp(suffix=".tif")
         >>> tifffile.imwrite(path, np.ones((5, 6, 7), np.uint16))
         >>> [(list(r), len(b)) for r, b in FrameSource(path).chunks(2)]
         [([0, 1], 2), ([2, 3], 2), ([4], 1)]
+        >>> [list(r) for r, b in FrameSource(path).chunks(2, start=1, stop=4)]
+        [[1, 2], [3]]
         """
         if size < 1:
             raise InputError(f"chunk size {size} must be >= 1")
-        for start in range(0, len(self), size):
-            idx = range(start, min(start + size, len(self)))
+        stop = len(self) if stop is None else min(stop, len(self))
+        for first in range(start, stop, size):
+            idx = range(first, min(first + size, stop))
             block: list[np.ndarray | InputError] = []
             for i in idx:
                 try:
@@ -508,25 +515,46 @@ def write_stack(
 def write_table(
     path: str | Path, columns: dict[str, np.ndarray], *, overwrite: bool = False
 ) -> Path:
-    """Write equal-length columns as CSV with a header row."""
+    """Write equal-length columns as CSV with a header row, atomically (the rows go
+    straight into a temporary file beside ``path``, not through a copy of the text in
+    memory)."""
     path = check_writable(path, overwrite)
     names = list(columns)
     arrs = [np.asarray(columns[n]) for n in names]
     if len({len(a) for a in arrs}) > 1:
         raise InputError("table columns have different lengths")
-    import io as _io
-
-    buf = _io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(names)
-    for row in zip(*arrs, strict=True):
-        w.writerow(_fmt(row))
-    _atomic_write_bytes(path, buf.getvalue().encode())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", newline="") as fh:
+            w = csv.writer(fh, lineterminator="\n")
+            w.writerow(names)
+            for row in zip(*arrs, strict=True):
+                w.writerow(_fmt(row))
+        os.chmod(tmp, _default_mode())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
     return path
 
 
 def _fmt(row) -> list:
     return [f"{v:.6g}" if isinstance(v, float | np.floating) else v for v in row]
+
+
+def as_written(values: np.ndarray) -> np.ndarray:
+    """``values`` (floats) as a table written by :func:`write_table` or :class:`TableWriter`
+    holds them, read back: rounded to 6 significant digits, so that a result computed from
+    them is the same whether they come from memory or from the file.
+
+    >>> as_written(np.array([1.23456789, np.nan, 2e-7 / 3])).tolist()
+    [1.23457, nan, 6.66667e-08]
+    """
+    a = np.asarray(values, dtype=np.float64)
+    flat = [float(f"{v:.6g}") for v in a.ravel().tolist()]
+    return np.array(flat, dtype=np.float64).reshape(a.shape)
 
 
 def read_table(path: str | Path, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
@@ -618,15 +646,97 @@ class TableWriter:
     rows of the same columns.
     """
 
-    def __init__(self, path: str | Path, columns: list[str], *, overwrite: bool = False):
-        self.path = check_writable(path, overwrite)
+    def __init__(
+        self, path: str | Path, columns: list[str], *, overwrite: bool = False,
+        _append_rows: int | None = None,
+    ):  # fmt: skip
         self.columns = list(columns)
+        if _append_rows is not None:  # TableWriter.resume: the file holds that many rows
+            self.path = Path(path)
+            self._fh = open(self.path, "a", newline="")  # noqa: SIM115 - closed in close()
+            self._writer = csv.writer(self._fh, lineterminator="\n")
+            self.rows = _append_rows
+            return
+        self.path = check_writable(path, overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.path, "w", newline="")  # noqa: SIM115 - closed in close()
         self._writer = csv.writer(self._fh, lineterminator="\n")
         self._writer.writerow(self.columns)
         self._fh.flush()
         self.rows = 0
+
+    @classmethod
+    def resume(
+        cls, path: str | Path, columns: list[str], rows: int
+    ) -> tuple[TableWriter, np.ndarray]:
+        """Continue a table an interrupted run wrote: keep its first ``rows`` rows, drop
+        what follows them (rows written after the run last recorded its progress, or a
+        line cut short), and append after them.
+
+        Refuses (:class:`InputError`, the file unchanged) when the header is not
+        ``columns`` or fewer than ``rows`` complete numeric rows are there. Returns
+        the writer and the kept rows' values, shape ``(rows, len(columns))``.
+        Whatever follows the kept rows is dropped by writing the kept part to a
+        new file and moving it into place, so an interruption here loses nothing.
+
+        >>> import tempfile, pathlib
+        >>> p = pathlib.Path(tempfile.mkdtemp()) / "t.csv"
+        >>> with TableWriter(p, ["frame", "a"]) as t:
+        ...     t.append({"frame": np.arange(3), "a": np.array([0.5, 1.5, 2.5])})
+        >>> with open(p, "a") as fh:
+        ...     _ = fh.write("3,3.")        # a line cut short
+        >>> w, kept = TableWriter.resume(p, ["frame", "a"], 2)
+        >>> w.append({"frame": np.array([2]), "a": np.array([9.0])}); w.close()
+        >>> kept.tolist(), p.read_text().splitlines()[1:]
+        ([[0.0, 0.5], [1.0, 1.5]], ['0,0.5', '1,1.5', '2,9'])
+        """
+        path = Path(path)
+        columns = list(columns)
+        values = np.empty((rows, len(columns)))
+        end = None  # byte offset after the kept rows
+        try:
+            with open(path, "rb") as fh:
+                header = fh.readline()
+                got = [h.strip() for h in header.decode("utf-8", "replace").strip().split(",")]
+                if not header.endswith(b"\n") or got != columns:
+                    raise InputError(
+                        f"{path} has columns {', '.join(got[:4])}{', ...' if len(got) > 4 else ''}"
+                        f", not the {len(columns)} columns of this run"
+                    )
+                for i in range(rows):
+                    line = fh.readline()
+                    fields = line.decode("utf-8", "replace").strip().split(",")
+                    if not line.endswith(b"\n") or len(fields) != len(columns):
+                        raise InputError(f"{path} holds {i} complete rows, not the {rows} the "
+                                         "run recorded")  # fmt: skip
+                    try:
+                        values[i] = [float(v) for v in fields]
+                    except ValueError:
+                        raise InputError(f"{path} line {i + 2} is not numbers") from None
+                end = fh.tell()
+                more = fh.read(1) != b""
+        except OSError as exc:
+            raise InputError(f"cannot read {path} ({exc.strerror or exc})") from None
+        if more:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+            try:
+                with open(path, "rb") as src, os.fdopen(fd, "wb") as dst:
+                    left = end
+                    while left > 0:
+                        block = src.read(min(left, 1 << 20))
+                        if not block:
+                            break
+                        dst.write(block)
+                        left -= len(block)
+                    dst.flush()
+                    os.fsync(dst.fileno())
+                os.chmod(tmp, _default_mode())
+                os.replace(tmp, path)
+            except BaseException:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+                raise
+        return cls(path, columns, _append_rows=rows), values
 
     def append(self, columns: dict[str, np.ndarray]) -> None:
         arrs = [np.asarray(columns[c]) for c in self.columns]

@@ -294,10 +294,23 @@ class Demixer:
             Cells first (photons of each cell, in footprint order), then the
             background's weights.
         """
+        x, bounded = self.solve_counted(frames, solver, iterations=iterations, start=start)
+        if solver == "nnls":
+            self.last_nnls_frames = bounded
+        return x
+
+    def solve_counted(
+        self, frames: np.ndarray, solver: str = "nnls", *, iterations: int = 300,
+        start: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, int]:  # fmt: skip
+        """:meth:`solve`, and the number of frames that needed the exact bounded solver
+        (0 for ``"fista"``), without changing the demixer (safe from several threads).
+        """
         if solver not in SOLVERS:
             raise InputError(f"solver {solver!r} must be one of {', '.join(SOLVERS)}")
         b = self.rhs(frames) / self.scale[None, :]
         b[:, ~self.active] = 0.0
+        bounded = 0
         if solver == "nnls":
             lt = self._chol.T
             z = solve_triangular(self._chol, b.T, lower=True)  # L^-1 b, (n, m)
@@ -306,16 +319,15 @@ class Demixer:
             # multipliers), so the bounded solver runs only on the other frames
             xs = solve_triangular(lt, z, lower=False).T
             lower = self.lower * self.scale  # 0 or -inf: the scale does not change them
-            self.last_nnls_frames = 0
             for k in np.nonzero((xs < lower[None, :]).any(axis=1))[0]:
                 if self.nonnegative_background:
                     xs[k] = nnls(lt, z[:, k], maxiter=50 * self.n)[0]
                 else:
                     xs[k] = lsq_linear(lt, z[:, k], bounds=(lower, np.inf), method="bvls").x
-                self.last_nnls_frames += 1
+                bounded += 1
         else:
             xs = self._fista(b, iterations, None if start is None else start * self.scale)
-        return xs / self.scale[None, :]
+        return xs / self.scale[None, :], bounded
 
     def _fista(self, b: np.ndarray, iterations: int, start: np.ndarray | None) -> np.ndarray:
         gs = self._gs
