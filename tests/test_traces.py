@@ -1,5 +1,9 @@
 """lfmloc traces: cells found in a simulated recording, traces that follow the truth, bad frames
-recorded as NaN rows, outputs in the documented layout, refusals before work."""
+recorded as NaN rows, outputs in the documented layout, refusals before work; the same traces
+on a dask cluster and after --resume."""
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -7,10 +11,12 @@ import tifffile
 
 from lfmloc import io as lio
 from lfmloc.cli import main
+from lfmloc.traces.chunks import ChunkTraces, chunk_starts, in_order
 from lfmloc.traces.demix import Demixer, crop_footprint
 
 N_FRAMES = 50
 BAD_BLANK, BAD_SHAPE = 7, 31
+CHUNK = 8  # frames per chunk of the dask and --resume tests: 7 chunks, the last one short
 
 
 @pytest.fixture(scope="module")
@@ -54,9 +60,17 @@ def _match(rec, out):
     return cells, d.argmin(axis=1), d.min(axis=1)
 
 
-def test_cells_are_found_and_traces_follow_the_truth(recording, tmp_path):
-    out = tmp_path / "tr"
-    assert _traces(recording, out, "bad.tif") == 0
+@pytest.fixture(scope="module")
+def serial_bad(recording, tmp_path_factory):
+    """The one-process run on the stack with two bad frames, in chunks of CHUNK frames (the
+    reference of the dask and --resume tests)."""
+    out = tmp_path_factory.mktemp("serial") / "tr"
+    assert _traces(recording, out, "bad.tif", "--chunk-frames", str(CHUNK)) == 0
+    return out
+
+
+def test_cells_are_found_and_traces_follow_the_truth(recording, serial_bad):
+    out = serial_bad
     cells, nearest, dist = _match(recording, out)
     assert np.all(dist < 2.0)  # every simulated cell found, within 2 um in 3D
     assert len(set(nearest)) == 4
@@ -152,3 +166,165 @@ def test_demixing_solvers_agree_and_stay_non_negative():
         assert dm.last_nnls_frames >= 1  # the absent cells made the bounded solver run
     model = dm.model(x_nnls[0])
     assert model.shape == shape and abs(model.sum() - frames[0].sum()) < 0.05 * frames[0].sum()
+
+
+# ----------------------------------------------------------------------------- dask, --resume
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("lfmloc: error:"), err
+    return err[0]
+
+
+def _same_traces(a, b, rtol=1e-4):
+    """traces.csv of two runs: the same frames, NaN rows and values within rtol."""
+    ta, tb = lio.read_table(a / "traces.csv"), lio.read_table(b / "traces.csv")
+    assert list(ta) == list(tb)
+    assert np.array_equal(ta["frame"], np.arange(N_FRAMES))
+    assert np.array_equal(tb["frame"], np.arange(N_FRAMES))
+    for k in list(ta)[1:]:
+        assert np.all(np.isnan(ta[k][[BAD_BLANK, BAD_SHAPE]]))
+        np.testing.assert_allclose(tb[k], ta[k], rtol=rtol, atol=0, equal_nan=True)
+        assert np.isnan(tb[k]).sum() == 2
+
+
+def test_dask_local_cluster_gives_the_serial_traces(recording, serial_bad, tmp_path):
+    out = tmp_path / "dask"
+    assert _traces(recording, out, "bad.tif", "--chunk-frames", str(CHUNK),
+                   "--dask", "local:2") == 0  # fmt: skip
+    _same_traces(serial_bad, out)
+    for name in ("cells.csv", "dff.csv"):
+        assert (out / name).read_bytes() == (serial_bad / name).read_bytes(), name
+    side, ref = lio.read_json(out / "traces.json"), lio.read_json(serial_bad / "traces.json")
+    assert side["complete"] and side["frames_done"] == N_FRAMES
+    assert side["failed_frames"] == ref["failed_frames"]  # both bad frames, in frame order
+    assert side["dask"] == {"address": "local:2", "workers": 2} and ref["dask"] is None
+    assert side["nnls_active_set_frames"] == ref["nnls_active_set_frames"]
+
+
+def test_dask_scheduler_address_with_threaded_workers(recording, serial_bad, tmp_path):
+    """tcp://: a running scheduler, one worker of two threads (each thread its own open
+    recording); the same traces."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp",
+                      dashboard_address=None) as cluster:  # fmt: skip
+        out = tmp_path / "tcp"
+        assert cluster.scheduler_address.startswith("tcp://")
+        assert _traces(recording, out, "bad.tif", "--chunk-frames", "4",
+                       "--dask", cluster.scheduler_address) == 0  # fmt: skip
+    _same_traces(serial_bad, out)
+
+
+def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeypatch):
+    from lfmloc.cli import traces as traces_cli
+
+    out = tmp_path / "d"
+    for address, words in (("local:x", "local:N must be a whole number"),
+                           ("local:0", "local:N must be a whole number"),
+                           ("127.0.0.1:8786", "tcp://HOST:PORT")):  # fmt: skip
+        assert _traces(recording, out, "raw.tif", "--dask", address) == 2
+        assert words in _one_line(capsys)
+    monkeypatch.setattr(traces_cli, "CONNECT_TIMEOUT_S", 0.5)
+    assert _traces(recording, out, "raw.tif", "--dask", "tcp://127.0.0.1:9") == 2
+    assert "no dask scheduler answered" in _one_line(capsys)
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
+    assert _traces(recording, out, "raw.tif", "--dask", "local:2") == 2
+    assert "pip install 'lfmloc[dask]'" in _one_line(capsys)
+    assert not out.exists()  # every refusal before the localization wrote anything
+
+
+def test_the_core_imports_without_dask():
+    code = ("import sys; sys.modules['distributed'] = sys.modules['dask'] = None\n"
+            "import lfmloc.cli, lfmloc.traces, lfmloc.traces.chunks, lfmloc.cli.traces\n"
+            "from lfmloc.cli import build_parser\n"
+            "a = build_parser().parse_args(['traces', 's.tif', '--out', 'o', '--dask', 'local:2'\n"
+            "                               ])\n"
+            "assert a.dask == 'local:2'\n")  # fmt: skip
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+
+
+def test_chunks_finishing_in_any_order_are_written_in_frame_order():
+    rng = np.random.default_rng(1)
+    spans = chunk_starts(5, 47, 6)
+    assert spans[0] == (5, 11) and spans[-1] == (41, 47)
+    rs = [ChunkTraces(s, np.full((e - s, 2), float(s))) for s, e in spans]
+    order = rng.permutation(len(rs))
+    got = list(in_order([rs[k] for k in order], 5))
+    assert [r.start for r in got] == [s for s, _ in spans]
+    with pytest.raises(RuntimeError, match="never arrived"):
+        list(in_order(rs[:2] + rs[3:], 5))
+
+
+def test_a_task_reads_its_own_frames_and_says_when_it_cannot(recording, tmp_path):
+    from lfmloc.errors import InputError
+    from lfmloc.traces.chunks import read_chunk
+
+    block = read_chunk(recording / "bad.tif", 30, 33)
+    assert isinstance(block[1], InputError) and "200 x 256" in str(block[1])
+    with lio.FrameSource(recording / "bad.tif") as src:
+        assert np.array_equal(block[0], src[30]) and np.array_equal(block[2], src[32])
+    with pytest.raises(InputError, match="every dask worker must see the recording"):
+        read_chunk(tmp_path / "elsewhere.tif", 0, 4)
+    with pytest.raises(InputError, match="was the recording changed"):
+        read_chunk(recording / "bad.tif", 48, 52)
+
+
+def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, capsys,
+                                             monkeypatch):  # fmt: skip
+    import lfmloc.localize
+    import lfmloc.traces.chunks as tc
+
+    out = tmp_path / "tr"
+    args = ("bad.tif", "--chunk-frames", str(CHUNK))
+    real, calls = tc.demix_chunk, []
+
+    def interrupted(*a, **k):
+        calls.append(1)
+        if len(calls) > 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    with monkeypatch.context() as m:
+        m.setattr(tc, "demix_chunk", interrupted)
+        assert _traces(recording, out, *args) == 130
+    assert "--resume continues" in capsys.readouterr().err
+    side = lio.read_json(out / "traces.json")
+    assert not side["complete"] and side["frames_done"] == 2 * CHUNK
+    assert [f["frame"] for f in side["failed_frames"]] == [BAD_BLANK]
+    written = (out / "traces.csv").read_bytes()
+    assert written.count(b"\n") == 1 + 2 * CHUNK
+    # a crash while a row was being written leaves a line cut short
+    with open(out / "traces.csv", "ab") as fh:
+        fh.write(b"16,4113")
+    torn = (out / "traces.csv").read_bytes()
+
+    # refused, one line each, nothing changed
+    assert _traces(recording, out, *args, "--resume", "--solver", "fista") == 2
+    msg = _one_line(capsys)
+    assert "other settings" in msg and "solver" in msg
+    assert _traces(recording, out, "raw.tif", "--chunk-frames", str(CHUNK), "--resume") == 2
+    assert "was of" in _one_line(capsys)
+    assert _traces(recording, out, *args, "--resume", "--force") == 2
+    assert "give one of the two" in _one_line(capsys)
+    assert (out / "traces.csv").read_bytes() == torn
+
+    def no_localization(*a, **k):
+        raise AssertionError("--resume localized again")
+
+    with monkeypatch.context() as m:
+        m.setattr(lfmloc.localize, "localize", no_localization)
+        m.setattr(lfmloc.traces.summary, "summarize", no_localization)
+        assert _traces(recording, out, *args, "--resume") == 0
+    capsys.readouterr()
+    # the resumed run's outputs are those of the run that was never interrupted
+    for name in ("traces.csv", "dff.csv", "cells.csv"):
+        assert (out / name).read_bytes() == (serial_bad / name).read_bytes(), name
+    assert (out / "traces.csv").read_bytes().startswith(written)
+    side, ref = lio.read_json(out / "traces.json"), lio.read_json(serial_bad / "traces.json")
+    assert side["complete"] and side["resumed_at_frames"] == [2 * CHUNK]
+    assert side["failed_frames"] == ref["failed_frames"]
+    assert _traces(recording, out, *args, "--resume") == 2
+    assert "is complete" in _one_line(capsys)
+    assert _traces(recording, tmp_path / "empty", *args, "--resume") == 2
+    assert "nothing to resume" in _one_line(capsys)

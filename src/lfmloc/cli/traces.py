@@ -11,18 +11,34 @@
 3. ΔF/F against a running low percentile (:mod:`lfmloc.traces.dff`).
 
 Writes into DIR: ``cells.csv`` (``id``, positions, standard errors,
-brightness in photons per frame), ``traces.csv`` (``frame``, then
-``cell_<id>`` = detected photons; rows written as chunks of frames finish),
-``dff.csv`` (same layout), ``traces.json`` (settings, optics, grid, camera,
-versions, timings, failed frames) and ``traces.png``. A frame that cannot be
-read or used (unreadable, another size, blank, saturated) gets a NaN row and
-an entry in ``traces.json``; it does not stop the run.
+brightness in photons per frame), ``mean.tif`` (the recording's mean, photons
+per pixel per frame: the demixer's noise weights), ``traces.csv`` (``frame``,
+then ``cell_<id>`` = detected photons; rows written in frame order as chunks
+of frames finish), ``dff.csv`` (same layout), ``traces.json`` (settings,
+optics, grid, camera, versions, timings, failed frames, frames done) and
+``traces.png``. A frame that cannot be read or used (unreadable, another size,
+blank, saturated) gets a NaN row and an entry in ``traces.json``; it does not
+stop the run.
+
+``--dask local:N`` demixes the chunks on N worker processes of this machine,
+``--dask tcp://HOST:PORT`` on the workers of a running dask scheduler (a
+cluster's, e.g. dask-jobqueue's on SLURM): the demixer (footprints, background,
+Gram matrix) is sent once to every worker, each task reads its own frames from
+the recording's path and returns its chunk's traces. ``--resume`` continues an
+interrupted run in the same DIR (the same command): the rows written are kept,
+the positions and the mean come from cells.csv and mean.tif, and the
+demixing goes on from the first frame not written.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
+import logging
 import platform
+import re
+import sys
 import time
 from pathlib import Path
 
@@ -33,7 +49,14 @@ from .. import io as lio
 from ..errors import InputError, LfmlocError
 from . import _common as c
 
-OUTPUTS = ("cells.csv", "traces.csv", "dff.csv", "traces.json", "traces.png")
+OUTPUTS = ("cells.csv", "mean.tif", "traces.csv", "dff.csv", "traces.json", "traces.png")
+#: Settings in traces.json that follow from the data, not from the command line (not compared
+#: by ``--resume``).
+DERIVED_SETTINGS = ("summary_frames", "background_components")
+#: Seconds ``--dask tcp://...`` waits for the scheduler to answer.
+CONNECT_TIMEOUT_S = 10.0
+#: Cells per block of the dF/F (its temporaries are this many columns, not all of them).
+DFF_BLOCK_CELLS = 256
 
 
 def add(sub) -> None:
@@ -80,6 +103,14 @@ def add(sub) -> None:
                    help="frames demixed and written together (memory: this many frames)")
     c.add_camera(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    g = p.add_argument_group("runs")
+    g.add_argument("--dask", metavar="ADDRESS", default=None,
+                   help="demix the chunks with dask.distributed: local:N (N worker processes "
+                        "here, one thread each) or tcp://HOST:PORT (a running scheduler whose "
+                        "workers see STACK at the same path); pip install 'lfmloc[dask]'")
+    g.add_argument("--resume", action="store_true",
+                   help="continue an interrupted run in --out: the same command, the rows "
+                        "already written kept, no new localization")  # fmt: skip
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -108,38 +139,430 @@ def _versions() -> dict:
             "tifffile": tifffile.__version__, "python": platform.python_version()}  # fmt: skip
 
 
-def run(args: argparse.Namespace) -> int:
-    from ..forward.simulate import Scene, cell_footprints, white_image
-    from ..localize import localize, prepare
-    from ..localize.pipeline import check_frame
-    from ..traces.demix import Demixer, crop_footprint
+def run_settings(args: argparse.Namespace, settings) -> dict:
+    """The settings of a run as given on the command line (traces.json's ``settings``
+    without :data:`DERIVED_SETTINGS`): what ``--resume`` requires to be the same."""
+    return {
+        "localize": settings.to_dict(),
+        "summary": args.summary,
+        "background_spacing_lenslets": args.background_spacing_lenslets,
+        "solver": args.solver,
+        "nonnegative_background": args.nonnegative_background,
+        "frame_rate_hz": args.frame_rate_hz,
+        "baseline_window_s": args.baseline_window_s,
+        "baseline_percentile": args.baseline_percentile,
+        "chunk_frames": args.chunk_frames,
+    }
+
+
+# ----------------------------------------------------------------------------- dask
+def parse_dask(address: str) -> tuple[str, int | str]:
+    """``("local", N)`` for ``local:N`` or ``("scheduler", address)`` for ``tcp://HOST:PORT``
+    (or ``tls://``); a one-line :class:`LfmlocError` for anything else, or when
+    dask.distributed is not installed.
+
+    >>> parse_dask("local:4"), parse_dask("tcp://10.0.0.5:8786")[0]
+    (('local', 4), 'scheduler')
+    """
+    m = re.fullmatch(r"local:(.*)", address)
+    if m:
+        try:
+            n = int(m.group(1))
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise LfmlocError(f"--dask {address}: N of local:N must be a whole number of worker "
+                              "processes >= 1, e.g. local:4")  # fmt: skip
+        spec: tuple[str, int | str] = ("local", n)
+    elif re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):\d{1,5}", address):
+        spec = ("scheduler", address)
+    else:
+        raise LfmlocError(f"--dask {address!r}: give local:N (N worker processes on this "
+                          "machine) or tcp://HOST:PORT (a running dask scheduler)")  # fmt: skip
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise LfmlocError("--dask needs dask.distributed, which is not installed; "
+                          "pip install 'lfmloc[dask]'") from None  # fmt: skip
+    return spec
+
+
+def _connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
+    """A dask client (and, for ``local:N``, its cluster), closed by ``stack``."""
+    from distributed import Client, LocalCluster
+
+    kind, value = spec
+    if kind == "local":
+        try:
+            cluster = LocalCluster(n_workers=int(value), threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.ERROR)  # fmt: skip
+        except Exception as exc:
+            raise LfmlocError(f"--dask local:{value}: could not start the local dask workers "
+                              f"({lio._short(exc)})") from None  # fmt: skip
+        stack.callback(cluster.close)
+        client = Client(cluster)
+    else:
+        try:
+            client = Client(value, timeout=CONNECT_TIMEOUT_S)
+        except Exception as exc:  # distributed raises OSError, TimeoutError, ValueError ...
+            raise LfmlocError(
+                f"--dask {value}: no dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
+                f"({lio._short(exc)}); start one (dask scheduler, or a dask-jobqueue cluster) "
+                "and give its address"
+            ) from None
+    stack.callback(client.close)
+    return client
+
+
+def _warm_up(client) -> None:
+    """Each worker there now imports what the tasks need while this process localizes."""
+    from distributed import fire_and_forget
+
+    from ..traces.chunks import warm_up
+
+    for w in client.scheduler_info().get("workers", {}):
+        fire_and_forget(client.submit(warm_up, workers=[w], pure=False))
+
+
+def _workers(client) -> int:
+    return len(client.scheduler_info().get("workers", {}))
+
+
+def _dask_results(client, path: str, spans, demixer, camera, solver: str, log):
+    """Every chunk demixed by a task on the cluster, yielded as the tasks finish (any
+    order). The demixer goes to every worker once; each task reads its own frames."""
+    from distributed import as_completed
+
+    if _workers(client) == 0:
+        log("waiting for the first dask worker to join the scheduler")
+        client.wait_for_workers(1)
+    from ..traces import chunks as tc
+
+    dm = client.scatter(demixer, broadcast=True, hash=False)
+    futures = [client.submit(tc.demix_chunk_from_path, path, s, e, dm, camera, solver,
+                             pure=False) for s, e in spans]  # fmt: skip
+    span = {f.key: se for f, se in zip(futures, spans, strict=True)}
+    done = as_completed(futures)
+    del futures  # as_completed holds each future until it is yielded, then it is released
+    for fut in done:
+        try:
+            res = fut.result()
+        except LfmlocError:
+            raise
+        except Exception as exc:
+            if type(exc).__name__ != "KilledWorker":
+                raise
+            s, e = span[fut.key]
+            raise LfmlocError(
+                f"a dask worker died demixing frames {s}..{e - 1} ({lio._short(exc)}); the rows "
+                "written are kept: give the workers more memory (or fewer --chunk-frames) and "
+                "run the same command with --resume"
+            ) from None
+        fut.release()
+        yield res
+
+
+def _serial_results(frames: lio.FrameSource, first: int, size: int, demixer, camera, solver):
+    """Every chunk from frame ``first`` demixed here, in order."""
+    from ..traces import chunks as tc
+
+    for idx, block in frames.chunks(size, start=first):
+        yield tc.demix_chunk(block, idx.start, demixer, camera, solver)
+
+
+# ----------------------------------------------------------------------------- --resume
+def _plain(obj):
+    """``obj`` as traces.json holds it (JSON types; NaN as None)."""
+    return json.loads(lio.dumps(obj))
+
+
+def _differences(was, now, where: str = "") -> list[str]:
+    if isinstance(was, dict) and isinstance(now, dict):
+        out = []
+        for k in list(was) + [k for k in now if k not in was]:
+            out += _differences(was.get(k), now.get(k), f"{where}.{k}" if where else k)
+        return out
+    return [] if was == now else [f"{where} {json.dumps(was)} then, {json.dumps(now)} now"]
+
+
+def _previous_run(out: Path, names: dict[str, Path]) -> dict:
+    """The sidecar of the interrupted run in ``out``, or a one-line refusal."""
+    side = names["traces.json"]
+    if not side.exists():
+        raise LfmlocError(f"--resume: nothing to resume in {out} (no traces.json); run without "
+                          "--resume")  # fmt: skip
+    try:
+        prev = lio.read_json(side)
+    except InputError as exc:
+        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
+    if not isinstance(prev, dict) or prev.get("command") != "traces" or "settings" not in prev:
+        raise LfmlocError(f"--resume: {side} is not the sidecar of an lfmloc traces run; "
+                          "run without --resume")  # fmt: skip
+    if prev.get("complete"):
+        raise LfmlocError(f"--resume: the run in {out} is complete ({prev.get('frames')} "
+                          "frames); nothing to resume (--force runs it again)")  # fmt: skip
+    if "frames_done" not in prev:
+        raise LfmlocError(f"--resume: {side} does not record the frames done; run again with "
+                          "--force")  # fmt: skip
+    return prev
+
+
+def _check_same_run(prev: dict, args, n_frames: int, now_settings: dict, now_data: dict,
+                    side: Path) -> None:  # fmt: skip
+    was_path = prev.get("stack_path") or str(Path(prev.get("stack", "")).resolve())
+    if was_path != str(Path(args.stack).resolve()):
+        raise LfmlocError(f"--resume: the run in {side.parent} was of {prev.get('stack')}, not "
+                          f"{args.stack}; give the same recording or another --out")  # fmt: skip
+    if prev.get("frames") != n_frames:
+        raise LfmlocError(f"--resume: {args.stack} holds {n_frames} frames now, "
+                          f"{prev.get('frames')} when the run in {side.parent} started; the "
+                          "recording changed: run again with --force")  # fmt: skip
+    was = {"settings": {k: v for k, v in prev["settings"].items() if k not in DERIVED_SETTINGS},
+           **{k: prev.get(k) for k in ("grid", "optics", "camera")}}  # fmt: skip
+    diff = _differences(was, _plain({"settings": now_settings,
+                                     **{k: now_data[k] for k in ("grid", "optics", "camera")}}))
+    if diff:
+        more = f" (and {len(diff) - 2} more)" if len(diff) > 2 else ""
+        raise LfmlocError(f"--resume: the run in {side.parent} had other settings: "
+                          f"{'; '.join(diff[:2])}{more}; resume with the same command, or run "
+                          "again with --force")  # fmt: skip
+
+
+def _resumed_cells(names: dict[str, Path], n_cells: int, shape) -> tuple[dict, np.ndarray]:
+    need = ("id", "x_um", "y_um", "z_um", "model_radius_um")
+    try:
+        cells = lio.read_table(names["cells.csv"], required=need)
+        mean, _ = lio.read_image(names["mean.tif"])
+    except InputError as exc:
+        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
+    if len(cells["id"]) != n_cells or not np.array_equal(cells["id"], np.arange(n_cells)):
+        raise LfmlocError(f"--resume: {names['cells.csv']} does not hold the {n_cells} cells "
+                          "traces.json records; run again with --force")  # fmt: skip
+    if mean.shape != tuple(shape):
+        raise LfmlocError(f"--resume: {names['mean.tif']} is {mean.shape[0]} x {mean.shape[1]} "
+                          f"px, not the recording's {shape[0]} x {shape[1]}; run again with "
+                          "--force")  # fmt: skip
+    return cells, mean
+
+
+# ----------------------------------------------------------------------------- the command
+def _footprints(sized, grid, cells: dict, progress: bool) -> list:
+    """Each cell's cropped footprint at its position and radius as cells.csv holds them."""
+    from ..forward.simulate import Scene, cell_footprints
+    from ..traces.demix import crop_footprint
+
+    index = range(len(cells["x_um"]))
+    if progress:
+        from tqdm import tqdm
+
+        index = tqdm(index, desc="footprints", unit="cell")
+    out = []
+    for i in index:
+        one = Scene([cells["x_um"][i]], [cells["y_um"][i]], [cells["z_um"][i]],
+                    [cells["model_radius_um"][i]], [1.0])  # fmt: skip
+        out.append(crop_footprint(cell_footprints(sized, one, grid=grid)[0]))
+    return out
+
+
+def _dff_by_blocks(traces: np.ndarray, args) -> np.ndarray:
+    """dF/F of every column, :data:`DFF_BLOCK_CELLS` columns at a time (the baseline's
+    temporaries are a block, not the whole table; the result is the same, column by
+    column)."""
     from ..traces.dff import dff as dff_of
-    from ..traces.summary import summarize, summary_frame
+
+    d = np.empty_like(traces)
+    for j in range(0, traces.shape[1], DFF_BLOCK_CELLS):
+        d[:, j : j + DFF_BLOCK_CELLS] = dff_of(
+            traces[:, j : j + DFF_BLOCK_CELLS], args.frame_rate_hz,
+            window_s=args.baseline_window_s, percentile=args.baseline_percentile,
+        )  # fmt: skip
+    return d
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..forward.simulate import white_image
+    from ..traces.demix import Demixer
+
     t_start = time.perf_counter()
+    # ---- everything is checked before the work starts
+    if args.resume and args.force:
+        raise LfmlocError("--resume continues the run in --out and --force starts it again; "
+                          "give one of the two")  # fmt: skip
+    spec = parse_dask(args.dask) if args.dask is not None else None
     scope = c.load_optics(args)
     if args.radius_um is None:
         args.radius_um = 5.0
     settings = localize_settings(args)
-    # ---- everything is checked before the work starts
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise LfmlocError(f"--out {out} is a file; give a directory for the outputs")
     names = {n: out / n for n in OUTPUTS}
-    lio.check_outputs(names.values(), args.force)
+    prev = _previous_run(out, names) if args.resume else None
+    lio.check_outputs(names.values(), args.force or args.resume)
     if args.baseline_percentile > 100:
         raise LfmlocError(f"--baseline-percentile {args.baseline_percentile:g}: at most 100")
     frames, sized, grid, grid_source, camera, camera_source = c.open_data(
         args, args.stack, scope, settings)
     shape = tuple(frames.info.shape)
     n_frames = len(frames)
+    data = c.data_record(sized, grid, grid_source, camera, camera_source)
+    user_settings = run_settings(args, settings)
+    if prev is not None:
+        _check_same_run(prev, args, n_frames, user_settings, data, names["traces.json"])
     print(c.optics_line(args, scope))
     for line in c.camera_lines(camera, camera_source):
         print(line)
     print(f"recording: {args.stack}, {n_frames} frames of {shape[0]} x {shape[1]} px")
     progress = not args.quiet
-    timings: dict[str, float] = {}
+    log = (lambda *a: None) if args.quiet else print
+    with contextlib.ExitStack() as stack:
+        stack.callback(frames.close)
+        client = _connect(spec, stack) if spec is not None else None
+        if client is not None:
+            print(f"dask: {args.dask}, {_workers(client)} worker(s) now")
+            _warm_up(client)
+        if prev is None:
+            cells, mean, sidecar, timings = _localize_cells(
+                args, frames, sized, grid, camera, settings, names, data, user_settings,
+                progress)  # fmt: skip
+        else:
+            cells, mean = _resumed_cells(names, int(prev["cells"]), shape)
+            sidecar, timings = prev, {}
+            print(f"resuming {out} at frame {prev['frames_done']} of {n_frames} "
+                  f"({prev['cells']} cells from {names['cells.csv']})")  # fmt: skip
+        n_cells = len(cells["id"])
+        # ---- 2. footprints, background, the demixer
+        t = time.perf_counter()
+        footprints = cells.pop("_footprints", None)
+        if footprints is None:
+            footprints = _footprints(sized, grid, cells, progress)
+        white = white_image(sized, grid, None, sensor_shape_px=shape, vignetting=0.0)
+        weights = 1.0 / (np.clip(mean, 0.0, None) + max(camera.read_variance_photons, 1.0))
+        spacing_px = args.background_spacing_lenslets * float(np.mean(grid.pitch_px))
+        demixer = Demixer(footprints, white, weights, spacing_px,
+                          nonnegative_background=args.nonnegative_background)  # fmt: skip
+        timings["footprints_s"] = timings.get("footprints_s", 0.0) + time.perf_counter() - t
+        if prev is None:
+            cells["on_sensor"] = np.array([f.photons for f in footprints])
+            lio.write_table(names["cells.csv"], cells, overwrite=args.force)
+            sidecar["settings"]["background_components"] = demixer.n_background
+            lio.write_json(names["traces.json"], sidecar, overwrite=args.force)
 
-    # ---- 1. the summary image and the cells' positions
+        # ---- the traces, written in frame order as chunks finish
+        cols = ["frame"] + [f"cell_{i}" for i in range(n_cells)]
+        traces = np.full((n_frames, n_cells), np.nan)
+        first = int(sidecar["frames_done"])
+        if prev is not None and (first > 0 or names["traces.csv"].exists()):
+            try:
+                table, kept = lio.TableWriter.resume(names["traces.csv"], cols, first)
+            except InputError as exc:
+                raise LfmlocError(f"--resume: {exc}; run again with --force") from None
+            if not np.array_equal(kept[:, 0], np.arange(first)):
+                table.close()
+                raise LfmlocError(f"--resume: {names['traces.csv']} does not hold frames "
+                                  f"0..{first - 1} in order; run again with --force")  # fmt: skip
+            traces[:first] = kept[:, 1:]
+            sidecar["failed_frames"] = [f for f in sidecar["failed_frames"]
+                                        if f["frame"] < first]  # fmt: skip
+            sidecar.setdefault("resumed_at_frames", []).append(first)
+        else:
+            table = lio.TableWriter(names["traces.csv"], cols, overwrite=True)
+        stack.enter_context(table)
+        from ..traces import chunks as tc
+
+        spans = tc.chunk_starts(first, n_frames, args.chunk_frames)
+        sidecar["dask"] = None if client is None else {"address": args.dask,
+                                                       "workers": _workers(client)}
+        sidecar["stack_path"] = str(Path(args.stack).resolve())
+        t = time.perf_counter()
+        if client is None:
+            results = _serial_results(frames, first, args.chunk_frames, demixer, camera,
+                                      args.solver)  # fmt: skip
+        else:
+            results = _dask_results(client, str(Path(args.stack).resolve()), spans, demixer,
+                                    camera, args.solver, log)  # fmt: skip
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=len(spans), desc="traces", unit="chunk")
+        t_solve = 0.0
+        sidecar["nnls_active_set_frames"] = sidecar.get("nnls_active_set_frames") or 0
+        try:
+            for r in tc.in_order(results, first):
+                for f in r.failed:
+                    c.warn(f"frame {f['frame']}: {f['error']}; its row is NaN")
+                traces[r.start : r.stop] = lio.as_written(r.traces)
+                rows = {"frame": np.arange(r.start, r.stop)}
+                rows.update({f"cell_{i}": traces[r.start : r.stop, i] for i in range(n_cells)})
+                table.append(rows)
+                sidecar["failed_frames"] += r.failed
+                sidecar["nnls_active_set_frames"] += r.bounded_frames
+                sidecar["frames_done"] = r.stop
+                lio.write_json(names["traces.json"], sidecar, overwrite=True)
+                t_solve += r.solve_s
+                if bar is not None:
+                    bar.update()
+            timings["traces_s"] = time.perf_counter() - t  # not the cluster's closing
+        except KeyboardInterrupt:
+            print(f"lfmloc: {sidecar['frames_done']} frames are written in "
+                  f"{names['traces.csv']}; the same command with --resume continues",
+                  file=sys.stderr)  # fmt: skip
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+    timings["demix_s"] = t_solve
+    new = n_frames - first
+    done = new - sum(1 for f in sidecar["failed_frames"] if f["frame"] >= first)
+    timings["demix_frames_per_s"] = done / t_solve if t_solve > 0 else None
+    timings["traces_frames_per_s"] = new / timings["traces_s"] if timings["traces_s"] > 0 else None
+    if args.solver != "nnls":
+        sidecar["nnls_active_set_frames"] = None
+
+    # ---- 3. dF/F, the figure, the sidecar
+    d = _dff_by_blocks(traces, args)
+    dcols = {"frame": np.arange(n_frames), **{f"cell_{i}": d[:, i] for i in range(n_cells)}}
+    lio.write_table(names["dff.csv"], dcols, overwrite=True)
+    from ..figures import traces_figure
+
+    half_x = shape[1] * sized.pixel_size_specimen_um / 2
+    half_y = shape[0] * sized.pixel_size_specimen_um / 2
+    traces_figure(cells, traces, d, args.frame_rate_hz, names["traces.png"],
+                  summary=mean, extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
+    timings["total_s"] = time.perf_counter() - t_start
+    sidecar.update(complete=True)
+    lio.write_json(names["traces.json"], {**sidecar, "timings": {
+        k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()}},
+        overwrite=True)  # fmt: skip
+    failed = len(sidecar["failed_frames"])
+    rate = timings["demix_frames_per_s"]
+    where = ""
+    if client is not None:
+        where = (f" per worker, {timings['traces_frames_per_s']:.0f} frames/s on "
+                 f"{sidecar['dask']['workers']} dask worker(s)")  # fmt: skip
+    print(
+        f"traces of {n_cells} cells over {n_frames} frames"
+        + (f" ({failed} failed, NaN rows, listed in traces.json)" if failed else "")
+        + (f", resumed at frame {first}" if prev is not None else "")
+        + f" in {timings['total_s']:.1f} s"
+        + (f" (demixing {rate:.0f} frames/s{where})" if rate else "")
+    )
+    for k in OUTPUTS:
+        print(f"wrote {names[k]}")
+    return 0
+
+
+def _localize_cells(args, frames, sized, grid, camera, settings, names, data, user_settings,
+                    progress):  # fmt: skip
+    """Steps 1 and 2 of a new run: the summary, the cells' positions, their footprints;
+    writes mean.tif and a first traces.json (``complete: false``). Returns ``(cells,
+    mean, sidecar, timings)``; ``cells["_footprints"]`` holds the footprints, rendered at
+    the positions as cells.csv will hold them (so that ``--resume`` renders the same)."""
+    from ..localize import localize, prepare
+    from ..traces.summary import summarize, summary_frame
+
+    timings: dict[str, float] = {}
     t = time.perf_counter()
     summ = summarize(frames, camera, progress=progress)
     timings["summary_s"] = time.perf_counter() - t
@@ -162,130 +585,41 @@ def run(args: argparse.Namespace) -> int:
     n = summ.n_frames
     print(f"{n_cells} cells in the {args.summary} image of {n} frames "
           f"({timings['localize_s']:.1f} s)")  # fmt: skip
-
-    # ---- 2. footprints, background, the demixer
-    t = time.perf_counter()
     radius = loc.model_radius_um if loc.model_radius_um is not None else np.full(
         n_cells, settings.radius_um)  # fmt: skip
-    footprints = []
-    index = range(n_cells)
-    if progress:
-        from tqdm import tqdm
-
-        index = tqdm(index, desc="footprints", unit="cell")
-    for i in index:
-        one = Scene([loc.x_um[i]], [loc.y_um[i]], [loc.z_um[i]], [radius[i]], [1.0])
-        footprints.append(crop_footprint(cell_footprints(sized, one, grid=grid)[0]))
-    white = white_image(sized, grid, None, sensor_shape_px=shape, vignetting=0.0)
-    weights = 1.0 / (np.clip(summ.mean, 0.0, None) + max(camera.read_variance_photons, 1.0))
-    spacing_px = args.background_spacing_lenslets * float(np.mean(grid.pitch_px))
-    demixer = Demixer(footprints, white, weights, spacing_px,
-                      nonnegative_background=args.nonnegative_background)  # fmt: skip
-    timings["footprints_s"] = time.perf_counter() - t
-
-    # ---- outputs: cells.csv now, traces.csv as chunks finish
-    ids = np.arange(n_cells)
     cells = {
-        "id": ids, "x_um": loc.x_um, "y_um": loc.y_um, "z_um": loc.z_um,
+        "id": np.arange(n_cells), "x_um": loc.x_um, "y_um": loc.y_um, "z_um": loc.z_um,
         "x_sig_um": loc.x_sig_um, "y_sig_um": loc.y_sig_um, "z_sig_um": loc.z_sig_um,
         "brightness": loc.brightness / n, "brightness_sig": loc.brightness_sig / n,
         "score": loc.score, "explained": loc.explained, "model_radius_um": radius,
-        "on_sensor": np.array([f.photons for f in footprints]),
     }  # fmt: skip
+    # the footprints are rendered where cells.csv says the cells are (6 digits, 1e-4 um at
+    # 100 um, far below the fit's errors): a resumed run renders the very same ones
+    cells = {k: (lio.as_written(v) if np.issubdtype(np.asarray(v).dtype, np.floating) else v)
+             for k, v in cells.items()}  # fmt: skip
+    # the mean is kept as float32 (mean.tif), and the weights are made from that in every
+    # run, so that a resumed one weighs the pixels exactly as the interrupted one did
+    mean = summ.mean.astype(np.float32).astype(np.float64)
+    out = names["cells.csv"].parent
     out.mkdir(parents=True, exist_ok=True)
-    lio.write_table(names["cells.csv"], cells, overwrite=args.force)
+    lio.write_tiff(names["mean.tif"], mean.astype(np.float32), overwrite=args.force)
     sidecar = {
         "lfmloc_version": __version__,
         "versions": _versions(),
         "command": "traces",
         "stack": str(args.stack),
-        "frames": n_frames,
+        "stack_path": str(Path(args.stack).resolve()),
+        "frames": len(frames),
         "complete": False,
         "frames_done": 0,
         "failed_frames": [],
-        **c.data_record(sized, grid, grid_source, camera, camera_source),
-        "settings": {
-            "localize": settings.to_dict(),
-            "summary": args.summary,
-            "summary_frames": n,
-            "background_spacing_lenslets": args.background_spacing_lenslets,
-            "background_components": demixer.n_background,
-            "solver": args.solver,
-            "nonnegative_background": args.nonnegative_background,
-            "frame_rate_hz": args.frame_rate_hz,
-            "baseline_window_s": args.baseline_window_s,
-            "baseline_percentile": args.baseline_percentile,
-            "chunk_frames": args.chunk_frames,
-        },
+        **data,
+        "settings": {**user_settings, "summary_frames": n, "background_components": None},
         "dictionary": models.summary(),
         "summary_correlation": loc.correlation,
         "cells": n_cells,
     }
-    lio.write_json(names["traces.json"], sidecar, overwrite=args.force)
-    cols = ["frame"] + [f"cell_{i}" for i in ids]
-    traces = np.full((n_frames, n_cells), np.nan)
     t = time.perf_counter()
-    chunks = frames.chunks(args.chunk_frames)
-    if progress:
-        from tqdm import tqdm
-
-        chunks = tqdm(chunks, total=-(-n_frames // args.chunk_frames), desc="traces",
-                      unit="chunk")  # fmt: skip
-    t_solve = 0.0
-    active_set = 0  # frames whose unconstrained solution broke a bound
-    with lio.TableWriter(names["traces.csv"], cols, overwrite=True) as table:
-        for idx, block in chunks:
-            good, photons = [], []
-            for f, raw in zip(idx, block, strict=True):
-                try:
-                    if isinstance(raw, InputError):
-                        raise raw
-                    photons.append(check_frame(raw, camera))
-                    good.append(f)
-                except InputError as exc:
-                    sidecar["failed_frames"].append({"frame": f, "error": str(exc)})
-                    c.warn(f"frame {f}: {exc}; its row is NaN")
-            if good:
-                ts = time.perf_counter()
-                x = demixer.solve(np.stack(photons), args.solver)
-                t_solve += time.perf_counter() - ts
-                active_set += getattr(demixer, "last_nnls_frames", 0)
-                traces[good] = x[:, :n_cells]
-            rows = {"frame": np.array(list(idx))}
-            rows.update({f"cell_{i}": traces[list(idx), i] for i in ids})
-            table.append(rows)
-            sidecar["frames_done"] = idx[-1] + 1
-            lio.write_json(names["traces.json"], sidecar, overwrite=True)
-    timings["traces_s"] = time.perf_counter() - t
-    timings["demix_s"] = t_solve
-    done = n_frames - len(sidecar["failed_frames"])
-    timings["demix_frames_per_s"] = done / t_solve if t_solve > 0 else None
-    sidecar["nnls_active_set_frames"] = active_set if args.solver == "nnls" else None
-
-    # ---- 3. dF/F, the figure, the sidecar
-    d = dff_of(traces, args.frame_rate_hz, window_s=args.baseline_window_s,
-               percentile=args.baseline_percentile)  # fmt: skip
-    dcols = {"frame": np.arange(n_frames), **{f"cell_{i}": d[:, i] for i in ids}}
-    lio.write_table(names["dff.csv"], dcols, overwrite=True)
-    from ..figures import traces_figure
-
-    half_x = shape[1] * sized.pixel_size_specimen_um / 2
-    half_y = shape[0] * sized.pixel_size_specimen_um / 2
-    traces_figure(cells, traces, d, args.frame_rate_hz, names["traces.png"],
-                  summary=summ.mean, extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
-    timings["total_s"] = time.perf_counter() - t_start
-    sidecar.update(complete=True, timings=timings)
-    lio.write_json(names["traces.json"], {**sidecar, "timings": {
-        k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()}},
-        overwrite=True)  # fmt: skip
-    failed = len(sidecar["failed_frames"])
-    rate = timings["demix_frames_per_s"]
-    print(
-        f"traces of {n_cells} cells over {n_frames} frames"
-        + (f" ({failed} failed, NaN rows, listed in traces.json)" if failed else "")
-        + f" in {timings['total_s']:.1f} s"
-        + (f" (demixing {rate:.0f} frames/s)" if rate else "")
-    )
-    for k in OUTPUTS:
-        print(f"wrote {names[k]}")
-    return 0
+    cells["_footprints"] = _footprints(sized, grid, cells, progress)
+    timings["footprints_s"] = time.perf_counter() - t
+    return cells, mean, sidecar, timings
