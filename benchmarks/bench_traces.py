@@ -15,6 +15,15 @@ recording lengths to show it does not grow with the number of frames. For
 comparison a few frames are localized one by one with ``lfmloc.localize``
 (the models built beforehand), whose brightness would be the per-frame
 localize trace.
+
+With dask.distributed installed (``pip install 'lfmloc[dask]'``) the recording
+is also written to a temporary TIFF and demixed from the file, as ``lfmloc
+traces`` does: in this process, and on a ``LocalCluster`` of ``--dask N``
+worker processes (one thread each; the demixer scattered once to every worker,
+each task reading its own chunk, :func:`lfmloc.traces.chunks.demix_chunk_from_path`).
+These two rows count the reading and checking of the frames too, so they are
+comparable with each other, not with the in-memory rows; the cluster's start
+is not counted (it is printed).
 """
 
 from __future__ import annotations
@@ -54,6 +63,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=64, help="frames demixed together")
     ap.add_argument("--localize-frames", type=int, default=3)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--dask", type=int, default=2,
+                    help="worker processes of the dask rows (0: no dask rows)")  # fmt: skip
     a = ap.parse_args()
 
     scope = Microscope.preset("song2020")
@@ -115,6 +126,9 @@ def main() -> None:
                      f"{1e3 * spent / a.frames:.2f}", f"{peaks[0]:.0f} / {peaks[1]:.0f}",
                      f"{np.median(r):.3f} (min {np.min(r):.3f})"])  # fmt: skip
 
+    if a.dask > 0:
+        rows += _from_file(a, dm, cam, frame, truth)
+
     settings = lz.Settings(depth_min_um=-20.0, depth_max_um=20.0)
     models = lz.prepare(sized, settings)
     times = []
@@ -132,6 +146,58 @@ def main() -> None:
                        f"peak MB ({a.frames // 2} / {2 * a.frames} frames)",
                        "trace correlation with truth (median)"])  # fmt: skip
     print(f"demixing is {med * float(rows[0][1]):.0f}x cheaper per frame than localize (nnls)")
+
+
+def _from_file(a, dm, cam, frame, truth) -> list[list[str]]:
+    """Rows "from file, serial" and "from file, dask local:N": the recording as a TIFF,
+    demixed chunk by chunk by the function ``lfmloc traces`` uses in both cases."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        print("(no dask rows: pip install 'lfmloc[dask]')")
+        return []
+    import tempfile
+
+    from lfmloc import io as lio
+    from lfmloc.traces.chunks import chunk_starts, demix_chunk_from_path, in_order
+
+    def corr(out):
+        r = [np.corrcoef(out[:, i], truth[:, i])[0, 1] for i in range(a.cells)
+             if truth[:, i].std() > 0]  # fmt: skip
+        return f"{np.median(r):.3f} (min {np.min(r):.3f})"
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "raw.tif")
+        shape = dm.shape
+        lio.write_stack(path, (frame(f) for f in range(a.frames)), a.frames, shape, np.uint16)
+        spans = chunk_starts(0, a.frames, a.chunk)
+        t0 = time.perf_counter()
+        res = [demix_chunk_from_path(path, s, e, dm, cam, "nnls") for s, e in spans]
+        spent = time.perf_counter() - t0
+        serial = np.concatenate([r.traces for r in res])
+        rows.append(["from file, serial (nnls)", f"{a.frames / spent:.0f}",
+                     f"{1e3 * spent / a.frames:.2f}", "-", corr(serial)])  # fmt: skip
+        t0 = time.perf_counter()
+        cluster = LocalCluster(n_workers=a.dask, threads_per_worker=1, processes=True,
+                               dashboard_address=None)  # fmt: skip
+        with cluster, Client(cluster) as client:
+            started = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            dmf = client.scatter(dm, broadcast=True, hash=False)
+            futs = [client.submit(demix_chunk_from_path, path, s, e, dmf, cam, "nnls",
+                                  pure=False) for s, e in spans]  # fmt: skip
+            from distributed import as_completed
+
+            got = list(in_order((f.result() for f in as_completed(futs)), 0))
+            spent = time.perf_counter() - t0
+        out = np.concatenate([r.traces for r in got])
+        same = np.allclose(out, serial, rtol=1e-12, atol=0, equal_nan=True)
+        rows.append([f"from file, dask local:{a.dask} (nnls)", f"{a.frames / spent:.0f}",
+                     f"{1e3 * spent / a.frames:.2f}", "-", corr(out)])  # fmt: skip
+        print(f"dask local:{a.dask}: cluster started in {started:.1f} s; traces "
+              f"{'identical to' if same else 'DIFFERENT from'} the serial ones")  # fmt: skip
+    return rows
 
 
 if __name__ == "__main__":
