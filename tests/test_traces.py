@@ -188,6 +188,7 @@ def _same_traces(a, b, rtol=1e-4):
 
 
 def test_dask_local_cluster_gives_the_serial_traces(recording, serial_bad, tmp_path):
+    pytest.importorskip("distributed")  # in the dev extra, so CI runs this
     out = tmp_path / "dask"
     assert _traces(recording, out, "bad.tif", "--chunk-frames", str(CHUNK),
                    "--dask", "local:2") == 0  # fmt: skip
@@ -204,7 +205,7 @@ def test_dask_local_cluster_gives_the_serial_traces(recording, serial_bad, tmp_p
 def test_dask_scheduler_address_with_threaded_workers(recording, serial_bad, tmp_path):
     """tcp://: a running scheduler, one worker of two threads (each thread its own open
     recording); the same traces."""
-    from distributed import LocalCluster
+    LocalCluster = pytest.importorskip("distributed").LocalCluster
 
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp",
                       dashboard_address=None) as cluster:  # fmt: skip

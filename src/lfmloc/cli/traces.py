@@ -158,8 +158,7 @@ def run_settings(args: argparse.Namespace, settings) -> dict:
 # ----------------------------------------------------------------------------- dask
 def parse_dask(address: str) -> tuple[str, int | str]:
     """``("local", N)`` for ``local:N`` or ``("scheduler", address)`` for ``tcp://HOST:PORT``
-    (or ``tls://``); a one-line :class:`LfmlocError` for anything else, or when
-    dask.distributed is not installed.
+    (or ``tls://``); a one-line :class:`LfmlocError` for anything else.
 
     >>> parse_dask("local:4"), parse_dask("tcp://10.0.0.5:8786")[0]
     (('local', 4), 'scheduler')
@@ -179,12 +178,16 @@ def parse_dask(address: str) -> tuple[str, int | str]:
     else:
         raise LfmlocError(f"--dask {address!r}: give local:N (N worker processes on this "
                           "machine) or tcp://HOST:PORT (a running dask scheduler)")  # fmt: skip
+    return spec
+
+
+def require_distributed() -> None:
+    """A one-line :class:`LfmlocError` when dask.distributed cannot be imported."""
     try:
         import distributed  # noqa: F401
     except ImportError:
         raise LfmlocError("--dask needs dask.distributed, which is not installed; "
                           "pip install 'lfmloc[dask]'") from None  # fmt: skip
-    return spec
 
 
 def _connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
@@ -389,6 +392,8 @@ def run(args: argparse.Namespace) -> int:
         raise LfmlocError("--resume continues the run in --out and --force starts it again; "
                           "give one of the two")  # fmt: skip
     spec = parse_dask(args.dask) if args.dask is not None else None
+    if spec is not None:
+        require_distributed()
     scope = c.load_optics(args)
     if args.radius_um is None:
         args.radius_um = 5.0
