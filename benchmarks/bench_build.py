@@ -12,7 +12,7 @@ and the ratio against the serial build in the same run. With
 measured against. Target: < 60 s on 2 cores.
 
 Usage: ``python benchmarks/bench_build.py [--depths-um LO HI] [--repeats N]
-[--workers N ...] [--baseline-src DIR]``
+[--workers N ...] [--baseline-src DIR] [--optics TOML]``
 """
 
 from __future__ import annotations
@@ -33,9 +33,10 @@ _CHILD = r"""
 import json, resource, sys, time
 from lfmloc import Microscope
 from lfmloc.localize import Settings, prepare
-lo, hi, kind = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3]
+lo, hi, kind, toml = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
+optics = Microscope.from_toml(toml) if toml else Microscope.preset("song2020")
 t = time.perf_counter()
-models = prepare(Microscope.preset("song2020"),
+models = prepare(optics,
                  Settings(kind=kind, depth_min_um=lo, depth_max_um=hi))
 seconds = time.perf_counter() - t
 print(json.dumps({"s": seconds, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -43,7 +44,7 @@ print(json.dumps({"s": seconds, "rss_mb": resource.getrusage(resource.RUSAGE_SEL
 """
 
 
-def build(src: Path, lo: float, hi: float, kind: str, workers: int | None) -> dict:
+def build(src: Path, lo: float, hi: float, kind: str, workers: int | None, toml: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src), MPLBACKEND="Agg")
     env.pop("LFMLOC_WORKERS", None)
     if workers is not None:
@@ -51,7 +52,7 @@ def build(src: Path, lo: float, hi: float, kind: str, workers: int | None) -> di
     with tempfile.TemporaryDirectory(prefix="lfmloc-build-") as cache:
         env["LFMLOC_CACHE_DIR"] = cache
         out = subprocess.run(
-            [sys.executable, "-c", _CHILD, str(lo), str(hi), kind],
+            [sys.executable, "-c", _CHILD, str(lo), str(hi), kind, toml],
             env=env, capture_output=True, text=True, check=True,
         )  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -61,6 +62,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--depths-um", type=float, nargs=2, default=[-60.0, 60.0])
     ap.add_argument("--kind", default="ball", choices=["ball", "point"])
+    ap.add_argument("--optics", default="", help="an instrument's TOML (default the paper's)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--baseline-src", type=Path, default=None,
@@ -74,13 +76,13 @@ def main() -> None:
     configs += [(f"this checkout, {w} thread{'s' if w > 1 else ''}", here, w) for w in args.workers]
     results = {}
     for name, src, w in configs:
-        runs = [build(src, lo, hi, args.kind, w) for _ in range(args.repeats)]
+        runs = [build(src, lo, hi, args.kind, w, args.optics) for _ in range(args.repeats)]
         results[name] = (statistics.median(r["s"] for r in runs), max(r["rss_mb"] for r in runs))
         print(f"{name}: {results[name][0]:.1f} s", flush=True)
     ref = results[configs[0][0]][0]
     rows = [[name, f"{s:.1f}", f"{mb:.0f}", f"{ref / s:.2f}"] for name, (s, mb) in results.items()]
-    print(f"\ncold build of prepare() for song2020, {args.kind} atoms, {lo:g}..{hi:g} um, "
-          f"{os.cpu_count()} cores, median of {args.repeats}")  # fmt: skip
+    print(f"\ncold build of prepare() for {args.optics or 'song2020'}, {args.kind} atoms, "
+          f"{lo:g}..{hi:g} um, {os.cpu_count()} cores, median of {args.repeats}")  # fmt: skip
     print_table(rows, ["build", "time (s)", "peak RSS (MB)", f"speed-up vs {configs[0][0]}"])
 
 

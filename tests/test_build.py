@@ -84,3 +84,27 @@ def test_split_balances_and_keeps_runs():
         assert max(totals) - min(totals) <= 2.0
         if contiguous:
             assert all(g == list(range(g[0], g[-1] + 1)) for g in groups)
+
+
+def test_fine_lattices_integrate_far_slices_on_every_other_point(scope):
+    # 60x / 1.2 NA water immersion, 100 um lenslets: a 0.33 um source lattice
+    guv = scope.replace(magnification=60.0, numerical_aperture=1.2, medium_index=1.35,
+                        wavelength_um=0.593, lenslet_pitch_um=100.0)  # fmt: skip
+    n, r = 5, 1.5
+    assert np.all(dic.ball_strides(scope, np.arange(-60.0, 61.0), n) == 1)  # 1 um lattice
+    strides = dic.ball_strides(guv, np.arange(-2.0, 11.0), n)
+    assert np.all(strides[:5] == 1) and np.all(strides[8:] == 2)  # |z| <= 2, z >= 6
+    for z, tol in ((0.0, 1e-5), (8.0, 5e-3)):
+        depths = dic.stack_depths(np.array([z]), r, 1.0)
+        points = psf.pattern_stack(guv, depths, n, cache=False)
+        if z:
+            full, _ = psf.ball_weights_raw(guv, depths, n, 0.0, 0.0, z, r)
+            coarse, _ = psf.ball_weights_raw(guv, depths, n, 0.0, 0.0, z, r,
+                                             strides=dic.ball_strides(guv, depths, n))  # fmt: skip
+            assert len(coarse) < 0.4 * len(full)
+        stack = dic.source_stack(guv, np.array([z]), r, n, points=points, cache=False)
+        q, reach = stack.samples_per_lenslet, int(stack.radius_lenslets[0])
+        w = psf.ball_weights(guv, depths, n, 0.0, 0.0, z, r)
+        img = np.zeros(((2 * reach + 1) * q,) * 2)
+        psf.render_weights(points, w, img, (-reach, -reach))
+        assert _rel(stack.unique[0][0], dic._blur(img)) < tol

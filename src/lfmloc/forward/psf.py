@@ -1367,6 +1367,7 @@ def ball_weights_raw(
     z_um: float,
     radius_um: float,
     axes: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    strides: np.ndarray | None = None,
 ) -> tuple[list[tuple[int, int, int, int, int, float]], float]:
     """:func:`ball_weights` before normalisation, and their sum.
 
@@ -1376,6 +1377,13 @@ def ball_weights_raw(
     whole lattice steps share them, which :func:`lfmloc.localize.dictionary.source_stack`
     uses to render each depth slice of a ball once for all the balls that
     contain it.
+
+    ``strides`` (one integer per lattice depth, default 1) integrates the
+    ball's slice at that depth on every ``s``-th lattice point along x and y
+    only (cells ``s`` times wider, weights ``s**2``): on instruments whose
+    lattice is much finer than a micrometre, far from focus where a slice's
+    light field varies slowly with the source's position
+    (:func:`lfmloc.localize.dictionary.ball_strides`).
     """
     if radius_um < 0 or not np.isfinite(radius_um):
         raise InputError(f"radius_um = {radius_um} must be finite and >= 0")
@@ -1432,7 +1440,9 @@ def ball_weights_raw(
     ax, ay, az = (float(a) for a in axes)
     if not all(np.isfinite(a) and 0 < a <= 10 for a in (ax, ay, az)):
         raise InputError(f"axes = {axes} must be three factors in (0, 10]")
-    width = max(h, dz)  # ramp width across the surface: one lattice cell
+    if strides is None:
+        strides = np.ones(len(depths), dtype=int)
+    width = max(h * int(np.max(strides)), dz)  # ramp width across the surface: one cell
     gx = lattice_range(x_um, radius_um * ax + width / 2)
     gy = lattice_range(y_um, radius_um * ay + width / 2)
     rz = radius_um * az
@@ -1447,13 +1457,16 @@ def ball_weights_raw(
     out = []
     total = 0.0
     for m in ms:
+        st = int(strides[m])
+        ky, kx = gy % st == 0, gx % st == 0
         dzz = depths[m] - z_um
-        d = np.sqrt(((ys[:, None] - y_um) / ay) ** 2 + ((xs[None, :] - x_um) / ax) ** 2
+        d = np.sqrt(((ys[ky, None] - y_um) / ay) ** 2 + ((xs[None, kx] - x_um) / ax) ** 2
                     + (dzz / az) ** 2)  # fmt: skip
-        w = np.clip(0.5 + (radius_um - d) / width, 0.0, 1.0)
+        w = np.clip(0.5 + (radius_um - d) / max(h * st, dz), 0.0, 1.0) * float(st * st)
         iy, ix = np.nonzero(w > 0)
+        sy, sx = gy[ky], gx[kx]
         for a_, b_ in zip(iy, ix, strict=True):
-            ly, lx = int(gy[a_]), int(gx[b_])
+            ly, lx = int(sy[a_]), int(sx[b_])
             out.append((int(m), ly % n, lx % n, ly // n, lx // n, float(w[a_, b_])))
             total += float(w[a_, b_])
     if total <= 0:

@@ -320,6 +320,29 @@ def source_stack(
     )
 
 
+#: A slice of a ball is integrated on every other lattice point when the lattice is this fine
+#: (um, at the specimen; the paper's is 1.0) ...
+STRIDE_LATTICE_UM = 0.5
+#: ... and the slice's light is spread over at least this many lenslets (its footprint's
+#: radius), where the pattern varies slowly enough with the source's position
+#: (relative L2 error of a slice <= 0.5 % on the 60x / 1.2 NA GUV optics, 0.05-0.08 % for
+#: a whole 5 um ball; nearer focus it is 1-20 %).
+STRIDE_FOOTPRINT_LENSLETS = 6.0
+
+
+def ball_strides(optics: Microscope, depths_um: np.ndarray, n_offsets: int) -> np.ndarray:
+    """Lateral strides (1 or 2) of the ball integration per lattice depth
+    (:func:`lfmloc.forward.psf.ball_weights_raw`): 2 where the source lattice is
+    at most :data:`STRIDE_LATTICE_UM` and the depth's footprint at least
+    :data:`STRIDE_FOOTPRINT_LENSLETS` lenslets, else 1."""
+    h = optics.lenslet_pitch_specimen_um / n_offsets
+    reach = psf.footprint_radius_lenslets(
+        optics, np.abs(np.asarray(depths_um, dtype=float) - optics.native_plane_offset_um)
+    )
+    fine = h <= STRIDE_LATTICE_UM + 1e-12
+    return np.where(fine & (reach >= STRIDE_FOOTPRINT_LENSLETS), 2, 1)
+
+
 class _BallSlices:
     """Renders balls centred on source-lattice nodes, each depth slice once for all balls.
 
@@ -331,13 +354,16 @@ class _BallSlices:
     cross-section, float32) are kept keyed by ``(p, |p - z|, offset)`` while a
     ball still to come, in increasing ``z``, can use them: about half the
     pattern additions of rendering each ball by itself, for the same sums
-    (float32 rounding, about 1e-7 relative).
+    (float32 rounding, about 1e-7 relative). On lattices finer than
+    :data:`STRIDE_LATTICE_UM` the slices far from focus are integrated on
+    every other lattice point (:func:`ball_strides`).
     """
 
     def __init__(self, points: psf.PatternStack, n_offsets: int, step_um: float,
                  radius_um: float) -> None:  # fmt: skip
         self.points, self.n, self.step, self.radius = points, n_offsets, step_um, radius_um
         self.q = points.samples_per_lenslet
+        self.strides = ball_strides(points.optics, points.depths_um, n_offsets)
         self._slices: dict[tuple[int, float, tuple[float, float]], tuple[np.ndarray, int]] = {}
         self.last_reach = 0
 
@@ -366,7 +392,7 @@ class _BallSlices:
         for ua, ub in pairs:
             raw, total = psf.ball_weights_raw(
                 self.points.optics, depths, self.n, ub * self.step, ua * self.step, z,
-                self.radius,
+                self.radius, strides=self.strides,
             )  # fmt: skip
             by_depth: dict[int, list] = {}
             for e in raw:
