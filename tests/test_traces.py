@@ -14,6 +14,7 @@ from lfmloc import io as lio
 from lfmloc.cli import main
 from lfmloc.traces.chunks import ChunkTraces, chunk_starts, in_order
 from lfmloc.traces.demix import Demixer, crop_footprint
+from lfmloc.traces.spikes import score_spikes
 
 N_FRAMES = 50
 BAD_BLANK, BAD_SHAPE = 7, 31
@@ -64,9 +65,9 @@ def _match(rec, out):
 @pytest.fixture(scope="module")
 def serial_bad(recording, tmp_path_factory):
     """The one-process run on the stack with two bad frames, in chunks of CHUNK frames (the
-    reference of the dask and --resume tests)."""
+    reference of the dask and --resume tests), with --spikes."""
     out = tmp_path_factory.mktemp("serial") / "tr"
-    assert _traces(recording, out, "bad.tif", "--chunk-frames", str(CHUNK)) == 0
+    assert _traces(recording, out, "bad.tif", "--chunk-frames", str(CHUNK), "--spikes") == 0
     return out
 
 
@@ -99,6 +100,20 @@ def test_cells_are_found_and_traces_follow_the_truth(recording, serial_bad):
         assert key in side
     assert side["timings"]["demix_frames_per_s"] > 0
     assert (out / "traces.png").stat().st_size > 10_000
+    # --spikes: traces.csv's layout, NaN in the failed frames, the true spikes recovered
+    spikes = lio.read_table(out / "spikes.csv")
+    assert list(spikes) == want and np.array_equal(spikes["frame"], np.arange(N_FRAMES))
+    true = lio.read_table(recording / "truth_spikes.csv")
+    matched = found = events = 0
+    for i, j in enumerate(nearest):
+        got = spikes[f"cell_{ids[j]}"]
+        assert np.all(np.isnan(got[~ok])) and np.all(got[ok] >= 0)
+        r = score_spikes(true["frame"][true["cell"] == i].astype(int), got)
+        matched, found, events = matched + r["matched"], found + r["detected"], events + r["true"]
+    assert 2 * matched / (found + events) >= 0.8, (matched, found, events)  # F1, 1 frame
+    rec = side["spikes"]
+    assert rec["decay_s"] == 0.4 and [c["id"] for c in rec["cells"]] == list(ids)
+    assert all(c["g"] == pytest.approx(np.exp(-1 / 8)) and c["s_min"] > 0 for c in rec["cells"])
     for col in ("id", "x_um", "y_um", "z_um", "x_sig_um", "y_sig_um", "z_sig_um",
                 "brightness", "brightness_sig"):  # fmt: skip
         assert col in cells and np.all(np.isfinite(cells[col]))
@@ -136,6 +151,17 @@ def test_outputs_are_checked_before_work(recording, tmp_path, capsys):
     assert _traces(recording, d) == 2
     assert "traces.csv exists" in one_line()
     assert (d / "traces.csv").read_text() == "a user's table" and not (d / "cells.csv").exists()
+    s = tmp_path / "s"
+    s.mkdir()
+    (s / "spikes.csv").write_text("a user's table")
+    assert _traces(recording, s, "raw.tif", "--spikes", "estimate") == 2
+    assert "spikes.csv exists" in one_line() and not (s / "cells.csv").exists()
+    with pytest.raises(SystemExit) as exit_:  # argparse's refusal: usage, then one line
+        _traces(recording, s, "raw.tif", "--spikes", "0")
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "--spikes" in err and "> 0 seconds" in err
+    assert (s / "spikes.csv").read_text() == "a user's table"
     assert main(["traces", str(recording / "raw.tif"), "--out", str(tmp_path / "e"),
                  "--quiet"]) == 2  # fmt: skip
     assert "--white" in one_line() and not (tmp_path / "e").exists()
@@ -377,10 +403,11 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
     with monkeypatch.context() as m:
         m.setattr(lfmloc.localize, "localize", no_localization)
         m.setattr(lfmloc.traces.summary, "summarize", no_localization)
-        assert _traces(recording, out, *args, "--resume") == 0
+        assert _traces(recording, out, *args, "--resume", "--spikes") == 0
     capsys.readouterr()
-    # the resumed run's outputs are those of the run that was never interrupted
-    for name in ("traces.csv", "dff.csv", "cells.csv"):
+    # the resumed run's outputs are those of the run that was never interrupted (the spikes
+    # from every frame's trace, the rows kept and the new)
+    for name in ("traces.csv", "dff.csv", "cells.csv", "spikes.csv"):
         assert (out / name).read_bytes() == (serial_bad / name).read_bytes(), name
     assert (out / "traces.csv").read_bytes().startswith(written)
     side, ref = lio.read_json(out / "traces.json"), lio.read_json(serial_bad / "traces.json")

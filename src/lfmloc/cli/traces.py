@@ -16,9 +16,10 @@ per pixel per frame: the demixer's noise weights), ``traces.csv`` (``frame``,
 then ``cell_<id>`` = detected photons; rows written in frame order as chunks
 of frames finish), ``dff.csv`` (same layout), ``traces.json`` (settings,
 optics, grid, camera, versions, timings, failed frames, frames done) and
-``traces.png``. A frame that cannot be read or used (unreadable, another size,
-blank, saturated) gets a NaN row and an entry in ``traces.json``; it does not
-stop the run.
+``traces.png``; with ``--spikes`` also ``spikes.csv`` (same layout: each
+frame's inferred spike in photons, :mod:`lfmloc.traces.spikes`). A frame that
+cannot be read or used (unreadable, another size, blank, saturated) gets a NaN
+row and an entry in ``traces.json``; it does not stop the run.
 
 ``--dask local:N`` demixes the chunks on N worker processes of this machine,
 ``--dask tcp://HOST:PORT`` on the workers of a running dask scheduler (a
@@ -62,6 +63,7 @@ DFF_BLOCK_CELLS = 256
 def add(sub) -> None:
     from ..traces.demix import SOLVERS
     from ..traces.dff import DFF_PERCENTILE, DFF_WINDOW_S
+    from ..traces.spikes import DECAY_S, decay_arg
     from ..traces.summary import SUMMARIES
 
     p = c.subcommand(
@@ -101,6 +103,11 @@ def add(sub) -> None:
                    help="percentile of the running baseline")  # fmt: skip
     g.add_argument("--chunk-frames", type=c.positive_int, default=64,
                    help="frames demixed and written together (memory: this many frames)")
+    g.add_argument("--spikes", nargs="?", const=DECAY_S, default=None, type=decay_arg,
+                   metavar="DECAY_S",
+                   help="also infer each cell's spikes into spikes.csv (AR(1) deconvolution, "
+                        f"lfmloc.traces.spikes) with the indicator's decay time (s; default "
+                        f"{DECAY_S:g}, GCaMP6f-like) or 'estimate' (from each trace)")  # fmt: skip
     c.add_camera(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--nwb", metavar="FILE", default=None,
@@ -405,7 +412,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise LfmlocError(f"--out {out} is a file; give a directory for the outputs")
-    names = {n: out / n for n in OUTPUTS}
+    names = {n: out / n for n in OUTPUTS + ("spikes.csv",) * (args.spikes is not None)}
     prev = _previous_run(out, names) if args.resume else None
     lio.check_outputs(names.values(), args.force or args.resume)
     nwb = check_nwb_output(args.nwb, args.force)
@@ -534,6 +541,12 @@ def run(args: argparse.Namespace) -> int:
     d = _dff_by_blocks(traces, args)
     dcols = {"frame": np.arange(n_frames), **{f"cell_{i}": d[:, i] for i in range(n_cells)}}
     lio.write_table(names["dff.csv"], dcols, overwrite=True)
+    if args.spikes is not None:
+        from ..traces.spikes import write_spikes
+
+        sidecar["spikes"] = write_spikes(names["spikes.csv"], traces, args.frame_rate_hz,
+                                         args.spikes, np.arange(n_cells),
+                                         overwrite=True)  # fmt: skip
     from ..figures import traces_figure
 
     half_x = shape[1] * sized.pixel_size_specimen_um / 2
@@ -562,7 +575,7 @@ def run(args: argparse.Namespace) -> int:
         + f" in {timings['total_s']:.1f} s"
         + (f" (demixing {rate:.0f} frames/s{where})" if rate else "")
     )
-    for k in OUTPUTS:
+    for k in names:
         print(f"wrote {names[k]}")
     if nwb is not None:
         print(f"wrote {nwb}")

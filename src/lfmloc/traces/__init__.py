@@ -10,6 +10,8 @@ The flow (``lfmloc traces``), one module each:
   its fitted position, a smooth background basis, and per frame the
   non-negative least-squares weights of all of them (the Gram matrix built once);
 * :mod:`~lfmloc.traces.dff` - ΔF/F against a running low percentile;
+* :mod:`~lfmloc.traces.spikes` - spikes by deconvolution under an AR(1) model of the
+  indicator (OASIS's pooling of adjacent violators; ``--spikes``);
 * :mod:`~lfmloc.traces.nwb` - the cells, traces and ΔF/F as a Neurodata Without Borders
   file (``--nwb``; the optional ``pynwb``, imported only there).
 
@@ -18,6 +20,7 @@ The flow (``lfmloc traces``), one module each:
 
 from .demix import Demixer, background_basis
 from .dff import DFF_PERCENTILE, DFF_WINDOW_S, dff
+from .spikes import SpikeEstimate, deconvolve, infer_spikes
 from .summary import Summary, summarize, summary_frame
 
 __all__ = [
@@ -26,6 +29,9 @@ __all__ = [
     "dff",
     "DFF_PERCENTILE",
     "DFF_WINDOW_S",
+    "SpikeEstimate",
+    "deconvolve",
+    "infer_spikes",
     "Summary",
     "summarize",
     "summary_frame",
