@@ -12,6 +12,7 @@ from scipy.optimize import nnls
 from scipy.signal import lfilter
 
 from lfmloc.errors import InputError
+from lfmloc.forward.activity import Activity
 from lfmloc.traces.spikes import (
     DECAY_S,
     decay_arg,
@@ -41,7 +42,7 @@ def _objective(y, c, g, lam, w):
 
 
 def test_pooling_solves_the_convex_problem_exactly():
-    """s_min = 0: the same minimum as a general non-negative least-squares solve of the
+    """No least spike size: the same minimum as a general non-negative least-squares solve of the
     objective written in the spikes (c = K [c_0, s_1, ..., s_T-1])."""
     rng = np.random.default_rng(3)
     n = 150
@@ -56,7 +57,8 @@ def test_pooling_solves_the_convex_problem_exactly():
             lam = 0.0
             w[rng.choice(np.arange(1, n), 12, replace=False)] = 0.0
         yn = np.where(w > 0, y, np.nan)
-        est = deconvolve(yn, FPS, sigma=1.0, s_min=0.0, lam=lam, baseline=0.0)
+        est = deconvolve(yn, FPS, sigma=1.0, s_min=0.0, s_min_fraction=0.0, lam=lam,
+                         baseline=0.0)  # fmt: skip
         if lam > 0:  # 1/2 |y - K x|^2 + lam 1'x[1:] = 1/2 |y - K^-T l - K x|^2 + const
             lv = np.r_[0.0, np.full(n - 1, lam)]
             x, _ = nnls(k, y - np.linalg.solve(k.T, lv), maxiter=50 * n)
@@ -87,6 +89,21 @@ def test_spikes_are_recovered_at_a_signal_to_noise_ratio_of_4():
     assert np.median(s_on) == pytest.approx(4.0, rel=0.15)  # in the trace's units
     assert est.sigma == pytest.approx(1.0, rel=0.15) and est.b == pytest.approx(50.0, abs=0.2)
     assert np.allclose(est.c, lfilter([1.0], [1.0, -est.g], np.r_[est.c[0], est.s[1:]]))
+
+
+def test_a_bright_cells_spikes_through_the_indicator_are_counted_once():
+    """The simulator's indicator (a 50 ms rise, not one exponential) at 30 noise standard
+    deviations a spike: the AR(1) model's error after each spike (jumps of 5-15 % of it
+    for a few frames) is not read as more spikes, thanks to the relative least size."""
+    act = Activity(frame_rate_hz=FPS, spike_rate_hz=1.0)
+    rng = np.random.default_rng(0)
+    times = act.spike_times(1, 3000, rng)
+    y = 1000.0 * (1 + act.dff(times, 3000)[:, 0]) + rng.normal(0.0, 200.0 / 30, 3000)
+    frames = np.ceil(times[0] * FPS - 1e-9).astype(int)
+    r = score_spikes(frames, deconvolve(y, FPS).s)
+    assert r["precision"] >= 0.93 and r["recall"] >= 0.93, r
+    r0 = score_spikes(frames, deconvolve(y, FPS, s_min_fraction=0.0).s)
+    assert r0["precision"] < 0.9  # without it, the tails are spikes
 
 
 def test_noise_alone_gives_almost_no_spikes():
@@ -183,5 +200,5 @@ def test_the_pooling_agrees_with_the_oasis_reference():
         y, _ = ar1_trace(2000, 1.0, 5.0, 1.0, seed=seed, baseline=0.0)
         y[:10] = 0.0  # start at rest
         c_ref, _ = oasis.oasisAR1(y.copy(), G, lam=0.0, s_min=s_min)
-        est = deconvolve(y, FPS, sigma=1.0, s_min=s_min, baseline=0.0)
+        est = deconvolve(y, FPS, sigma=1.0, s_min=s_min, s_min_fraction=0.0, baseline=0.0)
         assert np.allclose(est.c, c_ref, rtol=0, atol=1e-9), s_min

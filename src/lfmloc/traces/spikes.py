@@ -21,23 +21,25 @@ The objective
 :func:`deconvolve` solves, over ``c`` (and ``b`` unless it is given)::
 
     minimize    1/2 sum_t w_t (y_t - b - c_t)^2  +  lam sum_{t>=1} s_t
-    subject to  s_t = c_t - g c_{t-1} >= 0,   s_t = 0 or s_t >= s_min   (t >= 1),
+    subject to  s_t = c_t - g c_{t-1} >= 0                                (t >= 1),
+                s_t = 0  or  s_t >= max(s_min, s_min_fraction g c_{t-1}),
                 c_0 >= 0,
 
 ``w_t = 1`` for a finite frame and ``0`` for a NaN one (a frame that could not
 be used carries no data: the model runs through it and its spike is NaN).
 
-* ``s_min = 0``: the convex problem (OASIS's L1 form), solved exactly in O(T).
-  The frames are grouped into pools, each one jump followed by a pure decay
-  ``c_{start+k} = v g^k``; a pool's value ``v`` minimizes the pool's own terms,
-  ``v = sum_k g^k (w_t (y_t - b) - lam k_t) / sum_k w_t g^(2k)`` (``k_t`` the
-  weight of ``c_t`` in ``sum s_t``: ``1 - g``, ``-g`` at ``t = 0``, ``1`` at
-  the end), and a pool that breaks the constraint against the pool before it
-  (``v_j < g^len_i v_i + s_min``) is merged into it, backwards until none
-  does.
-* ``s_min > 0``: a least spike size (a jump below it is noise in the decay, not
-  a spike). The problem is no longer convex; the same pooling is OASIS's greedy
-  "thresholded" solution.
+* ``s_min = s_min_fraction = 0``: the convex problem (OASIS's L1 form), solved
+  exactly in O(T). The frames are grouped into pools, each one jump followed
+  by a pure decay ``c_{start+k} = v g^k``; a pool's value ``v`` minimizes the
+  pool's own terms, ``v = sum_k g^k (w_t (y_t - b) - lam k_t) / sum_k w_t
+  g^(2k)`` (``k_t`` the weight of ``c_t`` in ``sum s_t``: ``1 - g``, ``-g`` at
+  ``t = 0``, ``1`` at the end), and a pool whose value breaks the constraint
+  against the pool before it is merged into it, backwards until none does.
+* ``s_min > 0`` or ``s_min_fraction > 0``: a least spike size, absolute or
+  relative to the decaying signal the spike lands on (a jump below it is noise
+  or model error in the decay, not a spike). The problem is no longer convex;
+  the same pooling with the larger bound is OASIS's greedy "thresholded"
+  solution (``s_min_fraction`` is ours).
 * ``b`` (not given): alternating ``c`` for a fixed ``b`` with the ``b`` that
   minimizes the squared error for that ``c`` (the weighted mean of ``y - c``),
   from the trace's 10th percentile, until ``b`` moves by less than
@@ -48,41 +50,48 @@ be used carries no data: the model runs through it and its spike is NaN).
 
 Defaults, and why
 -----------------
-Measured on 150 s synthetic traces (:file:`benchmarks/bench_spikes.py`, the
-tables in ``docs/traces.md``).
+Measured on 150 s synthetic traces, AR(1) ones and the simulator's indicator
+(``benchmarks/bench_spikes.py``; the tables are in ``docs/traces.md``).
 
 * ``decay_s``: the simulator's GCaMP6f-like decay, :data:`DECAY_S` = 0.4 s
   (``Activity.tau_decay_s``, :mod:`lfmloc.forward.activity`), so that inference
   and simulation use one indicator; ``decay_s="estimate"`` fits it to the
-  trace's autocovariance instead (:func:`estimate_decay_s`; within about 25 % on
+  trace's autocovariance instead (:func:`estimate_decay_s`; 0.43 +- 0.1 s on
   150 s of 1 spike/s).
 * ``sigma``, the noise's standard deviation per frame (:func:`noise_level`): the
   median absolute deviation of the AR(1) innovations ``y_t - g y_{t-1}``,
   which are the noise (``sigma sqrt(1 + g^2)``) except in the few frames with a
   spike. The power-spectrum estimate of OASIS and CaImAn (``method="psd"``)
-  reads the spikes' steps, whose power reaches the highest frequencies, as
-  noise: it was 1.7 times the true noise at a spike-to-noise ratio of 10 and 4
-  times at 30, against 1.07 for the innovations.
-* ``s_min = S_MIN_PER_SIGMA * sigma``, 1.5 sigma: the sparsity. Of 1.25, 1.5,
-  1.75 and 2 sigma it gave the best mean spike-detection F1 over spike-to-noise
-  ratios 3 to 30 and rates of 1 and 3 spikes/s (0.92; 2 sigma loses spikes at a
-  ratio of 3), with 0.3 false spikes per 1000 frames of pure noise.
-* ``lam = 0``: with ``s_min`` setting the sparsity, an L1 weight of 0.5 to 2
-  sigma on top never raised the F1 and lowered it at low ratios; an L1 weight
-  alone (``s_min = 0``, any ``lam`` up to 3 sigma) leaves many small spikes in
-  the noise (precision below 0.6). ``lam`` stays for the convex form.
+  counts the power of the spikes' steps at high frequencies as noise: on AR(1)
+  traces it was 1.7 times the true noise at a spike-to-noise ratio of 10 and 4
+  times at 30, the innovations 1.07 times.
+* ``s_min = S_MIN_PER_SIGMA * sigma`` = 1.5 sigma and ``s_min_fraction =``
+  :data:`S_MIN_FRACTION` = 0.3: the sparsity. Of 1.25 to 2 sigma, 1.5 gave the
+  best spike-detection F1 averaged over spike-to-noise ratios 3 to 30 and 1 and
+  3 spikes/s with few false spikes from pure noise (0.3 per 1000 frames; 1.2 at
+  1.25 sigma); 2 sigma loses spikes at a ratio of 3. The relative bound is for
+  strong cells: the indicator is not one exponential (it rises over a frame and
+  its decay starts slower), so after a spike the AR(1) model leaves jumps of 5
+  to 15 % of it for a few frames, far above ``s_min`` at high ratios; 0.3 raised
+  the mean F1 from 0.917 to 0.942 (0.87 to 0.97 on the indicator at a ratio of
+  30) and changed nothing at low ratios, where ``s_min`` is the larger bound.
+* ``lam = 0``: with the least spike size setting the sparsity, an L1 weight of
+  0.5 to 2 sigma on top lowered the mean F1 (0.930 to 0.899), and an L1 weight
+  alone (``s_min = 0``) left tens to hundreds of false spikes per 1000 frames of
+  noise. ``lam`` stays for the convex form.
 
 Every default is proportional to ``sigma`` or follows the data, so scaling a
 trace by ``k > 0`` scales ``c``, ``s``, ``b``, ``sigma`` and ``s_min`` by ``k``.
 
 Limits: one exponential decay (AR(1)); the indicator's rise (50 ms for GCaMP6f,
-a frame at 20 Hz) is not modelled, so a spike is often split over two
-consecutive frames (:func:`score_spikes` counts a run of frames as one
-event); a constant baseline (bleaching or a drifting background are read as
-slow signal); linear in the number of spikes (no saturation). ``s`` is the
-model's jumps in photons, not a count of spikes and not a spike sorter's
-ground truth. Speed: pure Python pooling, about 10 us a frame (1e5 frames in
-about 1 s per cell).
+a frame at 20 Hz) is not modelled, so a spike is often split over two or three
+consecutive frames (:func:`score_spikes` counts a run of frames as one event);
+a constant baseline (bleaching or a drifting background are read as slow
+signal); linear in the number of spikes (no saturation); a spike that lands on
+a transient more than 3 times its own size is not told from the transient.
+``s`` is the model's jumps in photons, not a count of spikes and not a spike
+sorter's ground truth. Speed: pure Python pooling, about 1e5 frames a second
+per cell (OASIS's Cython is about 4 times faster).
 
 >>> import numpy as np
 >>> from scipy.signal import lfilter
@@ -119,6 +128,7 @@ __all__ = [
     "decay_arg",
     "DECAY_S",
     "S_MIN_PER_SIGMA",
+    "S_MIN_FRACTION",
     "MIN_FRAMES",
 ]
 
@@ -126,6 +136,8 @@ __all__ = [
 DECAY_S: float = Activity.tau_decay_s
 #: Default least spike size, in units of the noise level ``sigma``.
 S_MIN_PER_SIGMA: float = 1.5
+#: Default least spike size as a fraction of the (decayed) signal it lands on.
+S_MIN_FRACTION: float = 0.3
 #: Fewest finite frames a trace needs for its noise level and spikes.
 MIN_FRAMES: int = 8
 
@@ -153,6 +165,8 @@ class SpikeEstimate:
         The L1 weight used (the trace's units).
     s_min : float
         The least spike size used (the trace's units).
+    s_min_fraction : float
+        The least spike size used, as a fraction of the signal it lands on.
     decay_s : float
         The decay time constant used (s).
     """
@@ -164,12 +178,13 @@ class SpikeEstimate:
     sigma: float
     lam: float
     s_min: float
+    s_min_fraction: float
     decay_s: float
 
     def info(self) -> dict:
         """The settings and the count of frames with a spike, as plain numbers (for JSON)."""
         return {"decay_s": self.decay_s, "g": self.g, "b": self.b, "sigma": self.sigma,
-                "lam": self.lam, "s_min": self.s_min,
+                "lam": self.lam, "s_min": self.s_min, "s_min_fraction": self.s_min_fraction,
                 "spike_frames": int(np.sum(self.s > 0))}  # fmt: skip
 
 
@@ -290,7 +305,7 @@ def estimate_decay_s(trace: np.ndarray, frame_rate_hz: float) -> float:
     return -1.0 / (frame_rate_hz * math.log(float(grid[np.argmin(err)])))
 
 
-def _pools(y: np.ndarray, w: np.ndarray, g: float, lam: float, s_min: float):
+def _pools(y: np.ndarray, w: np.ndarray, g: float, lam: float, s_min: float, fraction: float):
     """Pool adjacent violators over ``y`` (the trace minus its baseline; ``w[0] > 0``):
     the pools' starts, lengths and values."""
     n = len(y)
@@ -320,7 +335,8 @@ def _pools(y: np.ndarray, w: np.ndarray, g: float, lam: float, s_min: float):
                 vi = num[i] / den[i]
                 if i == 0 and vi < 0:
                     vi = 0.0  # c_0 >= 0
-                if num[j] / den[j] >= gk[length[i]] * vi + s_min:
+                prev = gk[length[i]] * vi
+                if num[j] / den[j] >= prev + max(s_min, fraction * prev):
                     break
             li = length[i]
             num[i] += gk[li] * num[j]
@@ -332,9 +348,9 @@ def _pools(y: np.ndarray, w: np.ndarray, g: float, lam: float, s_min: float):
     return np.array(start, dtype=int), np.array(length, dtype=int), v
 
 
-def _solve(y: np.ndarray, w: np.ndarray, g: float, lam: float, s_min: float):
+def _solve(y: np.ndarray, w: np.ndarray, g: float, lam: float, s_min: float, fraction: float):
     """``(c, s)`` of the pooled solution, ``s[0] = 0`` and ``c`` rebuilt from ``s``."""
-    starts, lengths, v = _pools(y, w, g, lam, s_min)
+    starts, lengths, v = _pools(y, w, g, lam, s_min, fraction)
     x = np.zeros(len(y))
     x[starts[1:]] = np.maximum(v[1:] - (g ** lengths[:-1]) * v[:-1], 0.0)
     s = x.copy()
@@ -365,6 +381,7 @@ def deconvolve(
     s_min: float | None = None,
     lam: float = 0.0,
     baseline: float | None = None,
+    s_min_fraction: float | None = None,
     iterations: int = 20,
 ) -> SpikeEstimate:
     """The denoised signal and the spikes of one trace under the AR(1) model (see the module).
@@ -385,6 +402,9 @@ def deconvolve(
     s_min : float, optional
         The least spike size (trace units); default ``S_MIN_PER_SIGMA * sigma``
         (1.5 sigma).
+    s_min_fraction : float, optional
+        The least spike size as a fraction of the decayed signal it lands on;
+        default :data:`S_MIN_FRACTION` (0.3). A spike must exceed both bounds.
     lam : float
         The L1 weight (trace units); default 0 (the sparsity is ``s_min``'s).
     baseline : float, optional
@@ -430,8 +450,10 @@ def deconvolve(
         sigma = noise_level(y, g)
     sigma = float(sigma)
     s_min = S_MIN_PER_SIGMA * sigma if s_min is None else float(s_min)
+    fraction = S_MIN_FRACTION if s_min_fraction is None else float(s_min_fraction)
     lam = float(lam)
-    for name, v in (("sigma", sigma), ("s_min", s_min), ("lam", lam)):
+    for name, v in (("sigma", sigma), ("s_min", s_min), ("s_min_fraction", fraction),
+                    ("lam", lam)):  # fmt: skip
         if not (math.isfinite(v) and v >= 0):
             raise InputError(f"{name} = {v}; it must be a finite number >= 0")
     first = int(np.argmax(ok))  # NaN frames before the first finite one are left out
@@ -440,7 +462,7 @@ def deconvolve(
     if baseline is None:
         b = float(np.percentile(y[ok], 10))
         for _ in range(iterations):
-            c, s = _solve(yy - b, w, g, lam, s_min)
+            c, s = _solve(yy - b, w, g, lam, s_min, fraction)
             b_new = float(np.sum(w * (yy - c)) / n_ok)
             moved = abs(b_new - b)
             b = b_new
@@ -450,13 +472,13 @@ def deconvolve(
         b = float(baseline)
         if not math.isfinite(b):
             raise InputError(f"baseline = {b}; give a finite number or None")
-    c, s = _solve(yy - b, w, g, lam, s_min)
+    c, s = _solve(yy - b, w, g, lam, s_min, fraction)
     c_out = np.full(len(y), np.nan)
     s_out = np.full(len(y), np.nan)
     c_out[first:] = c
     s_out[first:] = np.where(w > 0, s, np.nan)
     return SpikeEstimate(c=c_out, s=s_out, b=b, g=g, sigma=sigma, lam=lam, s_min=s_min,
-                         decay_s=decay_s)  # fmt: skip
+                         s_min_fraction=fraction, decay_s=decay_s)  # fmt: skip
 
 
 def infer_spikes(
@@ -596,6 +618,7 @@ def write_spikes(
         "method": "AR(1) deconvolution (OASIS), lfmloc.traces.spikes",
         "decay_s": "estimate" if decay_s == "estimate" else float(decay_s or DECAY_S),
         "s_min_per_sigma": S_MIN_PER_SIGMA,
+        "s_min_fraction": S_MIN_FRACTION,
         "lam": 0.0,
         "noise": "innovations",
         "time_s": round(time.perf_counter() - t0, 3),
