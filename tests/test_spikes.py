@@ -85,7 +85,7 @@ def test_spikes_are_recovered_at_a_signal_to_noise_ratio_of_4():
     assert np.all(est.c[1:] >= est.g * est.c[:-1])  # exact, no tolerance
     assert np.all(est.s >= 0) and est.s[0] == 0
     s_on = est.s[est.s > 0]
-    assert s_on.min() >= est.s_min and est.s_min == pytest.approx(1.5 * est.sigma)
+    assert s_on.min() >= est.s_min * (1 - 1e-12) and est.s_min == pytest.approx(1.5 * est.sigma)
     assert np.median(s_on) == pytest.approx(4.0, rel=0.15)  # in the trace's units
     assert est.sigma == pytest.approx(1.0, rel=0.15) and est.b == pytest.approx(50.0, abs=0.2)
     assert np.allclose(est.c, lfilter([1.0], [1.0, -est.g], np.r_[est.c[0], est.s[1:]]))

@@ -66,10 +66,11 @@ Measured on 150 s synthetic traces, AR(1) ones and the simulator's indicator
   traces it was 1.7 times the true noise at a spike-to-noise ratio of 10 and 4
   times at 30, the innovations 1.07 times.
 * ``s_min = S_MIN_PER_SIGMA * sigma`` = 1.5 sigma and ``s_min_fraction =``
-  :data:`S_MIN_FRACTION` = 0.3: the sparsity. Of 1.25 to 2 sigma, 1.5 gave the
-  best spike-detection F1 averaged over spike-to-noise ratios 3 to 30 and 1 and
-  3 spikes/s with few false spikes from pure noise (0.3 per 1000 frames; 1.2 at
-  1.25 sigma); 2 sigma loses spikes at a ratio of 3. The relative bound is for
+  :data:`S_MIN_FRACTION` = 0.3: the sparsity. Of 1.25, 1.5, 1.75 and 2 sigma,
+  1.25 and 1.5 tied for the best spike-detection F1 averaged over
+  spike-to-noise ratios 3 to 30 and 1 and 3 spikes/s (0.942), and 1.5 makes a
+  quarter of the false spikes from pure noise (0.28 per 1000 frames, against
+  1.18); 2 sigma loses spikes at a ratio of 3. The relative bound is for
   strong cells: the indicator is not one exponential (it rises over a frame and
   its decay starts slower), so after a spike the AR(1) model leaves jumps of 5
   to 15 % of it for a few frames, far above ``s_min`` at high ratios; 0.3 raised
@@ -152,9 +153,9 @@ class SpikeEstimate:
         The denoised signal above the baseline (the trace's units);
         ``c[t] >= g * c[t-1]``; NaN before the first finite frame.
     s : ndarray, shape (n_frames,)
-        The spikes ``c[t] - g * c[t-1]`` (the trace's units), ``>= 0``, 0 or at
-        least ``s_min``; 0 at the first finite frame (the signal carried in is
-        ``c`` there); NaN where the trace is NaN.
+        The spikes ``c[t] - g * c[t-1]`` (the trace's units): 0, or at least
+        ``max(s_min, s_min_fraction * g * c[t-1])``; 0 at the first finite frame
+        (the signal carried in is ``c`` there); NaN where the trace is NaN.
     b : float
         The baseline (the trace's units).
     g : float
