@@ -6,10 +6,10 @@ process (so that nothing is cached in memory either and the peak resident
 memory is the build's), for the paper's optics over -60..60 um (the
 default settings: ball atoms of r* = 5 um, the fit's stacks of 5 and 2 um)
 and prints a table: wall time (median of ``--repeats``), peak resident memory,
-and the ratio against the serial build in the same run. With
-``--baseline-src DIR`` the same build also runs on another checkout's
-``src`` (e.g. a worktree of an earlier commit), the peer the speed-up is
-measured against. Target: < 60 s on 2 cores.
+and the ratio against the first build of the run: with ``--baseline-src DIR``
+the same build on another checkout's ``src`` (e.g. a worktree of an earlier
+commit, the peer), else this checkout with the first ``--workers`` count.
+Target: < 60 s on 2 cores.
 
 Usage: ``python benchmarks/bench_build.py [--depths-um LO HI] [--repeats N]
 [--workers N ...] [--baseline-src DIR] [--optics TOML]``
@@ -82,7 +82,8 @@ def main() -> None:
     ref = results[configs[0][0]][0]
     rows = [[name, f"{s:.1f}", f"{mb:.0f}", f"{ref / s:.2f}"] for name, (s, mb) in results.items()]
     print(f"\ncold build of prepare() for {args.optics or 'song2020'}, {args.kind} atoms, "
-          f"{lo:g}..{hi:g} um, {os.cpu_count()} cores, median of {args.repeats}")  # fmt: skip
+          f"{lo:g}..{hi:g} um, {len(os.sched_getaffinity(0))} usable cores, "
+          f"median of {args.repeats}")  # fmt: skip
     print_table(rows, ["build", "time (s)", "peak RSS (MB)", f"speed-up vs {configs[0][0]}"])
 
 

@@ -51,7 +51,7 @@ def test_threads_give_the_serial_build(scope, monkeypatch, tmp_path):
 
 
 def test_shared_slices_give_each_ball_rendered_alone(scope):
-    # balls on every lattice depth (sharing slices) and at half steps (sharing none),
+    # balls on every lattice depth and at half steps (sharing fewer slices),
     # against each ball summed directly from its weights
     n = 3
     step = scope.lenslet_pitch_specimen_um / n

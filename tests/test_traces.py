@@ -373,9 +373,13 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
             raise KeyboardInterrupt
         return real(*a, **k)
 
+    # an NWB file from before, to be replaced by this run (--force), which is interrupted
+    nwb = tmp_path / "cells.nwb"
+    nwb.write_bytes(b"an earlier run's file")
     with monkeypatch.context() as m:
         m.setattr(tc, "demix_chunk", interrupted)
-        assert _traces(recording, out, *args) == 130
+        assert _traces(recording, out, *args, "--nwb", str(nwb), "--force") == 130
+    assert nwb.read_bytes() == b"an earlier run's file"  # written only at the end
     assert "--resume continues" in capsys.readouterr().err
     side = lio.read_json(out / "traces.json")
     assert not side["complete"] and side["frames_done"] == 2 * CHUNK
@@ -403,8 +407,9 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
     with monkeypatch.context() as m:
         m.setattr(lfmloc.localize, "localize", no_localization)
         m.setattr(lfmloc.traces.summary, "summarize", no_localization)
-        assert _traces(recording, out, *args, "--resume", "--spikes") == 0
+        assert _traces(recording, out, *args, "--resume", "--spikes", "--nwb", str(nwb)) == 0
     capsys.readouterr()
+    assert nwb.read_bytes()[:8] == b"\x89HDF\r\n\x1a\n"  # the resumed run wrote its NWB file
     # the resumed run's outputs are those of the run that was never interrupted (the spikes
     # from every frame's trace, the rows kept and the new)
     for name in ("traces.csv", "dff.csv", "cells.csv", "spikes.csv"):

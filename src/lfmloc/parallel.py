@@ -7,8 +7,11 @@ spline, pattern sums), which release the GIL: on 2 cores two threads build
 the paper's models 1.6-1.8 times faster than one (``benchmarks/bench_build.py``).
 Threads rather than processes: nothing is copied or pickled, the caller's
 script needs no ``if __name__ == "__main__"`` guard, and the patterns stay
-in one process's memory. While threads run, each FFT uses one thread
-(:data:`lfmloc.forward.psf.FFT_WORKERS`), not all cores.
+in one process's memory. While threads run, each FFT uses its share of the
+cores (:data:`lfmloc.forward.psf.FFT_WORKERS`), not all of them; fewer threads
+run where their grids would not fit in half the free memory (:func:`memory_cap`).
+A failing task or Ctrl-C cancels the tasks not started, and running tasks stop
+at their next step (:func:`run`).
 
 The number of threads is :func:`n_workers`: the ``LFMLOC_WORKERS``
 environment variable if set (``1`` turns this off), else the cores this
@@ -25,7 +28,7 @@ from typing import Any
 
 from .errors import InputError
 
-__all__ = ["MAX_WORKERS", "n_workers", "run", "split"]
+__all__ = ["MAX_WORKERS", "memory_cap", "n_workers", "run", "split"]
 
 #: At most this many threads by default.
 MAX_WORKERS = 4
@@ -46,26 +49,22 @@ def n_workers() -> int:
         if n < 1:
             raise InputError(f"LFMLOC_WORKERS = {env!r} must be a whole number >= 1 (1: none)")
         return n
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, MAX_WORKERS))
+    return max(1, min(_cores(), MAX_WORKERS))
 
 
 _SAVED = -1
 
 
 @contextlib.contextmanager
-def _single_threaded_ffts() -> Iterator[None]:
-    """While any build's threads run, each FFT uses one thread."""
+def _shared_ffts(workers: int) -> Iterator[None]:
+    """While a build's threads run, each FFT gets its share of the cores (not all of them)."""
     global _ACTIVE, _SAVED
     from .forward import psf
 
     with _LOCK:
         if _ACTIVE == 0:
             _SAVED = psf.FFT_WORKERS
-            psf.FFT_WORKERS = 1
+            psf.FFT_WORKERS = max(1, _cores() // max(1, workers))
         _ACTIVE += 1
     try:
         yield
@@ -74,6 +73,23 @@ def _single_threaded_ffts() -> Iterator[None]:
             _ACTIVE -= 1
             if _ACTIVE == 0:
                 psf.FFT_WORKERS = _SAVED
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def memory_cap(workers: int, bytes_per_task: float) -> int:
+    """``workers``, fewer when that many tasks of ``bytes_per_task`` each would take more
+    than half the memory available now (Linux; elsewhere ``workers``)."""
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return workers
+    return max(1, min(workers, int(0.5 * free // max(bytes_per_task, 1.0))))
 
 
 def split(costs: Sequence[float], n_parts: int, contiguous: bool) -> list[list[int]]:
@@ -98,20 +114,32 @@ def split(costs: Sequence[float], n_parts: int, contiguous: bool) -> list[list[i
     return [g for g in groups if g]
 
 
-def run(fn: Callable[..., Any], tasks: Sequence[tuple], workers: int) -> list[Any]:
+def run(
+    fn: Callable[..., Any], tasks: Sequence[tuple], workers: int, *, with_stop: bool = False
+) -> list[Any]:
     """``[fn(*t) for t in tasks]`` on ``workers`` threads; results in the order of ``tasks``.
 
-    The first exception a task raises is raised here, after the tasks not yet
-    started are cancelled. Progress is the tasks' to report (a shared
-    ``tqdm`` bar's ``update`` is thread-safe).
+    Tasks start in the order given (put the costly ones first). When a task
+    raises, or the caller is interrupted (Ctrl-C), the tasks not started are
+    cancelled and the exception is raised here once the running ones end;
+    with ``with_stop`` each task gets a :class:`threading.Event` as its last
+    argument, set then, to check between steps and return early. Progress is
+    the tasks' to report (a shared ``tqdm`` bar).
     """
-    from concurrent.futures import ThreadPoolExecutor
+    from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 
-    with _single_threaded_ffts(), ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futures = [pool.submit(fn, *t) for t in tasks]
+    stop = threading.Event()
+    extra = (stop,) if with_stop else ()
+    with _shared_ffts(workers), ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        futures = [pool.submit(fn, *t, *extra) for t in tasks]
         try:
+            done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+            for f in futures:
+                if f in done and f.exception() is not None:
+                    raise f.exception()  # type: ignore[misc]
             return [f.result() for f in futures]
         except BaseException:
+            stop.set()
             for f in futures:
                 f.cancel()
             raise

@@ -415,7 +415,12 @@ def run(args: argparse.Namespace) -> int:
     names = {n: out / n for n in OUTPUTS + ("spikes.csv",) * (args.spikes is not None)}
     prev = _previous_run(out, names) if args.resume else None
     lio.check_outputs(names.values(), args.force or args.resume)
-    nwb = check_nwb_output(args.nwb, args.force)
+    # a resumed run may rewrite the NWB file it was started with (it is written at the end)
+    again = prev is not None and args.nwb is not None and prev.get("nwb") == str(
+        Path(args.nwb).resolve())  # fmt: skip
+    nwb = check_nwb_output(args.nwb, args.force or again)
+    if nwb is not None and nwb.resolve() in {q.resolve() for q in names.values()}:
+        raise LfmlocError(f"--nwb {nwb} is one of the run's other outputs; give it its own name")
     if args.baseline_percentile > 100:
         raise LfmlocError(f"--baseline-percentile {args.baseline_percentile:g}: at most 100")
     frames, sized, grid, grid_source, camera, camera_source = c.open_data(
@@ -442,6 +447,7 @@ def run(args: argparse.Namespace) -> int:
             cells, mean, sidecar, timings = _localize_cells(
                 args, frames, sized, grid, camera, settings, names, data, user_settings,
                 progress)  # fmt: skip
+            sidecar["nwb"] = None if nwb is None else str(nwb.resolve())
         else:
             cells, mean = _resumed_cells(names, int(prev["cells"]), shape)
             sidecar, timings = prev, {}
@@ -553,15 +559,15 @@ def run(args: argparse.Namespace) -> int:
     half_y = shape[0] * sized.pixel_size_specimen_um / 2
     traces_figure(cells, traces, d, args.frame_rate_hz, names["traces.png"],
                   summary=mean, extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
+    if nwb is not None:  # before the run is marked complete: --resume can still write it
+        write_nwb(nwb, cells, traces, d, args.frame_rate_hz, {
+            "session_description": f"lfmloc traces of {args.stack}", **sidecar},
+            overwrite=args.force or again)  # fmt: skip
     timings["total_s"] = time.perf_counter() - t_start
     sidecar.update(complete=True)
     lio.write_json(names["traces.json"], {**sidecar, "timings": {
         k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()}},
         overwrite=True)  # fmt: skip
-    if nwb is not None:
-        write_nwb(nwb, cells, traces, d, args.frame_rate_hz, {
-            "session_description": f"lfmloc traces of {args.stack}", **sidecar},
-            overwrite=args.force)  # fmt: skip
     failed = len(sidecar["failed_frames"])
     rate = timings["demix_frames_per_s"]
     where = ""

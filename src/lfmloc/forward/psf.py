@@ -73,6 +73,7 @@ import dataclasses
 import functools
 import math
 import numbers
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,8 +117,8 @@ _CACHE_VERSION = 2
 #: the largest depth the model computes (:func:`max_depth_um`).
 _MAX_GRID = 6144
 
-#: Threads of each FFT (-1: all cores); worker processes of a parallel build use 1
-#: (:mod:`lfmloc.parallel`).
+#: Threads of each FFT (-1: all cores); while a build's threads run, their share of the
+#: cores (:mod:`lfmloc.parallel`).
 FFT_WORKERS = -1
 #: The most memory one pattern stack may take (bytes).
 MAX_STACK_BYTES = 8e9
@@ -674,6 +675,10 @@ class _Propagator:
         """
         return self._to_sensor(self.native_field(profile_r, profile_u, x_um, y_um, n_lenslets))
 
+    def window(self, n_lenslets: int) -> int:
+        """Samples across the padded window of ``n_lenslets`` lenslets."""
+        return (n_lenslets + 2 * self.sampling.pad_lenslets) * self.sampling.samples_per_lenslet
+
     def native_field(
         self,
         profile_r: np.ndarray,
@@ -1105,7 +1110,8 @@ class PatternComputer:
 
     Holds the shared Bessel matrix and the propagation grids, so that calling
     :meth:`stack` for several depth ranges (for instance streaming over
-    depths) costs no more than one call for all of them.
+    depths) costs no more than one call for all of them (the grids of a
+    threaded build are each thread's own and are not kept).
     """
 
     def __init__(self, optics: Microscope, sampling: Sampling | None = None) -> None:
@@ -1203,13 +1209,21 @@ class PatternComputer:
 
         from .. import parallel
 
-        workers = min(parallel.n_workers(), len(units))
+        workers = min(parallel.n_workers(), len(units)) if units else 1
+        if workers > 1:  # each grid takes about 80 bytes a sample while it is computed
+            side = self._prop.window(2 * int(radii.max()) + 1)
+            workers = parallel.memory_cap(workers, 80.0 * side**2)
         try:
-            if workers > 1:  # each thread its own grids; a depth's cost grows with its area
-                cost = [len(u) * float(2 * radii[u[0]] + 3) ** 2 for u in units]
-                groups = parallel.split(cost, workers, contiguous=False)
-                parallel.run(compute, [([units[i] for i in g], _Propagator(optics, sampling))
-                                       for g in groups], workers)  # fmt: skip
+            if workers > 1:  # one task per unit, the costliest (largest grid) first
+                local = threading.local()
+
+                def one(unit: list[int]) -> None:
+                    if not hasattr(local, "prop"):  # each thread its own grids
+                        local.prop = _Propagator(optics, sampling)
+                    compute([unit], local.prop)
+
+                order = sorted(units, key=lambda u: -(len(u) * int(radii[u[0]])))
+                parallel.run(one, [(u,) for u in order], workers)
             elif units:
                 compute(units, self._prop)
         finally:
@@ -1279,9 +1293,12 @@ def pattern_stack(
     """Point-source patterns over depths and a grid of sub-lenslet offsets.
 
     The Debye profile is computed once per depth from one shared Bessel
-    matrix; offsets related by the square lenslet's symmetries are computed
-    once (for a pupil phase with ``m != 0`` Zernike terms every offset is
-    computed from the 2-D pupil, :func:`stored_offset_pairs`); each depth is
+    matrix (once for two opposite depths without aberrations: the field at
+    -z is the complex conjugate of the field at z); depths are spread over
+    threads (:mod:`lfmloc.parallel`, ``LFMLOC_WORKERS``); offsets related by
+    the square lenslet's symmetries are computed once (for a pupil phase with
+    ``m != 0`` Zernike terms every offset is computed from the 2-D pupil,
+    :func:`stored_offset_pairs`); each depth is
     cropped to its geometric footprint plus the aberrations' spread. Results are cached
     on disk per depth (:func:`lfmloc.cache.cache_dir`), keyed by a hash of the optics, the
     sampling, the level and the offsets; an unreadable or mismatched entry is
@@ -1442,6 +1459,8 @@ def ball_weights_raw(
         raise InputError(f"axes = {axes} must be three factors in (0, 10]")
     if strides is None:
         strides = np.ones(len(depths), dtype=int)
+    elif len(strides) != len(depths) or np.any(np.asarray(strides) < 1):
+        raise InputError(f"strides: one integer >= 1 per lattice depth ({len(depths)}) expected")
     width = max(h * int(np.max(strides)), dz)  # ramp width across the surface: one cell
     gx = lattice_range(x_um, radius_um * ax + width / 2)
     gy = lattice_range(y_um, radius_um * ay + width / 2)

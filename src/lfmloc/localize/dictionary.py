@@ -286,9 +286,11 @@ def source_stack(
 
             bar = tqdm(total=len(todo), desc="one-time build: balls", unit="depth")
 
-        def render(run: list[int]) -> None:  # neighbouring depths share their balls' slices
-            slices = _BallSlices(points, n_offsets, step, radius_um)
+        def render(run: list[int], stop=None) -> None:  # neighbours share their slices
+            slices = _BallSlices(points, n_offsets, step, radius_um, depths[run])
             for m in run:
+                if stop is not None and stop.is_set():
+                    return
                 z = float(depths[m])
                 arr, reach = _trim(slices.balls(z, pairs), q, slices.last_reach)
                 unique[m] = arr
@@ -309,7 +311,8 @@ def source_stack(
                 )
                 cost = list((2 * reach + 3) ** 2)  # a ball's cost grows with its window's area
                 runs = parallel.split(cost, 2 * workers, contiguous=True)
-                parallel.run(render, [([todo[i] for i in r],) for r in runs], workers)
+                parallel.run(render, [([todo[i] for i in r],) for r in runs], workers,
+                             with_stop=True)  # fmt: skip
             else:
                 render(todo)
         finally:
@@ -350,35 +353,42 @@ class _BallSlices:
     on the point lattice's depth ``p`` depend only on the lateral offset of the
     centre and on ``|p - z|``: the slice of a ball at depth ``z`` is the slice
     of the ball at ``z + 2 (p - z)`` too, and of every other ball at that
-    distance. So the slices (sums of point patterns over the ball's lateral
-    cross-section, float32) are kept keyed by ``(p, |p - z|, offset)`` while a
-    ball still to come, in increasing ``z``, can use them: about half the
-    pattern additions of rendering each ball by itself, for the same sums
+    distance. So a slice (a sum of point patterns over the ball's lateral
+    cross-section, float32), keyed by ``(p, |p - z|, offset)``, is kept until
+    the ball ``2 p - z`` is rendered when that ball is still to come (in
+    increasing ``z``): about half the pattern additions of rendering each ball
+    by itself, for the same sums
     (float32 rounding, about 1e-7 relative). On lattices finer than
     :data:`STRIDE_LATTICE_UM` the slices far from focus are integrated on
     every other lattice point (:func:`ball_strides`).
     """
 
     def __init__(self, points: psf.PatternStack, n_offsets: int, step_um: float,
-                 radius_um: float) -> None:  # fmt: skip
+                 radius_um: float, ball_depths_um: np.ndarray) -> None:  # fmt: skip
         self.points, self.n, self.step, self.radius = points, n_offsets, step_um, radius_um
+        self._balls = np.asarray(ball_depths_um, dtype=float)  # to be rendered, increasing
         self.q = points.samples_per_lenslet
         self.strides = ball_strides(points.optics, points.depths_um, n_offsets)
         self._slices: dict[tuple[int, float, tuple[float, float]], tuple[np.ndarray, int]] = {}
         self.last_reach = 0
 
     def _slice(
-        self, mp: int, d: float, pair: tuple[float, float], entries: list[tuple]
+        self, mp: int, d: float, pair: tuple[float, float], entries: list[tuple], z: float
     ) -> tuple[np.ndarray, int]:
         key = (mp, d, pair)
-        hit = self._slices.get(key)
+        hit = self._slices.pop(key, None)  # each kept slice has one more use
         if hit is None:
             reach = int(self.points.radius_lenslets[mp]) + max(
                 max(abs(e[3]), abs(e[4])) for e in entries
             )
             img = np.zeros(((2 * reach + 1) * self.q,) * 2, dtype=np.float32)
             psf.render_weights(self.points, entries, img, (-reach, -reach))
-            hit = self._slices[key] = (img, reach)
+            hit = (img, reach)
+            # kept only for the one other ball it belongs to, the mirror image 2p - z of
+            # this one, if that is still to come
+            mirror = 2.0 * float(self.points.depths_um[mp]) - z
+            if mirror > z + 1e-6 and np.any(np.abs(self._balls - mirror) < 1e-6):
+                self._slices[key] = hit
         return hit
 
     def balls(self, z: float, pairs: list[tuple[float, float]]) -> np.ndarray:
@@ -398,7 +408,7 @@ class _BallSlices:
             for e in raw:
                 by_depth.setdefault(e[0], []).append(e)
             parts = [
-                self._slice(mp, round(abs(float(depths[mp]) - z), 6), (ua, ub), entries)
+                self._slice(mp, round(abs(float(depths[mp]) - z), 6), (ua, ub), entries, z)
                 for mp, entries in by_depth.items()
             ]
             rendered.append((parts, total))
