@@ -108,3 +108,27 @@ def test_fine_lattices_integrate_far_slices_on_every_other_point(scope):
         img = np.zeros(((2 * reach + 1) * q,) * 2)
         psf.render_weights(points, w, img, (-reach, -reach))
         assert _rel(stack.unique[0][0], dic._blur(img)) < tol
+
+
+def test_a_failing_task_cancels_the_rest_and_stops_the_running_ones():
+    import threading
+    import time
+
+    ran = []
+
+    def task(i, stop):
+        if i == 0:
+            raise ValueError("depth 0 failed")
+        for _ in range(200):  # a long task that checks for the stop between steps
+            if stop.is_set():
+                ran.append(("stopped", i))
+                return
+            time.sleep(0.005)
+        ran.append(("done", i))
+
+    t = time.perf_counter()
+    with pytest.raises(ValueError, match="depth 0 failed"):
+        parallel.run(task, [(i,) for i in range(20)], 2, with_stop=True)
+    assert time.perf_counter() - t < 0.9  # not the 20 x 1 s the tasks would take
+    assert len(ran) <= 2 and all(kind == "stopped" for kind, _ in ran)
+    assert threading.active_count() < 10
