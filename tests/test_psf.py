@@ -178,13 +178,13 @@ def test_cache_reuse_and_corruption(scope, monkeypatch, tmp_path):
         raise AssertionError("recomputed although cached")
 
     with monkeypatch.context() as m:
-        m.setattr(psf._Propagator, "sensor_intensity", boom)
+        m.setattr(psf._Propagator, "_to_sensor", boom)
         again = psf.pattern_stack(scope, depths, n_offsets=3)
     assert np.array_equal(again.unique[0], first.unique[0])
     # a different optics does not reuse it
     other = scope.replace(wavelength_um=0.6)
     with monkeypatch.context() as m:
-        m.setattr(psf._Propagator, "sensor_intensity", boom)
+        m.setattr(psf._Propagator, "_to_sensor", boom)
         with pytest.raises(AssertionError, match="recomputed"):
             psf.pattern_stack(other, depths, n_offsets=3)
     # a corrupt file is recomputed, not trusted
