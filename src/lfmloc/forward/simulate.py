@@ -27,7 +27,6 @@ plus scattered) when all its light falls on the sensor.
 from __future__ import annotations
 
 import math
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
@@ -269,8 +268,11 @@ class _Canvas:
 
 
 def _render_threaded(stack: psf.PatternStack, weights: list, cv: _Canvas) -> None:
-    """Render ``weights`` into ``cv`` with one thread per core (numpy frees the GIL)."""
-    n = min(os.cpu_count() or 1, 4)
+    """Render ``weights`` into ``cv`` on :func:`lfmloc.parallel.n_workers` threads (numpy
+    frees the GIL; ``LFMLOC_WORKERS=1`` renders in this thread)."""
+    from .. import parallel
+
+    n = parallel.n_workers()
     if n == 1 or len(weights) < 64:
         psf.render_weights(stack, weights, cv.image, cv.origin)
         return
