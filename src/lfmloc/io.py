@@ -101,25 +101,12 @@ def _default_mode() -> int:
     return 0o666 & ~umask
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def _write_atomically(path: Path, write, suffix: str = ".tmp") -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then move it into place with
+    the usual permissions: a reader, or an interrupted run, sees the old file or the whole
+    new one. Errors are raised, the temporary file removed."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.chmod(tmp, _default_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _write_tiff_atomically(path: Path, write) -> None:
-    """Call ``write(tmp)`` on a temporary TIFF beside ``path``, then move it into place: a
-    reader, or an interrupted run, sees the old file or the whole new one."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tif.tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=suffix)
     os.close(fd)
     try:
         write(tmp)
@@ -128,6 +115,15 @@ def _write_tiff_atomically(path: Path, write) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    _write_atomically(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def _write_tiff_atomically(path: Path, write) -> None:
+    """:func:`_write_atomically` for a TIFF (``write(tmp)`` writes it)."""
+    _write_atomically(path, write, ".tif.tmp")
 
 
 def _pixel_size(tif: tifffile.TiffFile) -> float | None:
@@ -804,20 +800,15 @@ def write_table(
     arrs = [np.asarray(columns[n]) for n in names]
     if len({len(a) for a in arrs}) > 1:
         raise InputError("table columns have different lengths")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w", newline="") as fh:
             w = csv.writer(fh, lineterminator="\n")
             w.writerow(names)
             for row in zip(*arrs, strict=True):
                 w.writerow(_fmt(row))
-        os.chmod(tmp, _default_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+
+    _write_atomically(path, write)
     return path
 
 
@@ -999,9 +990,9 @@ class TableWriter:
         except OSError as exc:
             raise InputError(f"cannot read {path} ({exc.strerror or exc})") from None
         if more:
-            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-            try:
-                with open(path, "rb") as src, os.fdopen(fd, "wb") as dst:
+
+            def keep(tmp: str) -> None:  # the rows up to ``end``, copied a block at a time
+                with open(path, "rb") as src, open(tmp, "wb") as dst:
                     left = end
                     while left > 0:
                         block = src.read(min(left, 1 << 20))
@@ -1011,12 +1002,8 @@ class TableWriter:
                         left -= len(block)
                     dst.flush()
                     os.fsync(dst.fileno())
-                os.chmod(tmp, _default_mode())
-                os.replace(tmp, path)
-            except BaseException:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-                raise
+
+            _write_atomically(path, keep)
         return cls(path, columns, _append_rows=rows), values
 
     def append(self, columns: dict[str, np.ndarray]) -> None:
