@@ -30,7 +30,7 @@ import json
 import statistics
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -138,10 +138,10 @@ def _pyolaf_frames() -> list:
 
 
 def score(results) -> dict:
-    """Pooled metrics over (estimate positions, sigmas, truth) per frame."""
+    """Pooled metrics over (estimate positions, sigmas, truth, fitted radii) per frame."""
     n_est = n_true = tp = 0
-    errs, sigs = [], []
-    for pos, sig, truth in results:
+    errs, sigs, radii = [], [], []
+    for pos, sig, truth, rad in results:
         n_est += len(pos)
         n_true += len(truth)
         ie, it = match(pos, truth, GATE_UM)
@@ -149,6 +149,7 @@ def score(results) -> dict:
         if len(ie):
             errs.append(pos[ie] - truth[it])
             sigs.append(sig[ie])
+            radii.append(rad[ie])
     e = np.vstack(errs) if errs else np.zeros((0, 3))
     s = np.vstack(sigs) if sigs else np.ones((0, 3))
     z = np.abs(e) / np.where(s > 0, s, np.inf)
@@ -160,6 +161,7 @@ def score(results) -> dict:
         "within_1sigma": float(np.mean(z <= 1)) if len(e) else float("nan"),
         "within_2sigma": float(np.mean(z <= 2)) if len(e) else float("nan"),
         "n_true": n_true,
+        "radius_median_um": float(np.median(np.concatenate(radii))) if radii else float("nan"),
     }
 
 
@@ -168,10 +170,19 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="one frame per condition")
     ap.add_argument("--only", default=None, help="comma-separated groups (radius, focal, ...)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--fixed-radius", action="store_true",
+                    help="fit with the radius held at r* (lfmloc before the fitted radius)")
+    ap.add_argument("--radius-range-rel", type=float, nargs=2, default=None,
+                    metavar=("LOW", "HIGH"), help="the fitted radius's range over r*")
     args = ap.parse_args(argv)
     seeds = [11] if args.quick else [11, 12]
     nominal = Microscope.preset().replace(sensor_shape_px=(SIDE, SIDE))
     settings = lz.Settings(depth_min_um=-40.0, depth_max_um=40.0)
+    if args.fixed_radius:
+        settings = replace(settings, radius_range_rel=None)
+    elif args.radius_range_rel:
+        settings = replace(settings, radius_range_rel=tuple(args.radius_range_rel))
+    print(f"radius stacks: {settings.radius_nodes_um or 'none (fixed r*)'}", flush=True)
     t = time.perf_counter()
     models = lz.prepare(nominal, settings, progress=True, log=print)
     print(f"models: {time.perf_counter() - t:.0f} s", flush=True)
@@ -195,7 +206,7 @@ def main(argv: list[str] | None = None) -> None:
                 res = lz.localize(raw, m, grid, NOMINAL_CAMERA)
                 times.append(time.perf_counter() - t)
                 sig = np.column_stack([res.x_sig_um, res.y_sig_um, res.z_sig_um])
-                results.append((res.positions, sig, truth))
+                results.append((res.positions, sig, truth, res.model_radius_um))
         else:
             for seed in seeds:
                 raw, truth, grid = _frame(c, seed)
@@ -204,11 +215,11 @@ def main(argv: list[str] | None = None) -> None:
                     res = lz.localize(raw, models, grid, NOMINAL_CAMERA)
                 except InputError as exc:  # refused: nothing found, and say why
                     print(f"{c.name}, seed {seed}: refused: {exc}")
-                    results.append((np.zeros((0, 3)), np.ones((0, 3)), truth))
+                    results.append((np.zeros((0, 3)), np.ones((0, 3)), truth, np.zeros(0)))
                     continue
                 times.append(time.perf_counter() - t)
                 sig = np.column_stack([res.x_sig_um, res.y_sig_um, res.z_sig_um])
-                results.append((res.positions, sig, truth))
+                results.append((res.positions, sig, truth, res.model_radius_um))
         s = score(results)
         s["s_per_frame"] = statistics.median(times) if times else float("nan")
         out[c.name] = s
@@ -216,11 +227,13 @@ def main(argv: list[str] | None = None) -> None:
             c.name, str(s["n_true"]), f"{s['recall']:.2f}", f"{s['precision']:.2f}",
             " / ".join(f"{v:.2f}" for v in s["rmse_um"]),
             " / ".join(f"{v:+.2f}" for v in s["bias_um"]),
-            f"{s['within_1sigma']:.2f}", f"{s['within_2sigma']:.2f}", f"{s['s_per_frame']:.1f}",
+            f"{s['within_1sigma']:.2f}", f"{s['within_2sigma']:.2f}",
+            f"{s['radius_median_um']:.1f}", f"{s['s_per_frame']:.1f}",
         ])  # fmt: skip
         print(f"{c.name}: done", flush=True)
     print_table(rows, ["condition", "cells", "recall", "precision", "RMSE x/y/z (um)",
-                       "bias x/y/z (um)", "<=1 sigma", "<=2 sigma", "s/frame"])  # fmt: skip
+                       "bias x/y/z (um)", "<=1 sigma", "<=2 sigma", "fitted radius (um)",
+                       "s/frame"])  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
 

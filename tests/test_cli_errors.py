@@ -119,6 +119,10 @@ def test_radius_bound_in_the_model():
         (["--threshold", "1.5"], "between 0 and 1"),
         (["--offset-adu", "nan"], "finite"),
         (["--radius-um", "0"], "--kind point"),
+        (["--radius-range-rel", "1.2", "1.6"], "LOW <= 1 <= HIGH"),
+        (["--radius-range-rel", "0.5"], "expected 2 arguments"),
+        (["--radius-range-rel", "0.5", "1.5", "--fixed-radius"], "give one of them"),
+        (["--kind", "point", "--radius-range-rel", "0.5", "1.5"], "points have no radius"),
     ],
 )  # fmt: skip
 def test_localize_refuses_settings_before_any_work(simulated, tmp_path, capsys, extra, match):

@@ -102,7 +102,10 @@ def test_scattering_background_does_not_make_cells(small_case):
     assert ev.rmse_3d_um < 1.0, ev.table()
 
 
-def test_small_cells_are_found_by_the_small_ball_hypothesis(small_case):
+def test_small_cells_are_found_by_the_fitted_radius_or_the_small_ball(small_case):
+    """A radius-1 um cell against r* = 5 um: the fitted radius goes to the range's lower
+    end (2 um); with the radius held, the small-ball hypothesis finds it; with neither, the
+    r* ball alone explains too little of it and it is rejected."""
     from lfmloc.camera import Camera
     from lfmloc.forward.simulate import Scene, simulate
 
@@ -112,9 +115,14 @@ def test_small_cells_are_found_by_the_small_ball_hypothesis(small_case):
     ev = evaluate(res.positions, _truth(scene))
     assert ev.tp == 1 and ev.fp == 0, ev.table()
     assert ev.rmse_3d_um < 0.5, ev.table()
-    assert res.model_radius_um[0] == small_case["settings"].small_radius_um
-    # the r* ball alone explains too little of it: the cell would be rejected
-    only_big = dataclasses.replace(small_case["settings"], small_radius_um=None)
+    assert res.model_radius_um[0] == pytest.approx(2.0, abs=0.3)
+    held = dataclasses.replace(small_case["settings"], radius_range_rel=None)
+    models = lz.prepare(small_case["optics"], held)
+    res = lz.localize(sim.raw, models, small_case["grid"], small_case["camera"])
+    ev = evaluate(res.positions, _truth(scene))
+    assert ev.tp == 1 and ev.fp == 0 and ev.rmse_3d_um < 0.5, ev.table()
+    assert res.model_radius_um[0] == held.small_radius_um
+    only_big = dataclasses.replace(held, small_radius_um=None)
     models = lz.prepare(small_case["optics"], only_big)
     assert len(lz.localize(sim.raw, models, small_case["grid"], small_case["camera"])) == 0
 

@@ -195,6 +195,39 @@ def add_depths(p: argparse.ArgumentParser, default=(-60.0, 60.0, 1.0), what="of 
                    + ("" if default is not None else "; default -60 60 1"))  # fmt: skip
 
 
+def add_radius_fit(p) -> None:
+    """``--radius-range-rel LOW HIGH`` and ``--fixed-radius`` (the fitted radius)."""
+    from ..localize.settings import Settings
+
+    lo, hi = Settings().radius_range_rel
+    p.add_argument("--radius-range-rel", type=positive_float, nargs=2, default=None,
+                   metavar=("LOW", "HIGH"),
+                   help="the cells' radius is fitted in this range relative to --radius-um "
+                        f"(default {lo:g} {hi:g}: {5 * lo:g}-{5 * hi:g} um for 5 um; a ball "
+                        "stack per 0.6 r* to build once)")  # fmt: skip
+    p.add_argument("--fixed-radius", action="store_true",
+                   help="hold every cell's radius at --radius-um (and try a 2 um ball where "
+                        "that explains a cell poorly) instead of fitting it")
+
+
+def radius_fit_changes(args: argparse.Namespace) -> dict:
+    """The Settings changes of :func:`add_radius_fit`'s flags (one-line errors)."""
+    rng = getattr(args, "radius_range_rel", None)
+    if getattr(args, "fixed_radius", False):
+        if rng is not None:
+            raise LfmlocError("--fixed-radius and --radius-range-rel: give one of them")
+        return {"radius_range_rel": None}
+    if rng is not None:
+        lo, hi = rng
+        if not lo <= 1.0 <= hi or lo == hi:
+            raise LfmlocError(
+                f"--radius-range-rel {lo:g} {hi:g}: need LOW <= 1 <= HIGH and LOW < HIGH "
+                "(relative to --radius-um)"
+            )
+        return {"radius_range_rel": (float(lo), float(hi))}
+    return {}
+
+
 def check_depth_grid(depths: list[float]) -> np.ndarray:
     lo, hi, step = depths
     if not (lo < hi and step > 0):
@@ -283,7 +316,7 @@ def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings):
     if (args.white is None) == (args.grid is None):
         raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
     sized = scope.replace(sensor_shape_px=shape)
-    reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.radius_um
+    reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.max_radius_um
     psf.check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
     if args.grid is not None:
         grid, grid_source = load_grid(args.grid, shape, scope), str(args.grid)

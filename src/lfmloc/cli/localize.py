@@ -38,6 +38,7 @@ def add(sub) -> None:
     g.add_argument("--radius-um", type=c.nonnegative_float, default=None,
                    help="radius r* of the cells (um) in the atoms and the fit; 0 fits points "
                         "(default: 5, or 0 with --kind point)")  # fmt: skip
+    c.add_radius_fit(g)
     c.add_depths(g, default=None, what="of the atoms and the fit")
     g.add_argument("--dictionary", default=None, help="a dictionary file from lfmloc dictionary")
     g.add_argument("--purify", choices=("highpass", "svd", "rpca", "svd+highpass", "none"),
@@ -99,6 +100,10 @@ def settings_from(args: argparse.Namespace):
         kind=args.kind, radius_um=radius, depth_min_um=lo, depth_max_um=hi, depth_step_um=step,
         small_radius_um=small if radius > small else None,
     )  # fmt: skip
+    if radius > 0:
+        changes.update(c.radius_fit_changes(args))
+    elif getattr(args, "radius_range_rel", None) is not None:
+        raise LfmlocError("--radius-range-rel with points (--radius-um 0): points have no radius")
     if args.paper:
         return paper_settings(**changes)
     if args.purify is not None:
@@ -188,8 +193,9 @@ def run(args: argparse.Namespace) -> int:
     cols = (["frame"] if n_frames > 1 else []) + [
         "x_um", "y_um", "z_um", "brightness", "score",
     ] + (["x_sig_um", "y_sig_um", "z_sig_um", "brightness_sig", "explained", "model_radius_um"]
-         if settings.refine else []) + (["split_x_um", "split_y_um", "split_z_um"]
-                                        if split else [])  # fmt: skip
+         if settings.refine else []) + (["radius_sig_um"] if settings.refine
+                                        and settings.fits_radius else []) + (
+        ["split_x_um", "split_y_um", "split_z_um"] if split else [])  # fmt: skip
     sidecar = {
         "lfmloc_version": __version__,
         "command": "localize",

@@ -79,6 +79,7 @@ def add(sub) -> None:
     g.add_argument("--radius-um", type=c.positive_float, default=None,
                    help="radius r* of the cells (um) in the atoms, the fit and the footprints "
                         "(default 5)")  # fmt: skip
+    c.add_radius_fit(g)
     c.add_depths(g, default=None, what="of the atoms and the fit")
     g.add_argument("--summary", choices=SUMMARIES, default="mean",
                    help="the image of the recording the cells are localized on")  # fmt: skip
@@ -136,6 +137,7 @@ def localize_settings(args: argparse.Namespace):
     localize_cli.add(parser.add_subparsers())
     ns = parser.parse_args(["localize", "RAW.tif", "--out", "cells.csv"])
     ns.radius_um, ns.depths = args.radius_um, args.depths
+    ns.radius_range_rel, ns.fixed_radius = args.radius_range_rel, args.fixed_radius
     if args.threshold is not None:
         ns.threshold = args.threshold
     return localize_cli.settings_from(ns)

@@ -150,15 +150,17 @@ class SplitAperture:
 def split_aperture(
     lf: LightField,
     fits: list[CellFit],
-    stacks: dict[float, object],
+    models,
     read_variance: float,
 ) -> SplitAperture:
     """Fit every reported cell again from each half of the aperture, the others' light
-    subtracted (their full-aperture fits), starting at its full-aperture position.
+    subtracted (their full-aperture fits), starting at its full-aperture position, its
+    radius held at the full-aperture fit's.
 
-    ``stacks`` maps a model radius (um) to its source stack (:class:`Models`' ``stack``
-    and ``small_stack``).
+    ``models``: the :class:`~lfmloc.localize.models.Models` the cells were fitted with.
     """
+    from .refine import make_fitter
+
     n = lf.n_angular
     c = (n - 1) // 2
     out = []
@@ -166,15 +168,28 @@ def split_aperture(
         cols = np.tile(half, lf.mask.shape[1])  # the rectified image's columns of this half
         positions = []
         sigmas = []
-        for radius in sorted({f.radius_um for f in fits}):
-            fitter = CellFitter(lf, stacks[radius], read_variance, radius)
+        ranged = make_fitter(lf, models, read_variance)
+        lo, hi = float(ranged.radii[0]), float(ranged.radii[-1])
+        # the cells whose radius the (fitted-radius) models span, and each fixed radius else
+        groups: dict[float | None, list[int]] = {}
+        for i, f in enumerate(fits):
+            inside = ranged.fits_radius and lo - 1e-9 <= f.radius_um <= hi + 1e-9
+            groups.setdefault(None if inside else float(f.radius_um), []).append(i)
+        for radius, members in groups.items():
+            if radius is None:
+                fitter = ranged
+            else:
+                stack = models.stack_for(radius)
+                if stack is None:
+                    raise ValueError(f"no source stack of radius {radius:g} um in the models")
+                fitter = CellFitter(lf, stack, read_variance, radius)
             fitter.sqrt_w = fitter.sqrt_w * cols[None, :]
             for f in fits:
                 fitter.add(f.model, f.box, 1.0)
-            for i, f in enumerate(fits):
-                if f.radius_um != radius:
-                    continue
-                g = fitter.fit(f.x_lenslet_um, f.y_lenslet_um, f.z_um, f)
+            for i in members:
+                f = fits[i]
+                g = fitter.fit(f.x_lenslet_um, f.y_lenslet_um, f.z_um, f,
+                               radius_um=f.radius_um, free_radius=False)  # fmt: skip
                 positions.append((i, (g.x_lenslet_um, g.y_lenslet_um, g.z_um)))
                 sigmas.append((i, (g.x_sig_um, g.y_sig_um, g.z_sig_um)))
         arr = np.zeros((len(fits), 3))

@@ -20,10 +20,20 @@ has three unknowns; its Jacobian is Kaufman's variable-projection Jacobian,
 from the analytic derivatives of the trilinear interpolation of ``s`` on the
 source stack's lattice (:func:`lfmloc.localize.dictionary.source_stack`).
 
-Bounds: +-1.5 lenslets laterally around the starting position, the source
-stack's depths in ``z``.
+With a fitted radius (:meth:`CellFitter.use_radii`) ``theta = (x, y, z, r)``
+and ``s(theta)`` is interpolated linearly in ``r`` between the ball stacks
+of the two radii that bracket it (16 lattice nodes)::
 
-The standard errors come from the full covariance of all eight parameters:
+    s(x, y, z, r) = (1 - t) s_a(x, y, z) + t s_b(x, y, z),  t = (r - r_a) / (r_b - r_a)
+
+a mixture of two balls, which follows a ball of radius ``r`` to 5-8 %
+relative L2 for stacks 3 um apart where a single ball of the wrong size is
+15-60 % off (:attr:`lfmloc.localize.settings.Settings.radius_step_rel`).
+
+Bounds: +-1.5 lenslets laterally around the starting position, the source
+stack's depths in ``z``, the stacks' radii in ``r``.
+
+The standard errors come from the full covariance of all the parameters:
 the larger, per parameter, of the model's ``(J^T W J)^-1`` inflated by the
 reduced chi-square when it is above one, and the cluster-robust (sandwich)
 covariance ``A^-1 (sum_g s_g s_g^T) A^-1`` with ``A = J^T W J`` and ``s_g``
@@ -78,7 +88,8 @@ class CellFit:
         Fraction of the light's variation around the cell (beyond the noise)
         that the cell explains (:func:`explained_fraction`).
     radius_um : float
-        Radius of the model it was fitted with.
+        Radius of the model it was fitted with (um): the fitted radius where the
+        radius is a parameter.
     box : (int, int, int, int)
         Its window, lenslets ``k0:k1, l0:l1`` of the light field.
     model : ndarray, shape ((k1 - k0) N, (l1 - l0) N)
@@ -91,6 +102,8 @@ class CellFit:
         How much better the cell explains its window than a diffuse blob of light
         would (:meth:`WindowProblem.blob_cost`): the difference of the two fits'
         chi-squares, in units of the cell fit's reduced chi-square.
+    radius_sig_um : float
+        Standard error of a fitted radius (um); NaN where the radius was held.
     """
 
     x_lenslet_um: float
@@ -109,6 +122,7 @@ class CellFit:
     chi2_red: float = 1.0
     nfev: int = 0
     blob_delta: float = math.inf
+    radius_sig_um: float = math.nan
 
 
 class CellFitter:
@@ -126,6 +140,8 @@ class CellFitter:
         Read-noise variance in photons (``Camera.read_variance_photons``).
     radius_um : float
         Radius of ``stack``'s source (recorded in the fits).
+
+    :meth:`use_radii` switches to a fitted radius.
     """
 
     def __init__(
@@ -149,26 +165,79 @@ class CellFitter:
         self.use(stack, radius_um)
 
     def use(self, stack: psf.PatternStack, radius_um: float) -> None:
-        """Fit with another source stack from now on (e.g. the small ball)."""
-        self.stack = stack
-        self.radius_um = float(radius_um)
-        self.z_lo = float(stack.depths_um[0])
-        self.z_hi = float(stack.depths_um[-1])
+        """Fit with another source stack from now on (e.g. the small ball), radius fixed."""
+        self.use_radii([(float(radius_um), stack)])
+
+    def use_radii(self, stacks: list[tuple[float, psf.PatternStack]] | tuple) -> None:
+        """Fit the radius too, between the radii of these ``(radius_um, stack)`` pairs
+        (increasing radii, stacks on the same lattice); one pair fixes the radius."""
+        stacks = [(float(r), st) for r, st in stacks]
+        if not stacks:
+            raise ValueError("use_radii needs at least one (radius_um, stack)")
+        radii = np.array([r for r, _ in stacks])
+        if np.any(np.diff(radii) <= 0):
+            raise ValueError(f"the stacks' radii {radii.tolist()} must increase")
+        d0 = stacks[0][1].depths_um
+        for _, st in stacks[1:]:
+            if st.depths_um.shape != d0.shape or not np.allclose(st.depths_um, d0) or len(
+                st.offsets_um) != len(stacks[0][1].offsets_um):  # fmt: skip
+                raise ValueError("the radius stacks must share one source lattice")
+        self.stacks = [st for _, st in stacks]
+        self.radii = radii
+        self.stack = self.stacks[0] if len(stacks) == 1 else self.stacks[
+            int(np.argmin(np.abs(radii - np.median(radii))))]  # fmt: skip
+        self.radius_um = float(radii[0]) if len(radii) == 1 else float(np.median(radii))
+        self.z_lo = float(d0[0])
+        self.z_hi = float(d0[-1])
+
+    @property
+    def fits_radius(self) -> bool:
+        """Whether the radius is a fitted parameter (more than one stack)."""
+        return len(self.radii) > 1
 
     # ------------------------------------------------------------------ the model
     def window(self, z: float, k: int, l: int) -> tuple[int, int, int, int]:
         """Lenslets ``k0:k1, l0:l1`` holding the light of a source at depth ``z`` near (k, l)."""
-        st = self.stack
-        reach = int(st.radius_lenslets[int(np.argmin(np.abs(st.depths_um - z)))])
-        reach = max(reach, 2)
+        m = int(np.argmin(np.abs(self.stacks[0].depths_um - z)))
+        reach = max(max(int(st.radius_lenslets[m]) for st in self.stacks), 2)
         kk, ll = self.shape_kl
         return max(k - reach, 0), min(k + reach + 1, kk), max(l - reach, 0), min(l + reach + 1, ll)
 
+    @property
+    def n_nodes(self) -> int:
+        """Lattice-node patterns per evaluation: 8, or 16 with a fitted radius."""
+        return 16 if self.fits_radius else 8
+
     def nodes(self, theta: np.ndarray, box, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The 8 lattice-node patterns around ``theta`` cropped to the window (into ``out``,
-        shape (8, window pixels)), their trilinear weights ``w`` (8,) and the weights'
-        derivatives ``dw`` (3, 8) in x, y, z (per um)."""
-        st = self.stack
+        """The lattice-node patterns around ``theta = (x, y, z[, r])`` cropped to the window
+        (into ``out``, shape (:attr:`n_nodes`, window pixels)), their weights ``w`` and
+        the weights' derivatives ``dw`` (4, n_nodes) in x, y, z (per um) and r (per um; 0
+        when the radius is fixed). Fixed radius: the 8 trilinear nodes of the stack. Fitted
+        radius: the 8 of each of the two stacks whose radii bracket ``r``, weighted
+        ``1 - t`` and ``t``."""
+        if not self.fits_radius:
+            w, dw3 = self._nodes_one(self.stacks[0], theta, box, out)
+            return w, np.vstack([dw3, np.zeros((1, 8))])
+        radii = self.radii
+        r = float(theta[3]) if len(theta) > 3 else self.radius_um
+        j = int(min(max(np.searchsorted(radii, r, side="right") - 1, 0), len(radii) - 2))
+        dr = float(radii[j + 1] - radii[j])
+        t = min(max((r - float(radii[j])) / dr, 0.0), 1.0)
+        wa, dwa = self._nodes_one(self.stacks[j], theta, box, out[:8])
+        wb, dwb = self._nodes_one(self.stacks[j + 1], theta, box, out[8:])
+        w = np.r_[(1.0 - t) * wa, t * wb]
+        dw = np.zeros((4, 16))
+        dw[:3, :8] = (1.0 - t) * dwa
+        dw[:3, 8:] = t * dwb
+        dw[3, :8] = -wa / dr
+        dw[3, 8:] = wb / dr
+        return w, dw
+
+    def _nodes_one(
+        self, st: psf.PatternStack, theta: np.ndarray, box, out: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The 8 trilinear nodes of one stack: patterns into ``out`` (8, n), ``w`` (8,) and
+        ``dw`` (3, 8)."""
         n = len(st.offsets_um)
         h = self.p / n
         c = (n - 1) / 2.0
@@ -219,11 +288,20 @@ class CellFitter:
 
     # ------------------------------------------------------------------ one cell
     def problem(
-        self, x_l: float, y_l: float, z: float, previous: CellFit | None = None
+        self,
+        x_l: float,
+        y_l: float,
+        z: float,
+        previous: CellFit | None = None,
+        *,
+        radius_um: float | None = None,
+        free_radius: bool = False,
     ) -> WindowProblem:
         """The least-squares problem of a cell near lenslet-frame ``(x_l, y_l, z)``: its
         window, the data there less the other cells' light (this cell's ``previous`` fit
-        added back), the weights and the background columns."""
+        added back), the weights and the background columns. With ``free_radius`` its
+        parameters are ``(x, y, z, r)``, else ``(x, y, z)`` with the radius held at
+        ``radius_um`` (default the fitter's)."""
         first = self.lf.first_lenslet
         q = self.q
         kk, ll = self.shape_kl
@@ -251,7 +329,8 @@ class CellFitter:
         bgm[2] = (prof * gl).ravel() * sw
         bgm[3] = sw  # a constant: uniform stray light, or an error in the camera offset
         n_valid = int(self.valid[rows, cols].sum())
-        return WindowProblem(self, box, d.ravel() * sw, sw, bgm, n_valid)
+        r = self.radius_um if radius_um is None else float(radius_um)
+        return WindowProblem(self, box, d.ravel() * sw, sw, bgm, n_valid, r, free_radius)
 
     def fit(
         self,
@@ -262,6 +341,8 @@ class CellFitter:
         *,
         screen: float = 0.0,
         max_nfev: int = 15,
+        radius_um: float | None = None,
+        free_radius: bool | None = None,
     ) -> CellFit:
         """Fit one cell starting at lenslet-frame ``(x_l, y_l, z)``.
 
@@ -270,14 +351,27 @@ class CellFitter:
         brightness at the starting position is less significant than this
         (brightness over its standard error), the position is not iterated
         (a cheap rejection of noise candidates). ``max_nfev``: model
-        evaluations of the least-squares solver.
+        evaluations of the least-squares solver. ``radius_um``: the starting
+        radius with a fitted radius (default ``previous``'s, else the middle
+        stack's), or the radius held when ``free_radius`` is False (default:
+        fitted whenever :attr:`fits_radius`).
         """
-        prob = self.problem(x_l, y_l, z, previous)
+        free = self.fits_radius if free_radius is None else bool(free_radius) and self.fits_radius
+        r0 = radius_um if radius_um is not None else (
+            previous.radius_um if previous is not None else self.radius_um)  # fmt: skip
+        r0 = float(np.clip(r0, self.radii[0], self.radii[-1]))
+        prob = self.problem(x_l, y_l, z, previous, radius_um=r0, free_radius=free)
         reach = LATERAL_REACH_LENSLETS * self.p
         z_hi = self.z_hi - 1e-6 if self.z_hi > self.z_lo else self.z_hi
-        lo = np.array([x_l - reach, y_l - reach, self.z_lo])
-        hi = np.array([x_l + reach, y_l + reach, max(z_hi, self.z_lo + 1e-9)])
-        theta0 = np.clip(np.array([x_l, y_l, z], float), lo, hi)
+        lo = [x_l - reach, y_l - reach, self.z_lo]
+        hi = [x_l + reach, y_l + reach, max(z_hi, self.z_lo + 1e-9)]
+        start = [x_l, y_l, z]
+        if free:
+            lo.append(float(self.radii[0]))
+            hi.append(float(self.radii[-1]))
+            start.append(r0)
+        lo, hi = np.array(lo), np.array(hi)
+        theta0 = np.clip(np.array(start, float), lo, hi)
         sol0 = prob.solve(theta0)
         cost0 = float(sol0.r @ sol0.r)
         iterate = max_nfev > 0
@@ -289,7 +383,7 @@ class CellFitter:
             # the unknowns are the offsets from the start, so that xtol is in um
             start = np.clip(theta0, lo + 1e-6, hi - 1e-6)
             sol = least_squares(
-                lambda u: prob.residual(start + u), np.zeros(3),
+                lambda u: prob.residual(start + u), np.zeros(len(start)),
                 jac=lambda u: prob.jacobian(start + u), bounds=(lo - start, hi - start),
                 method="trf", xtol=1e-3, ftol=1e-6, gtol=1e-8, max_nfev=max_nfev,
             )  # fmt: skip
@@ -318,11 +412,19 @@ class WindowProblem:
 
     ``residual(theta)`` is the weighted residual with the linear parameters
     solved exactly; ``jacobian(theta)`` its Kaufman variable-projection
-    Jacobian (exact where the residual vanishes), shape (n, 3).
+    Jacobian (exact where the residual vanishes), shape (n, 3), or (n, 4) with
+    ``free_radius`` (``theta = (x, y, z, r)``); otherwise the radius is held at
+    ``radius_um``.
     """
 
-    def __init__(self, fitter: CellFitter, box, dv, sw, bgm, n_valid: int) -> None:
+    def __init__(
+        self, fitter: CellFitter, box, dv, sw, bgm, n_valid: int,
+        radius_um: float | None = None, free_radius: bool = False,
+    ) -> None:  # fmt: skip
         self.fitter = fitter
+        self.radius_um = fitter.radius_um if radius_um is None else float(radius_um)
+        self.free_radius = bool(free_radius) and fitter.fits_radius
+        self.n_free = 4 if self.free_radius else 3
         self.box = box
         self.dv = dv
         self.sw = sw
@@ -330,13 +432,19 @@ class WindowProblem:
         self.n_valid = n_valid
         self._g_bb = bgm @ bgm.T
         self._b_d = bgm @ dv
-        self.n_params = 4 + len(bgm)  # x, y, z, brightness and the background's
-        self._nodes = np.empty((8, dv.size))
+        # x, y, z (and r), brightness and the background's
+        self.n_params = self.n_free + 1 + len(bgm)
+        self._nodes = np.empty((fitter.n_nodes, dv.size))
         self._last: tuple[bytes, _Solution] | None = None
+
+    def _full(self, theta: np.ndarray) -> np.ndarray:
+        """``(x, y, z, r)`` of the free parameters."""
+        theta = np.asarray(theta, float)
+        return theta if self.free_radius else np.r_[theta[:3], self.radius_um]
 
     def source(self, theta: np.ndarray) -> np.ndarray:
         """The unit source's light field in the window (photons per emitted photon), flat."""
-        w, _ = self.fitter.nodes(np.asarray(theta, float), self.box, self._nodes)
+        w, _ = self.fitter.nodes(self._full(theta), self.box, self._nodes)
         return w @ self._nodes
 
     def solve(self, theta: np.ndarray) -> _Solution:
@@ -344,7 +452,7 @@ class WindowProblem:
         key = theta.tobytes()
         if self._last is not None and self._last[0] == key:
             return self._last[1]
-        w, dw = self.fitter.nodes(theta, self.box, self._nodes)
+        w, dw = self.fitter.nodes(self._full(theta), self.box, self._nodes)
         sv = (w @ self._nodes) * self.sw
         bgm = self.bgm
         nb = 1 + len(bgm)
@@ -357,7 +465,7 @@ class WindowProblem:
         ginv = np.linalg.pinv(gram / np.outer(sc, sc), rcond=1e-10) / np.outer(sc, sc)
         coef = ginv @ rhs
         r = self.dv - coef[0] * sv - coef[1:] @ bgm
-        g = coef[0] * ((dw @ self._nodes) * self.sw[None, :])
+        g = coef[0] * ((dw[: self.n_free] @ self._nodes) * self.sw[None, :])
         sol = _Solution(r, coef, sv, gram, ginv, g)
         self._last = (key, sol)
         return sol
@@ -366,7 +474,7 @@ class WindowProblem:
         return self.solve(theta).r
 
     def jacobian(self, theta: np.ndarray) -> np.ndarray:
-        """``d r / d theta`` (n, 3): minus the model's derivative projected off the linear
+        """``d r / d theta`` (n, 3 or 4): minus the model's derivative projected off the linear
         columns ``[s, background]`` (Kaufman 1975)."""
         sol = self.solve(theta)
         amat = np.vstack([sol.sv[None, :], self.bgm])  # (5, n)
@@ -392,7 +500,7 @@ class WindowProblem:
         inflate = self._inflation(sol)
         beta = float(sol.coef[0])
         se_lin = self.brightness_se(sol)
-        full = np.vstack([sol.g, sol.sv[None, :], self.bgm])  # (x, y, z, beta, c0 .. c3)
+        full = np.vstack([sol.g, sol.sv[None, :], self.bgm])  # (x, y, z[, r], beta, c0 .. c3)
         try:
             a_inv = np.linalg.inv(full @ full.T)
             var = np.diag(a_inv) * inflate
@@ -411,10 +519,13 @@ class WindowProblem:
         cost = float(sol.r @ sol.r)
         chi2_red = cost / max(self.n_valid - self.n_params, 1)
         blob = (self.blob_cost(theta) - cost) / max(chi2_red, 1.0)
+        nf = self.n_free
+        full_theta = self._full(theta)
         return CellFit(
             float(theta[0]), float(theta[1]), float(theta[2]), beta * f.eff,
-            float(sig[3]) * f.eff, float(sig[0]), float(sig[1]), float(sig[2]),
-            beta / se_lin, expl, f.radius_um, self.box, model, chi2_red, nfev, blob,
+            float(sig[nf]) * f.eff, float(sig[0]), float(sig[1]), float(sig[2]),
+            beta / se_lin, expl, float(full_theta[3]), self.box, model, chi2_red, nfev, blob,
+            float(sig[3]) if self.free_radius else math.nan,
         )  # fmt: skip
 
     def blob_cost(self, theta: np.ndarray) -> float:

@@ -2,8 +2,9 @@
 
 :func:`prepare` builds (or loads from the on-disk cache) the depth dictionary
 of EPI atoms and the *source stacks* of the continuous fit (balls of radius
-``r*``, and of ``small_radius_um``, centred on a lattice of sub-lenslet
-offsets and depths) for one microscope and one set of
+``r*``, of ``small_radius_um``, and of the radii a fitted radius is
+interpolated between, centred on a lattice of sub-lenslet offsets and
+depths) for one microscope and one set of
 :class:`~lfmloc.localize.settings.Settings`. Every frame of a recording then
 reuses them: ``models = prepare(optics, settings)`` once, then
 ``localize(frame, models, grid, camera)`` per frame.
@@ -44,6 +45,11 @@ class Models:
         The ball atoms are taken from it.
     small_stack : PatternStack or None
         The same for balls of ``small_radius_um`` (None when that is None).
+    radius_stacks : tuple of (float, PatternStack)
+        The ball stacks a fitted radius is interpolated between
+        (:attr:`~lfmloc.localize.settings.Settings.radius_nodes_um`, increasing;
+        ``stack`` and ``small_stack`` among them where their radii are nodes);
+        empty when the radius is not fitted.
     seconds : float
         Time it took to build or load them.
     """
@@ -54,6 +60,7 @@ class Models:
     stack: psf.PatternStack
     small_stack: psf.PatternStack | None
     seconds: float
+    radius_stacks: tuple[tuple[float, psf.PatternStack], ...] = ()
 
     def check(self, optics: Microscope | None = None, settings: Settings | None = None) -> None:
         """Refuse optics or settings these models were not built for (one-line InputError)."""
@@ -87,7 +94,20 @@ class Models:
             "atoms": list(d.atoms.shape),
             "fit_radius_um": self.settings.fit_radius_um,
             "small_radius_um": self.settings.small_radius_um,
+            "radius_nodes_um": [r for r, _ in self.radius_stacks],
         }
+
+    def stack_for(self, radius_um: float) -> psf.PatternStack | None:
+        """The source stack of exactly this radius, if one was built."""
+        r = float(radius_um)
+        if abs(r - self.settings.fit_radius_um) < 1e-9:
+            return self.stack
+        if self.small_stack is not None and abs(r - float(self.settings.small_radius_um)) < 1e-9:
+            return self.small_stack
+        for node, st in self.radius_stacks:
+            if abs(r - node) < 1e-9:
+                return st
+        return None
 
 
 def _checked_dictionary(
@@ -153,6 +173,7 @@ def prepare(
     depths = settings.depths_um
     r_fit = settings.fit_radius_um
     radii = [r_fit] + ([] if settings.small_radius_um is None else [settings.small_radius_um])
+    radii += [r for r in settings.radius_nodes_um if r not in radii]
     if dictionary is None and settings.kind == "point" and r_fit != 0:
         radii.append(0.0)  # point atoms beside a ball fit
     t = time.perf_counter()
@@ -176,6 +197,13 @@ def prepare(
     small = None
     if settings.small_radius_um is not None:
         small = dic_mod.source_stack(optics, depths, settings.small_radius_um, progress=progress)
+    built = {r_fit: stack} | ({} if small is None else {float(settings.small_radius_um): small})
+    nodes = []
+    for r in settings.radius_nodes_um:
+        st = next((s for rr, s in built.items() if abs(rr - r) < 1e-9), None)
+        if st is None:
+            st = dic_mod.source_stack(optics, depths, r, progress=progress)
+        nodes.append((float(r), st))
     return Models(
-        optics, replace(settings), dic, stack, small, time.perf_counter() - t
+        optics, replace(settings), dic, stack, small, time.perf_counter() - t, tuple(nodes)
     )

@@ -78,8 +78,11 @@ class Localization:
         Fraction of the light's variation around each cell that the cell
         explains (with the fit).
     model_radius_um : ndarray or None, shape (n,)
-        Radius of the model each cell was fitted with: ``radius_um`` (r*),
-        or ``small_radius_um`` where the small ball explained it better.
+        Radius of the model each cell was fitted with (um): the fitted radius
+        (``Settings.radius_range_rel``), else ``radius_um`` (r*), or
+        ``small_radius_um`` where the small ball explained it better.
+    radius_sig_um : ndarray or None, shape (n,)
+        Standard error of the fitted radius (um; NaN where it was held).
     settings : Settings
     timings_s : dict
         Seconds per stage.
@@ -123,6 +126,7 @@ class Localization:
     brightness_sig: np.ndarray | None = None
     explained: np.ndarray | None = None
     model_radius_um: np.ndarray | None = None
+    radius_sig_um: np.ndarray | None = None
     timings_s: dict = field(default_factory=dict)
     csc_info: dict = field(default_factory=dict)
     lightfield: LightField | None = None
@@ -149,12 +153,15 @@ class Localization:
 
     def table(self) -> dict[str, np.ndarray]:
         """The columns of ``cells.csv``: position, brightness, score (and standard errors,
-        the fitted fraction explained and the model radius with the fit)."""
+        the fitted fraction explained and the model radius, with its standard error where
+        it is fitted, with the fit)."""
         out = {c: getattr(self, c) for c in _COLUMNS}
         if self.x_sig_um is not None:
             out.update({c: getattr(self, c) for c in _SIG_COLUMNS})
             out["explained"] = self.explained
             out["model_radius_um"] = self.model_radius_um
+            if self.settings.fits_radius and self.radius_sig_um is not None:
+                out["radius_sig_um"] = self.radius_sig_um
         if self.split_x_um is not None:
             out.update({c: getattr(self, c) for c in _SPLIT_COLUMNS})
         return out
@@ -397,6 +404,7 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
             brightness_sig=np.array([f.brightness_sig for f in fits]),
             explained=np.array([f.explained for f in fits]),
             model_radius_um=np.array([f.radius_um for f in fits]),
+            radius_sig_um=np.array([f.radius_sig_um for f in fits]),
         )  # fmt: skip
         fm = frame_model(lf, fits)
         res.correlation = fm.correlations()
@@ -406,10 +414,7 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
             res.split_x_um = res.split_y_um = res.split_z_um = np.zeros(0)
             res.split_normalised = np.zeros((0, 3))
         elif split:
-            stacks = {settings.fit_radius_um: models.stack}
-            if models.small_stack is not None:
-                stacks[settings.small_radius_um] = models.small_stack
-            sp = split_aperture(lf, fits, stacks, camera.read_variance_photons)
+            sp = split_aperture(lf, fits, models, camera.read_variance_photons)
             xa, ya = _lenslet_um_to_sensor(lf, sp.half_a[:, 0], sp.half_a[:, 1])
             xb, yb = _lenslet_um_to_sensor(lf, sp.half_b[:, 0], sp.half_b[:, 1])
             res.split_x_um = 0.5 * (np.asarray(xa) - np.asarray(xb))

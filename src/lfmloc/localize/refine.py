@@ -5,8 +5,10 @@ each against the light field minus the other cells' fitted light; a later
 pass refits the plausible cells whose windows overlap another's, now with
 all their neighbours' light known. Candidates far from significant at their
 starting position (noise, in a dim frame: hundreds of them) are not
-iterated. A significant fit that the ``r*`` ball explains poorly is fitted
-again as a ball of ``small_radius_um``, and the better explained kept.
+iterated. With a fitted radius (``Settings.radius_range_rel``) every fit has
+the radius as a fourth parameter, starting at ``r*``. A significant fit that
+its model explains poorly is fitted again as a ball of ``small_radius_um``
+(when that is below the fitted radii), and the better explained kept.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from .fit import CellFit, CellFitter
 from .models import Models
 from .settings import Settings
 
-__all__ = ["refine", "lenslet_index_to_um"]
+__all__ = ["refine", "lenslet_index_to_um", "make_fitter"]
 
 
 def lenslet_index_to_um(
@@ -39,6 +41,15 @@ def _overlapping(boxes: np.ndarray, i: int, among: np.ndarray) -> bool:
     return bool(np.any(hit & (among != i)))
 
 
+def make_fitter(lf: LightField, models: Models, read_variance: float) -> CellFitter:
+    """A :class:`CellFitter` for the models' fit: the radius fitted between
+    ``models.radius_stacks`` when there are several, else the r* stack."""
+    fitter = CellFitter(lf, models.stack, read_variance, models.settings.fit_radius_um)
+    if len(models.radius_stacks) > 1:
+        fitter.use_radii(models.radius_stacks)
+    return fitter
+
+
 def refine(
     lf: LightField,
     candidates: Candidates,
@@ -55,14 +66,15 @@ def refine(
         The decoded (not purified) light field.
     candidates : Candidates
     models : Models
-        ``models.stack`` is the fit's model; ``models.small_stack`` the small ball.
+        ``models.stack`` is the fit's model (``models.radius_stacks`` with a fitted
+        radius); ``models.small_stack`` the small ball.
     settings : Settings
         ``refine_passes``, ``min_snr`` (screening: half of it), ``min_explained``.
     read_variance : float
         Read-noise variance in photons.
     progress : bool
     """
-    fitter = CellFitter(lf, models.stack, read_variance, settings.fit_radius_um)
+    fitter = make_fitter(lf, models, read_variance)
     x0, y0 = lenslet_index_to_um(lf, candidates.row_lenslet, candidates.col_lenslet)
     starts = [(float(x0[i]), float(y0[i]), float(candidates.z_um[i])) for i in range(len(x0))]
     fits: list[CellFit | None] = [None] * len(starts)
@@ -86,7 +98,8 @@ def refine(
             prev = fits[i]
             x, y, z = starts[i] if prev is None else (prev.x_lenslet_um, prev.y_lenslet_um,
                                                       prev.z_um)  # fmt: skip
-            new = fitter.fit(x, y, z, prev, screen=screen)
+            new = fitter.fit(x, y, z, prev, screen=screen, radius_um=settings.fit_radius_um
+                             if prev is None else None)  # fmt: skip
             if prev is not None:
                 fitter.add(prev.model, prev.box, -1.0)
             fitter.add(new.model, new.box, 1.0)
@@ -96,8 +109,9 @@ def refine(
         order = np.argsort([-f.brightness for f in fits], kind="stable") if fits else order
     if bar is not None:
         bar.close()
-    if models.small_stack is not None and settings.small_radius_um is not None:
-        fitter.use(models.small_stack, settings.small_radius_um)
+    small = settings.small_radius_um
+    if models.small_stack is not None and small is not None and small < fitter.radii[0] - 1e-9:
+        fitter.use(models.small_stack, small)
         for i, f in enumerate(fits):
             if f.explained >= settings.min_explained or f.snr < settings.min_snr:
                 continue

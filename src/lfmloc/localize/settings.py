@@ -20,6 +20,7 @@ EPIS = ("both", "horizontal")
 #: any of them needs :func:`lfmloc.localize.prepare` again.
 MODEL_FIELDS = (
     "kind", "radius_um", "depth_min_um", "depth_max_um", "depth_step_um", "small_radius_um",
+    "radius_range_rel", "radius_step_rel",
 )  # fmt: skip
 #: The largest number of depth planes a dictionary may have (a sanity bound, 20x the default).
 MAX_DEPTHS = 2500
@@ -143,6 +144,31 @@ class Settings:
         2: a 5 um ball explains only 28 % of an in-focus cell of radius
         1 um; radius-1 and 3 um cells are then found within 0.15 um
         (experiment 6). None fits r* only; it must be below ``radius_um``.
+        With a fitted radius (``radius_range_rel``) the second try is made
+        only when ``small_radius_um`` is below the range (by default it is
+        the range's lower end, so the radius fit covers it).
+    radius_range_rel : (float, float) or None
+        The cell's radius is a fourth fitted parameter, bounded to this range
+        relative to ``r*`` (default 0.4 to 1.6: 2 to 8 um for r* = 5). The
+        source is interpolated linearly in the radius between ball stacks at
+        ``r*`` and evenly spaced radii out to the bounds (at most
+        ``radius_step_rel * r*`` apart; 2, 5 and 8 um by default). A cell
+        whose size differs from r* otherwise biases the fit: on
+        benchmarks/bench_mismatch.py's frames (docs/benchmarks.md) cells of
+        radius 8 um had a lateral RMSE of 0.4 um and radius-10 um cells
+        split into two fits (precision 0.84) with a fixed 5 um ball. The
+        fitted radius is the ``model_radius_um`` column; it is a size
+        estimate good to about 0.5 um for cells well above the noise, not a
+        segmentation. One more ball stack to build for a new instrument
+        (8 um: about a third of the one-time build). None fits the fixed
+        ``r*`` (and the small ball); point sources (``radius_um`` 0) are
+        never given a radius.
+    radius_step_rel : float
+        The largest spacing of the radius stacks, relative to ``r*``.
+        Default 0.6 (3 um for r* = 5): a ball of any radius between two
+        stacks 3 um apart is their mixture to within 5-8 % relative L2 of
+        its light field, against 15-60 % for the nearer stack alone (paper's
+        optics, 15 um deep).
     merge_um : float
         A fit that lands within this distance (um, 3D) of a brighter one is
         the same cell and is dropped. Default 6, a little over a cell's
@@ -171,12 +197,14 @@ class Settings:
     min_explained: float = 0.75
     min_blob_delta: float | None = None
     small_radius_um: float | None = 2.0
+    radius_range_rel: tuple[float, float] | None = (0.4, 1.6)
+    radius_step_rel: float = 0.6
     merge_um: float = 6.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("kind", "purify", "epis", "refine"):
+            if f.name in ("kind", "purify", "epis", "refine", "radius_range_rel"):
                 continue
             if v is None:
                 if f.name in _OPTIONAL:
@@ -219,6 +247,21 @@ class Settings:
                 f"small_radius_um = {self.small_radius_um:g} must be >= 0 and below radius_um "
                 f"= {self.radius_um:g} (or None to fit r* only)"
             )
+        rng = self.radius_range_rel
+        if rng is not None:
+            ok = isinstance(rng, tuple | list) and len(rng) == 2
+            ok = ok and all(
+                not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
+                and math.isfinite(float(v)) for v in rng
+            )  # fmt: skip
+            if not ok or not 0 < float(rng[0]) <= 1.0 <= float(rng[1]) or rng[0] == rng[1]:
+                raise InputError(
+                    f"radius_range_rel = {rng!r} must be (low, high) with 0 < low <= 1 <= high "
+                    "and low < high (relative to radius_um), or None for a fixed radius"
+                )
+            object.__setattr__(self, "radius_range_rel", (float(rng[0]), float(rng[1])))
+        if not self.radius_step_rel > 0:
+            raise InputError(f"radius_step_rel = {self.radius_step_rel:g} must be > 0")
         if self.lam_rel is not None and not 0 < self.lam_rel < 1:
             raise InputError(f"lam_rel = {self.lam_rel:g} must be in (0, 1)")
         if not self.lam_sigma > 0:
@@ -250,6 +293,39 @@ class Settings:
     def fit_radius_um(self) -> float:
         """Radius of the fit's model (um): ``radius_um`` (r*; 0 for points)."""
         return float(self.radius_um)
+
+    @property
+    def radius_nodes_um(self) -> tuple[float, ...]:
+        """Radii (um) of the ball stacks the fitted radius is interpolated between,
+        increasing, ``radius_um`` among them; ``()`` when the radius is not fitted
+        (``radius_range_rel`` None, or points).
+
+        >>> Settings().radius_nodes_um
+        (2.0, 5.0, 8.0)
+        >>> Settings(radius_range_rel=(0.4, 2.2)).radius_nodes_um
+        (2.0, 5.0, 8.0, 11.0)
+        """
+        r = float(self.radius_um)
+        if self.radius_range_rel is None or r == 0:
+            return ()
+        lo, hi = (r * v for v in self.radius_range_rel)
+        step = self.radius_step_rel * r
+        n_lo = math.ceil((r - lo) / step - 1e-9) if r > lo else 0
+        n_hi = math.ceil((hi - r) / step - 1e-9) if hi > r else 0
+        below = [r - (r - lo) * k / n_lo for k in range(n_lo, 0, -1)] if n_lo else []
+        above = [r + (hi - r) * k / n_hi for k in range(1, n_hi + 1)] if n_hi else []
+        return tuple(round(v, 6) for v in below + [r] + above)
+
+    @property
+    def fits_radius(self) -> bool:
+        """Whether the fit has the cell's radius as a fourth parameter."""
+        return len(self.radius_nodes_um) > 1
+
+    @property
+    def max_radius_um(self) -> float:
+        """The largest radius a fit may use (um): the models must reach depths this far
+        beyond the depth range."""
+        return max((float(self.radius_um), *self.radius_nodes_um))
 
     def model_fields(self) -> dict:
         """The fields the prepared models depend on (:data:`MODEL_FIELDS`)."""
