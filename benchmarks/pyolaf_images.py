@@ -72,11 +72,21 @@ from lfmloc.optics import Microscope
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "reference"))
 
-SPACING_PX = 57  # pyolaf newSpacingPx: 3 x 19 samples per lenslet
-BIN = 3  # 57 -> 19 px per lenslet
-TEX = 19  # pyolaf superResFactor: voxels per lenslet (object sampling)
+BIN = 3  # pyolaf samples per rectified pixel along each axis (57 -> 19 px per lenslet)
 TOL = 0.005  # pyolaf's tolLFpsf in LFM_computeLFMatrixOperators
-PATTERN_VERSION = 1
+# 2: the grid holds the exact cone (pyolaf's LFM_computePSFsize is paraxial), and the
+# sampling follows the optics' pixels per lenslet (was fixed at 57 / 19, the paper's)
+PATTERN_VERSION = 2
+
+
+def spacing_px(optics: Microscope) -> int:
+    """pyolaf ``newSpacingPx``: 3 samples per rectified pixel (57 for the paper's 19 px)."""
+    return BIN * optics.rectified_pixels_per_lenslet
+
+
+def tex(optics: Microscope) -> int:
+    """pyolaf ``superResFactor``: one object voxel per rectified pixel (19 for the paper)."""
+    return optics.rectified_pixels_per_lenslet
 
 
 # ----------------------------------------------------------------------------- pyolaf setup
@@ -105,33 +115,40 @@ def pyolaf_camera(optics: Microscope) -> dict:
     from pyolaf_setup import pyolaf_camera as camera
 
     with _quiet():
-        return camera(optics, SPACING_PX)
+        return camera(optics, spacing_px(optics))
 
 
 def pyolaf_geometry(
-    optics: Microscope, depths_pyolaf: np.ndarray, n_lenslets: int = 27
+    optics: Microscope, depths_pyolaf: np.ndarray, n_lenslets: int | None = None
 ) -> tuple[dict, dict, dict, int]:
     """Camera, Resolution and lenslet centres (``n_lenslets`` odd, image of
-    ``57 n_lenslets`` px), with the sampling grids of ``LFM_computeLFMatrixOperators``
-    filled in for ``depths_pyolaf``; and the half-width of the pattern grid."""
+    ``spacing_px n_lenslets`` px; default enough for the grid), with the sampling grids of
+    ``LFM_computeLFMatrixOperators`` filled in for ``depths_pyolaf``; and the half-width of
+    the pattern grid, which holds the exact cone of the deepest depth
+    (`pyolaf_setup.footprint_half_lenslets`)."""
+    from pyolaf_setup import footprint_half_lenslets
+
     _, geometry, lf = _import_pyolaf()
     cam = pyolaf_camera(optics)
     d = np.sort(np.asarray(depths_pyolaf, float))
     step = float(np.diff(d).min()) if len(d) > 1 else 1.0
+    size = footprint_half_lenslets(optics, float(np.abs(d).max()))
+    if n_lenslets is None:
+        n_lenslets = 2 * (size + 4) + 1  # pyolaf's MLA uses the centres within size + 3
     with _quiet(), _fast_masks(geometry):
         centres, res, _, _ = geometry.LFM_computeGeometryParameters(
             cam,
             np.array([]),
             [float(d.min()), float(d.max())],
             step,
-            TEX,
+            tex(optics),
             False,
-            imgSize=np.array([SPACING_PX * n_lenslets] * 2),
+            imgSize=np.array([spacing_px(optics) * n_lenslets] * 2),
         )
     from pyolaf_setup import pyolaf_sampling_grids
 
     with _quiet():
-        half = pyolaf_sampling_grids(cam, res, centres)
+        half = pyolaf_sampling_grids(cam, res, centres, min_size=size)
     res["depths"] = d.copy()
     return cam, res, centres, half
 
@@ -171,8 +188,8 @@ def pyolaf_patterns(
             "optics": optics.replace(sensor_shape_px=(8, 8)).to_toml(),
             "depths": depths.tolist(),
             "dmax": dmax,
-            "spacing": SPACING_PX,
-            "tex": TEX,
+            "spacing": spacing_px(optics),
+            "tex": tex(optics),
             "tol": TOL,
         },
         sort_keys=True,
@@ -234,13 +251,14 @@ def ball_voxels(
     brightness: float,
     planes_z: np.ndarray,
     pitch_um: float,
+    tex: int = 19,
     sub_xy: int = 4,
     sub_z: int = 8,
 ) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
     """Voxel weights of a uniform ball on pyolaf's object grid.
 
     ``(k_c, l_c)``: centre in lenslet units of the lfmloc grid, ``z_c`` lfmloc depth.
-    Voxel ``r`` (integer) along a lenslet axis is centred at ``r / 19`` lenslets;
+    Voxel ``r`` (integer) along a lenslet axis is centred at ``r / tex`` lenslets;
     plane ``j`` (lfmloc depth ``planes_z[j]``) holds the slab of half the plane
     spacing either side. Returns ``(j, r_k, r_l, w)`` per plane, the weights summing
     to ``brightness`` over all planes.
@@ -249,13 +267,13 @@ def ball_voxels(
     lo, hi = float(planes_z.min()) - dz / 2, float(planes_z.max()) + dz / 2
     if z_c - radius_um < lo - 1e-9 or z_c + radius_um > hi + 1e-9:
         raise ValueError(f"ball at z = {z_c} um is not covered by the planes {planes_z}")
-    vox = pitch_um / TEX
+    vox = pitch_um / tex
     rv = radius_um / vox
-    rk = np.arange(math.floor(k_c * TEX - rv) - 1, math.ceil(k_c * TEX + rv) + 2)
-    rl = np.arange(math.floor(l_c * TEX - rv) - 1, math.ceil(l_c * TEX + rv) + 2)
+    rk = np.arange(math.floor(k_c * tex - rv) - 1, math.ceil(k_c * tex + rv) + 2)
+    rl = np.arange(math.floor(l_c * tex - rv) - 1, math.ceil(l_c * tex + rv) + 2)
     s_xy = (np.arange(sub_xy) + 0.5) / sub_xy - 0.5
-    yk = ((rk[:, None] + s_xy[None, :]) / TEX - k_c) * pitch_um  # um from the centre
-    xl = ((rl[:, None] + s_xy[None, :]) / TEX - l_c) * pitch_um
+    yk = ((rk[:, None] + s_xy[None, :]) / tex - k_c) * pitch_um  # um from the centre
+    xl = ((rl[:, None] + s_xy[None, :]) / tex - l_c) * pitch_um
     r2_lat = yk[:, :, None, None] ** 2 + xl[None, None, :, :] ** 2
     out = []
     total = 0.0
@@ -361,9 +379,11 @@ def make_pyolaf_image(
     cell_canvases: dict[int, np.ndarray] = {}
     per_cell_sum = np.zeros(n_cells)
     voxels = [
-        ball_voxels(k_c[i], l_c[i], truth[i, 2], radius_um, bright[i], planes_z, p_um)
+        ball_voxels(k_c[i], l_c[i], truth[i, 2], radius_um, bright[i], planes_z, p_um, tex(sized))
         for i in range(n_cells)
     ]
+    nv = tex(sized)  # voxels per lenslet
+    hv = (nv - 1) // 2  # the centre voxel
     for ad in abs_depths:
         pats, pdepths, secs = pyolaf_patterns(sized, float(ad), depths_pyolaf, cache=cache, log=log)
         timings["patterns_s"][f"{ad:g}"] = secs
@@ -387,8 +407,8 @@ def make_pyolaf_image(
                     ol = rl - q * cv.lr.start + (q - 1) // 2 + pad - c
                     target = cell_canvases.get(i)
                     for t in range(len(w)):
-                        a = int((rk[t] + 9) % TEX)  # sub-lenslet voxel 0..18 (9 = centre)
-                        b = int((rl[t] + 9) % TEX)
+                        a = int((rk[t] + hv) % nv)  # sub-lenslet voxel 0..18 (9 = centre)
+                        b = int((rl[t] + hv) % nv)
                         pat = w[t] * _full_pattern(pats[jd], a, b)
                         rect[ok[t] : ok[t] + s, ol[t] : ol[t] + s] += pat
                         if target is not None:
@@ -411,8 +431,8 @@ def make_pyolaf_image(
         "generator": "benchmarks/pyolaf_images.py",
         "pyolaf": {
             "version": _pyolaf_version(),
-            "newSpacingPx": SPACING_PX,
-            "superResFactor": TEX,
+            "newSpacingPx": spacing_px(sized),
+            "superResFactor": tex(sized),
             "binning": BIN,
             "tolLFpsf": TOL,
             "lenslet_wavenumber": "vacuum (2 pi / lambda)",
@@ -575,10 +595,12 @@ def validate_projector(optics: Microscope, z_um: float, planes_z, log=print) -> 
     pats, pdepths, _ = pyolaf_patterns(optics, abs(dp), depths_pyolaf, log=log)
     jd = int(np.argmin(np.abs(pdepths - dp)))
     cam, res, _, half = pyolaf_geometry(optics, [-np.max(np.abs(depths_pyolaf)), 0.0])
-    nl = 2 * (half // SPACING_PX) + 5
+    sp, nv = spacing_px(optics), tex(optics)
+    hv = (nv - 1) // 2
+    nl = 2 * (half // sp) + 5
     with _quiet(), _fast_masks(geometry):
         centres, res2, _, _ = geometry.LFM_computeGeometryParameters(
-            cam, np.array([]), [dp, dp], 1.0, TEX, False, imgSize=np.array([SPACING_PX * nl] * 2)
+            cam, np.array([]), [dp, dp], 1.0, nv, False, imgSize=np.array([sp * nl] * 2)
         )
     res2.update({k: res[k] for k in ("yspace", "xspace", "yMLspace", "xMLspace")})
     res2["usedLensletCenters"] = res["usedLensletCenters"]
@@ -593,23 +615,25 @@ def validate_projector(optics: Microscope, z_um: float, planes_z, log=print) -> 
         H = lf.ignoreSmallVals(lf.LFM_computeForwardPatternsWaves(stack, mla, vac, res2), TOL)
     # a ball 0.37 lenslet off the centre, its weights on the nearest plane only
     k_c, l_c = 0.37, -0.21
-    vox = ball_voxels(k_c, l_c, z_um, 5.0, 1.0, np.array([z_um]), optics.lenslet_pitch_specimen_um)
+    vox = ball_voxels(
+        k_c, l_c, z_um, 5.0, 1.0, np.array([z_um]), optics.lenslet_pitch_specimen_um, nv
+    )
     _, rk, rl, w = vox[0]
-    tex = TEX * nl
-    vol = np.zeros((tex, tex, 1), np.float32)
-    off_v = (tex + 1) // 2  # pyolaf: voxel index of the centre lenslet's centre
+    n_vox = nv * nl
+    vol = np.zeros((n_vox, n_vox, 1), np.float32)
+    off_v = (n_vox + 1) // 2  # pyolaf: voxel index of the centre lenslet's centre
     vol[off_v + rk, off_v + rl, 0] = w
     with _quiet():
         proj = np.asarray(
-            LFM_forwardProject(H, vol, centres, res2, np.array([SPACING_PX * nl] * 2), "quarter")
+            LFM_forwardProject(H, vol, centres, res2, np.array([sp * nl] * 2), "quarter")
         )
-    theirs = proj.reshape(nl * TEX, BIN, nl * TEX, BIN).sum(axis=(1, 3))
+    theirs = proj.reshape(nl * nv, BIN, nl * nv, BIN).sum(axis=(1, 3))
     s = pats.shape[-1]
     c = (s - 1) // 2
-    ours = np.zeros((nl * TEX + 2 * s, nl * TEX + 2 * s))
-    k0 = (nl - 1) // 2 * TEX + (TEX - 1) // 2 + s - c  # rectified index of voxel 0, padded
+    ours = np.zeros((nl * nv + 2 * s, nl * nv + 2 * s))
+    k0 = (nl - 1) // 2 * nv + hv + s - c  # rectified index of voxel 0, padded
     for t in range(len(w)):
-        a, b = int((rk[t] + 9) % TEX), int((rl[t] + 9) % TEX)
+        a, b = int((rk[t] + hv) % nv), int((rl[t] + hv) % nv)
         ours[k0 + rk[t] : k0 + rk[t] + s, k0 + rl[t] : k0 + rl[t] + s] += w[t] * _full_pattern(
             pats[jd], a, b
         )

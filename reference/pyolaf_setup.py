@@ -26,6 +26,7 @@ from lfmloc.errors import LfmlocError
 from lfmloc.optics import Microscope
 
 __all__ = [
+    "footprint_half_lenslets",
     "pyolaf_camera",
     "pyolaf_fast_masks",
     "pyolaf_point_pattern",
@@ -70,17 +71,34 @@ def pyolaf_camera(optics: Microscope, spacing_px: int) -> dict:
         return geometry.LFM_setCameraParams(str(path), spacing_px)
 
 
+def footprint_half_lenslets(optics: Microscope, max_abs_depth_um: float) -> int:
+    """Half-width (lenslets) of a pattern grid that holds all the light of an on-axis point
+    ``max_abs_depth_um`` from the native plane: the exact cone ``|z| tan(alpha)``, half a
+    lenslet, three Airy radii and one lenslet of margin (lfmloc's own window rule).
+
+    pyolaf sizes its grid with ``LFM_computePSFsize``, a paraxial estimate (``|z| NA / n``
+    instead of ``|z| tan(alpha)``) plus two lenslets: enough at NA 0.5 in air (tan / sin =
+    1.15), but for the paper's NA 1.0 in water (tan / sin = 1.51) the grid ends at the
+    cone's rim near 50-70 um and cuts into it beyond (22 lenslets against 22.8 at 100 um)."""
+    airy = 3.0 * optics.wavelength_um / optics.numerical_aperture
+    r = abs(max_abs_depth_um) * math.tan(optics.aperture_half_angle_rad) + airy
+    return int(math.ceil(r / optics.lenslet_pitch_specimen_um + 0.5)) + 1
+
+
 def pyolaf_setup(optics: Microscope, spacing_px: int, depths_pyolaf_um) -> tuple[dict, dict, int]:
     """pyolaf ``Camera`` and ``Resolution`` for ``optics`` and the half-width of its grid.
 
     ``depths_pyolaf_um`` are in pyolaf's convention (``-z``). The sampling grids
     that ``LFM_computeLFMatrixOperators`` would set are filled in, so
-    ``LFM_calcPSF`` and ``LFM_mlaTransmittance`` can be called directly.
+    ``LFM_calcPSF`` and ``LFM_mlaTransmittance`` can be called directly; the grid
+    is at least :func:`footprint_half_lenslets` wide (pyolaf's own is paraxial).
     """
     _, geometry, lf = _import_pyolaf()
     camera = pyolaf_camera(optics, spacing_px)
     depths = np.atleast_1d(np.asarray(depths_pyolaf_um, float))
     step = float(np.diff(np.sort(depths)).min()) if len(depths) > 1 else 1.0
+    size = footprint_half_lenslets(optics, float(np.abs(depths).max()))
+    n_img = max(41, 2 * (size + 4) + 1)  # lenslet centres for the grid (pyolaf uses size + 3)
     centres, res, _, _ = geometry.LFM_computeGeometryParameters(
         camera,
         np.array([]),
@@ -88,20 +106,21 @@ def pyolaf_setup(optics: Microscope, spacing_px: int, depths_pyolaf_um) -> tuple
         step,
         "default",
         False,
-        imgSize=np.array([spacing_px * 41, spacing_px * 41]),
+        imgSize=np.array([spacing_px * n_img, spacing_px * n_img]),
     )
     res["depths"] = depths.copy()
-    half = pyolaf_sampling_grids(camera, res, centres)
+    half = pyolaf_sampling_grids(camera, res, centres, min_size=size)
     return camera, res, half
 
 
-def pyolaf_sampling_grids(camera: dict, res: dict, centres) -> int:
+def pyolaf_sampling_grids(camera: dict, res: dict, centres, min_size: int = 0) -> int:
     """Fill in the sampling grids of ``res`` that ``LFM_computeLFMatrixOperators`` sets
     (used lenslet centres, PSF and lenslet sample coordinates); returns the PSF
-    grid's half-width in samples."""
+    grid's half-width in samples. ``min_size``: the least half-width in lenslets
+    (:func:`footprint_half_lenslets`; pyolaf's ``LFM_computePSFsize`` is paraxial)."""
     _, _, lf = _import_pyolaf()
     dr = np.array(res["depthRange"]) + camera["offsetFobj"]
-    size = lf.LFM_computePSFsize(dr[np.argmax(np.abs(dr))], camera)
+    size = max(float(lf.LFM_computePSFsize(dr[np.argmax(np.abs(dr))], camera)), float(min_size))
     res["usedLensletCenters"] = lf.LFM_getUsedCenters(size, centres)
     half = int(max(res["Nnum"][1] * size, 2 * res["Nnum"][1]))
     sr, nh = res["sensorRes"], res["Nnum_half"]

@@ -96,7 +96,7 @@ def blob_centres(o: Microscope, z: float, pattern: np.ndarray):
     kl, geo = kl[keep], geo[keep]
     u = (np.arange(q) - (q - 1) / 2) * px
     meas = []
-    for (a, b), g in zip(kl, geo):
+    for a, b in kl:
         m = lf[a + nl // 2, b + nl // 2]
         start = [(m.sum(axis=1) * u).sum() / m.sum(), (m.sum(axis=0) * u).sum() / m.sum()]
         meas.append([_window_centroid(m.sum(axis=ax), s0, W_PX * px, px)

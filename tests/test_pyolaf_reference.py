@@ -16,7 +16,12 @@ from lfmloc.forward import psf
 pyolaf = pytest.importorskip("pyolaf")
 yaml = pytest.importorskip("yaml")
 from pyolaf import lf as olaf_lf  # noqa: E402
-from pyolaf_setup import pyolaf_point_pattern, pyolaf_setup  # noqa: E402
+from pyolaf_setup import (  # noqa: E402
+    footprint_half_lenslets,
+    pyolaf_fast_masks,
+    pyolaf_point_pattern,
+    pyolaf_setup,
+)
 
 pytestmark = pytest.mark.reference
 
@@ -55,3 +60,22 @@ def test_sensor_pattern_matches_pyolaf_at_3x_spacing(scope):
     # pyolaf's own lenslet phase (medium wavenumber) is far from both
     medium = pyolaf_point_pattern(scope, z, 57, 2 * m + 1, vacuum_lenslets=False)
     assert np.linalg.norm(ours - medium) / np.linalg.norm(theirs) > 3 * rel
+
+
+def test_pyolaf_grid_holds_the_exact_cone(scope):
+    """pyolaf's own grid (LFM_computePSFsize) is paraxial: for NA 1.0 in water it cuts into
+    the light's cone beyond ~70 um; the reference set-up sizes it from ``|z| tan(alpha)``."""
+    import io
+    from contextlib import redirect_stdout
+
+    for z in (50.0, 70.0, 100.0):
+        cone = float(psf.footprint_radius_lenslets(scope, z))
+        with redirect_stdout(io.StringIO()), pyolaf_fast_masks():
+            camera, res, half = pyolaf_setup(scope, 19, [-z])
+            own = float(olaf_lf.LFM_computePSFsize(-z, camera))
+        grid = half / 19 - 0.5  # the outermost lenslet is half on the grid
+        assert grid >= cone + 1.0 and grid >= footprint_half_lenslets(scope, z) - 0.5
+        used = res["usedLensletCenters"]["px"].shape[0] // 2  # lenslets with a lens phase
+        assert used >= half / 19
+        if z == 100.0:
+            assert own - 0.5 < cone  # what the paraxial grid would have cut
