@@ -196,10 +196,17 @@ class CellFitter:
         return len(self.radii) > 1
 
     # ------------------------------------------------------------------ the model
-    def window(self, z: float, k: int, l: int) -> tuple[int, int, int, int]:
-        """Lenslets ``k0:k1, l0:l1`` holding the light of a source at depth ``z`` near (k, l)."""
+    def window(
+        self, z: float, k: int, l: int, radius_um: float | None = None
+    ) -> tuple[int, int, int, int]:
+        """Lenslets ``k0:k1, l0:l1`` holding the light of a source at depth ``z`` near (k, l):
+        the reach of the smallest stack at least ``radius_um`` large (default the fitter's
+        radius; the window is set where a fit starts, and a later pass starting from a
+        larger fitted radius gets a larger one)."""
         m = int(np.argmin(np.abs(self.stacks[0].depths_um - z)))
-        reach = max(max(int(st.radius_lenslets[m]) for st in self.stacks), 2)
+        r = self.radius_um if radius_um is None else float(radius_um)
+        j = min(int(np.searchsorted(self.radii, r - 1e-9)), len(self.radii) - 1)
+        reach = max(int(self.stacks[j].radius_lenslets[m]), 2)
         kk, ll = self.shape_kl
         return max(k - reach, 0), min(k + reach + 1, kk), max(l - reach, 0), min(l + reach + 1, ll)
 
@@ -208,23 +215,29 @@ class CellFitter:
         """Lattice-node patterns per evaluation: 8, or 16 with a fitted radius."""
         return 16 if self.fits_radius else 8
 
-    def nodes(self, theta: np.ndarray, box, out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def nodes(
+        self, theta: np.ndarray, box, out: np.ndarray, memo: dict | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The lattice-node patterns around ``theta = (x, y, z[, r])`` cropped to the window
         (into ``out``, shape (:attr:`n_nodes`, window pixels)), their weights ``w`` and
         the weights' derivatives ``dw`` (4, n_nodes) in x, y, z (per um) and r (per um; 0
         when the radius is fixed). Fixed radius: the 8 trilinear nodes of the stack. Fitted
         radius: the 8 of each of the two stacks whose radii bracket ``r``, weighted
-        ``1 - t`` and ``t``."""
+        ``1 - t`` and ``t``.
+
+        ``memo`` (a dict kept with ``out``, e.g. per :class:`WindowProblem`): which nodes
+        ``out`` holds, so that an evaluation in the same lattice cell as the last one (most
+        of a fit's steps) does not copy its patterns again."""
         if not self.fits_radius:
-            w, dw3 = self._nodes_one(self.stacks[0], theta, box, out)
+            w, dw3 = self._nodes_one(self.stacks[0], theta, box, out, memo, 0)
             return w, np.vstack([dw3, np.zeros((1, 8))])
         radii = self.radii
         r = float(theta[3]) if len(theta) > 3 else self.radius_um
         j = int(min(max(np.searchsorted(radii, r, side="right") - 1, 0), len(radii) - 2))
         dr = float(radii[j + 1] - radii[j])
         t = min(max((r - float(radii[j])) / dr, 0.0), 1.0)
-        wa, dwa = self._nodes_one(self.stacks[j], theta, box, out[:8])
-        wb, dwb = self._nodes_one(self.stacks[j + 1], theta, box, out[8:])
+        wa, dwa = self._nodes_one(self.stacks[j], theta, box, out[:8], memo, 0)
+        wb, dwb = self._nodes_one(self.stacks[j + 1], theta, box, out[8:], memo, 8)
         w = np.r_[(1.0 - t) * wa, t * wb]
         dw = np.zeros((4, 16))
         dw[:3, :8] = (1.0 - t) * dwa
@@ -234,10 +247,11 @@ class CellFitter:
         return w, dw
 
     def _nodes_one(
-        self, st: psf.PatternStack, theta: np.ndarray, box, out: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The 8 trilinear nodes of one stack: patterns into ``out`` (8, n), ``w`` (8,) and
-        ``dw`` (3, 8)."""
+        self, st: psf.PatternStack, theta: np.ndarray, box, out: np.ndarray,
+        memo: dict | None = None, slot: int = 0,
+    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The 8 trilinear nodes of one stack: patterns into ``out`` (8, n) unless ``memo``
+        says ``out`` holds them already, ``w`` (8,) and ``dw`` (3, 8)."""
         n = len(st.offsets_um)
         h = self.p / n
         c = (n - 1) / 2.0
@@ -253,7 +267,12 @@ class CellFitter:
         first = self.lf.first_lenslet
         ok, ol = k0 + first[0], l0 + first[1]  # frame lenslet of the window's corner
         hh, ww = (k1 - k0) * q, (l1 - l0) * q
-        out[:] = 0.0
+        key = (id(st), iz0, iy0, ix0, tuple(box))
+        copy = memo is None or memo.get(slot) != key
+        if copy:
+            out[:] = 0.0
+            if memo is not None:
+                memo[slot] = key
         w = np.empty(8)
         dw = np.empty((3, 8))
         i = 0
@@ -265,6 +284,9 @@ class CellFitter:
                     wx, dwx = (1.0 - fx, -1.0 / h) if ddx == 0 else (fx, 1.0 / h)
                     w[i] = wz * wy * wx
                     dw[:, i] = (dwx * wy * wz, wx * dwy * wz, wx * wy * dwz)
+                    if not copy:
+                        i += 1
+                        continue
                     m, ly, lx = min(iz0 + ddz, len(d) - 1), iy0 + ddy, ix0 + ddx
                     pat = st.pattern(m, ly % n, lx % n)
                     r = int(st.radius_lenslets[m])
@@ -307,7 +329,7 @@ class CellFitter:
         kk, ll = self.shape_kl
         kc = min(max(int(round(y_l / self.p)) - first[0], 0), kk - 1)
         lc = min(max(int(round(x_l / self.p)) - first[1], 0), ll - 1)
-        box = self.window(z, kc, lc)
+        box = self.window(z, kc, lc, radius_um)
         k0, k1, l0, l1 = box
         rows, cols = slice(k0 * q, k1 * q), slice(l0 * q, l1 * q)
         d = self.data[rows, cols] - self.model[rows, cols]
@@ -435,6 +457,7 @@ class WindowProblem:
         # x, y, z (and r), brightness and the background's
         self.n_params = self.n_free + 1 + len(bgm)
         self._nodes = np.empty((fitter.n_nodes, dv.size))
+        self._memo: dict = {}  # which lattice nodes self._nodes holds
         self._last: tuple[bytes, _Solution] | None = None
 
     def _full(self, theta: np.ndarray) -> np.ndarray:
@@ -444,7 +467,7 @@ class WindowProblem:
 
     def source(self, theta: np.ndarray) -> np.ndarray:
         """The unit source's light field in the window (photons per emitted photon), flat."""
-        w, _ = self.fitter.nodes(self._full(theta), self.box, self._nodes)
+        w, _ = self.fitter.nodes(self._full(theta), self.box, self._nodes, self._memo)
         return w @ self._nodes
 
     def solve(self, theta: np.ndarray) -> _Solution:
@@ -452,7 +475,7 @@ class WindowProblem:
         key = theta.tobytes()
         if self._last is not None and self._last[0] == key:
             return self._last[1]
-        w, dw = self.fitter.nodes(self._full(theta), self.box, self._nodes)
+        w, dw = self.fitter.nodes(self._full(theta), self.box, self._nodes, self._memo)
         sv = (w @ self._nodes) * self.sw
         bgm = self.bgm
         nb = 1 + len(bgm)
