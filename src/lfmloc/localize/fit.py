@@ -168,9 +168,12 @@ class CellFitter:
         """Fit with another source stack from now on (e.g. the small ball), radius fixed."""
         self.use_radii([(float(radius_um), stack)])
 
-    def use_radii(self, stacks: list[tuple[float, psf.PatternStack]] | tuple) -> None:
+    def use_radii(
+        self, stacks: list[tuple[float, psf.PatternStack]] | tuple, start_um: float | None = None
+    ) -> None:
         """Fit the radius too, between the radii of these ``(radius_um, stack)`` pairs
-        (increasing radii, stacks on the same lattice); one pair fixes the radius."""
+        (increasing radii, stacks on the same lattice); one pair fixes the radius.
+        ``start_um``: where fits start (default the middle radius), e.g. r*."""
         stacks = [(float(r), st) for r, st in stacks]
         if not stacks:
             raise ValueError("use_radii needs at least one (radius_um, stack)")
@@ -184,9 +187,10 @@ class CellFitter:
                 raise ValueError("the radius stacks must share one source lattice")
         self.stacks = [st for _, st in stacks]
         self.radii = radii
-        self.stack = self.stacks[0] if len(stacks) == 1 else self.stacks[
-            int(np.argmin(np.abs(radii - np.median(radii))))]  # fmt: skip
-        self.radius_um = float(radii[0]) if len(radii) == 1 else float(np.median(radii))
+        start = float(np.median(radii)) if start_um is None else float(start_um)
+        start = float(np.clip(start, radii[0], radii[-1]))
+        self.stack = self.stacks[int(np.argmin(np.abs(radii - start)))]
+        self.radius_um = start
         self.z_lo = float(d0[0])
         self.z_hi = float(d0[-1])
 

@@ -46,7 +46,7 @@ def make_fitter(lf: LightField, models: Models, read_variance: float) -> CellFit
     ``models.radius_stacks`` when there are several, else the r* stack."""
     fitter = CellFitter(lf, models.stack, read_variance, models.settings.fit_radius_um)
     if len(models.radius_stacks) > 1:
-        fitter.use_radii(models.radius_stacks)
+        fitter.use_radii(models.radius_stacks, start_um=models.settings.fit_radius_um)
     return fitter
 
 
