@@ -422,3 +422,77 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
     assert "is complete" in _one_line(capsys)
     assert _traces(recording, tmp_path / "empty", *args, "--resume") == 2
     assert "nothing to resume" in _one_line(capsys)
+
+
+# ----------------------------------------------------------------------------- bounded dF/F
+def test_dff_is_written_as_chunks_finish_and_resumes_bit_for_bit(recording, tmp_path,
+                                                                  monkeypatch):  # fmt: skip
+    """A baseline window shorter than the recording: dff.csv grows during the run (a lag of
+    half the window), holds the whole-array dff() of traces.csv (failed frames, both ends),
+    and an interrupted run resumed from the tail of its tables gives the same bytes."""
+    import importlib
+
+    import lfmloc.traces.chunks as tc
+
+    tdff = importlib.import_module("lfmloc.traces.dff")  # the module, not lfmloc.traces.dff()
+    monkeypatch.setattr(tdff, "DFF_BLOCK_FRAMES", 4)  # blocks of the window (11 frames)
+    args = ("bad.tif", "--chunk-frames", str(CHUNK), "--baseline-window-s", "0.5")
+    ref = tmp_path / "ref"
+    real, lines = tc.demix_chunk, []
+
+    def counting(*a, **k):
+        p = ref / "dff.csv"
+        lines.append(p.read_bytes().count(b"\n") if p.exists() else 0)
+        return real(*a, **k)
+
+    with monkeypatch.context() as m:
+        m.setattr(tc, "demix_chunk", counting)
+        assert _traces(recording, ref, *args) == 0
+    # rows of dF/F were on disk before the last chunk was demixed, behind the traces
+    assert 1 < lines[-1] < 1 + N_FRAMES - CHUNK
+    traces = lio.read_table(ref / "traces.csv")
+    got = lio.read_table(ref / "dff.csv")
+    cols = [c for c in traces if c != "frame"]
+    x = np.column_stack([traces[c] for c in cols])
+    want = lio.as_written(tdff.dff(x, 20.0, window_s=0.5))
+    assert np.array_equal(np.column_stack([got[c] for c in cols]), want, equal_nan=True)
+    assert np.isnan(want[[BAD_BLANK, BAD_SHAPE]]).all() and np.isfinite(want[0]).all()
+    assert np.isfinite(want[-1]).all() and np.nanstd(want) > 0.01
+
+    out, calls = tmp_path / "tr", []
+
+    def interrupted(*a, **k):
+        calls.append(1)
+        if len(calls) > 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    with monkeypatch.context() as m:
+        m.setattr(tc, "demix_chunk", interrupted)
+        assert _traces(recording, out, *args) == 130
+    side = lio.read_json(out / "traces.json")
+    assert side["frames_done"] == 3 * CHUNK
+    assert 0 < side["dff_frames_done"] < side["frames_done"]  # written with a lag
+    assert (out / "dff.csv").read_bytes().count(b"\n") == 1 + side["dff_frames_done"]
+    with open(out / "dff.csv", "ab") as fh:  # rows written after the progress was recorded
+        fh.write(b"99,1,2,3,4\n")
+    assert _traces(recording, out, *args, "--resume") == 0
+    for name in ("traces.csv", "dff.csv"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes(), name
+    assert lio.read_json(out / "traces.json")["dff_frames_done"] == N_FRAMES
+
+
+def test_the_figure_bins_a_long_recording():
+    from lfmloc.cli.traces import Binned
+
+    rng = np.random.default_rng(1)
+    x = rng.normal(100, 10, (1000, 3))
+    x[10:13] = np.nan
+    short, long = Binned(1000, 3, most=1000), Binned(1000, 3, most=300)
+    for s in range(0, 1000, 64):
+        short.add_traces(x[s : s + 64])
+        long.add_traces(x[s : s + 64])
+    assert np.array_equal(short.traces(), x, equal_nan=True)  # bins of one frame: the frames
+    assert long.k == 4 and long.traces().shape == (250, 3)
+    assert np.allclose(long.traces()[4], x[16:20].mean(0))
+    assert np.allclose(long.traces()[3], x[13:16].mean(0))  # NaN frames left out of the mean

@@ -12,7 +12,7 @@ import csv
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -910,6 +910,53 @@ def read_json(path: str | Path) -> Any:
         raise InputError(f"{path} is not valid JSON ({exc})") from None
 
 
+#: Rows :meth:`TableWriter.resume` hands its ``sink`` at a time.
+RESUME_BLOCK_ROWS = 1024
+
+
+def read_table_blocks(
+    path: str | Path, columns: list[str], block_rows: int = RESUME_BLOCK_ROWS
+) -> Iterator[np.ndarray]:
+    """The rows of a table written by :class:`TableWriter` (header ``columns``), a block
+    of at most ``block_rows`` rows at a time as a float array ``(k, len(columns))``: a
+    table of any length read in the memory of a block.
+
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "t.csv"
+    >>> with TableWriter(p, ["frame", "a"]) as t:
+    ...     t.append({"frame": np.arange(5), "a": np.arange(5) / 2})
+    >>> [b[:, 1].tolist() for b in read_table_blocks(p, ["frame", "a"], 2)]
+    [[0.0, 0.5], [1.0, 1.5], [2.0]]
+    """
+    path = Path(path)
+    try:
+        fh = open(path, newline="")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise InputError(f"cannot read {path} ({exc.strerror or exc})") from None
+    with fh:
+        reader = csv.reader(fh)
+        header = [h.strip() for h in next(reader, [])]
+        if header != list(columns):
+            raise InputError(f"{path} has columns {', '.join(header[:4])}"
+                             f"{', ...' if len(header) > 4 else ''}, not the {len(columns)} "
+                             "expected")  # fmt: skip
+        buf: list[list[float]] = []
+        for i, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            try:
+                if len(row) != len(header):
+                    raise ValueError
+                buf.append([float(v) for v in row])
+            except ValueError:
+                raise InputError(f"{path} line {i} is not {len(header)} numbers") from None
+            if len(buf) == block_rows:
+                yield np.array(buf, dtype=float)
+                buf = []
+        if buf:
+            yield np.array(buf, dtype=float)
+
+
 class TableWriter:
     """A CSV table written row block by row block, so that an interrupted run keeps
     what it did (each block is flushed to disk).
@@ -939,15 +986,20 @@ class TableWriter:
 
     @classmethod
     def resume(
-        cls, path: str | Path, columns: list[str], rows: int
-    ) -> tuple[TableWriter, np.ndarray]:
+        cls, path: str | Path, columns: list[str], rows: int,
+        sink: Callable[[np.ndarray], None] | None = None,
+    ) -> tuple[TableWriter, np.ndarray]:  # fmt: skip
         """Continue a table an interrupted run wrote: keep its first ``rows`` rows, drop
         what follows them (rows written after the run last recorded its progress, or a
         line cut short), and append after them.
 
         Refuses (:class:`InputError`, the file unchanged) when the header is not
         ``columns`` or fewer than ``rows`` complete numeric rows are there. Returns
-        the writer and the kept rows' values, shape ``(rows, len(columns))``.
+        the writer and the kept rows' values, shape ``(rows, len(columns))``; with a
+        ``sink``, the values are handed to it instead, in order, a block of at most
+        :data:`RESUME_BLOCK_ROWS` rows (shape ``(k, len(columns))``) at a time, and
+        the array returned is empty: memory is a block, not the table (an exception
+        the sink raises stops the resume, the file unchanged).
         Whatever follows the kept rows is dropped by writing the kept part to a
         new file and moving it into place, so an interruption here loses nothing.
 
@@ -964,7 +1016,8 @@ class TableWriter:
         """
         path = Path(path)
         columns = list(columns)
-        values = np.empty((rows, len(columns)))
+        block = rows if sink is None else min(rows, RESUME_BLOCK_ROWS)
+        values = np.empty((block, len(columns)))
         end = None  # byte offset after the kept rows
         try:
             with open(path, "rb") as fh:
@@ -982,9 +1035,13 @@ class TableWriter:
                         raise InputError(f"{path} holds {i} complete rows, not the {rows} the "
                                          "run recorded")  # fmt: skip
                     try:
-                        values[i] = [float(v) for v in fields]
+                        values[i % block] = [float(v) for v in fields]
                     except ValueError:
                         raise InputError(f"{path} line {i + 2} is not numbers") from None
+                    if sink is not None and (i + 1) % block == 0:
+                        sink(values.copy())
+                if sink is not None and rows % max(block, 1):
+                    sink(values[: rows % block].copy())
                 end = fh.tell()
                 more = fh.read(1) != b""
         except OSError as exc:
@@ -1004,7 +1061,8 @@ class TableWriter:
                     os.fsync(dst.fileno())
 
             _write_atomically(path, keep)
-        return cls(path, columns, _append_rows=rows), values
+        kept = values if sink is None else np.empty((0, len(columns)))
+        return cls(path, columns, _append_rows=rows), kept
 
     def append(self, columns: dict[str, np.ndarray]) -> None:
         arrs = [np.asarray(columns[c]) for c in self.columns]

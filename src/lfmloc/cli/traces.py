@@ -8,13 +8,19 @@
    position, a smooth background basis is added (the white image times
    bumps every ``--background-spacing-lenslets``), and every frame is
    demixed by least squares with the cells' weights >= 0 (:mod:`lfmloc.traces.demix`).
-3. ΔF/F against a running low percentile (:mod:`lfmloc.traces.dff`).
+3. ΔF/F against a running low percentile (:mod:`lfmloc.traces.dff`), computed
+   as the chunks finish (:class:`~lfmloc.traces.dff.RunningDff`, the whole-array
+   result bit for bit) and written with a lag of half the baseline's window: the
+   run holds a chunk of frames, the window's traces and the figure's bins
+   (:class:`Binned`), not the recording's traces (``--spikes`` and ``--nwb``
+   read traces.csv back whole at the end).
 
 Writes into DIR: ``cells.csv`` (``id``, positions, standard errors,
 brightness in photons per frame), ``mean.tif`` (the recording's mean, photons
 per pixel per frame: the demixer's noise weights), ``traces.csv`` (``frame``,
 then ``cell_<id>`` = detected photons; rows written in frame order as chunks
-of frames finish), ``dff.csv`` (same layout), ``traces.json`` (settings,
+of frames finish), ``dff.csv`` (same layout, written as the baseline's window
+fills), ``traces.json`` (settings,
 optics, grid, camera, versions, timings, failed frames, frames done) and
 ``traces.png``; with ``--spikes`` also ``spikes.csv`` (same layout: each
 frame's inferred spike in photons, :mod:`lfmloc.traces.spikes`). A frame that
@@ -27,8 +33,9 @@ cluster's, e.g. dask-jobqueue's on SLURM): the demixer (footprints, background,
 Gram matrix) is sent once to every worker, each task reads its own frames from
 the recording's path and returns its chunk's traces. ``--resume`` continues an
 interrupted run in the same DIR (the same command): the rows written are kept,
-the positions and the mean come from cells.csv and mean.tif, and the
-demixing goes on from the first frame not written.
+the positions and the mean come from cells.csv and mean.tif, the tables are
+read back a block at a time (to refill the baseline's window and the figure's
+bins), and the demixing goes on from the first frame not written.
 """
 
 from __future__ import annotations
@@ -56,8 +63,8 @@ OUTPUTS = ("cells.csv", "mean.tif", "traces.csv", "dff.csv", "traces.json", "tra
 DERIVED_SETTINGS = ("summary_frames", "background_components")
 #: Seconds ``--dask tcp://...`` waits for the scheduler to answer.
 CONNECT_TIMEOUT_S = 10.0
-#: Cells per block of the dF/F (its temporaries are this many columns, not all of them).
-DFF_BLOCK_CELLS = 256
+#: Most bins of frames the figure draws (a longer recording is drawn as means of bins).
+FIGURE_FRAMES = 2000
 
 
 def add(sub) -> None:
@@ -102,7 +109,8 @@ def add(sub) -> None:
     g.add_argument("--baseline-percentile", type=c.nonnegative_float, default=DFF_PERCENTILE,
                    help="percentile of the running baseline")  # fmt: skip
     g.add_argument("--chunk-frames", type=c.positive_int, default=64,
-                   help="frames demixed and written together (memory: this many frames)")
+                   help="frames demixed and written together (memory: this many frames, with "
+                        "the dF/F baseline's window of traces)")
     g.add_argument("--spikes", nargs="?", const=DECAY_S, default=None, type=decay_arg,
                    metavar="DECAY_S",
                    help="also infer each cell's spikes into spikes.csv (AR(1) deconvolution, "
@@ -377,19 +385,113 @@ def _footprints(sized, grid, cells: dict, progress: bool) -> list:
     return out
 
 
-def _dff_by_blocks(traces: np.ndarray, args) -> np.ndarray:
-    """dF/F of every column, :data:`DFF_BLOCK_CELLS` columns at a time (the baseline's
-    temporaries are a block, not the whole table; the result is the same, column by
-    column)."""
-    from ..traces.dff import dff as dff_of
+class Binned:
+    """Means of the traces and dF/F over bins of ``k`` consecutive frames, at most
+    :data:`FIGURE_FRAMES` bins (what the figure draws; NaN frames left out of a bin's
+    mean, a bin of NaN frames NaN): the figure of a recording of any length in the memory
+    of its bins. For a recording of at most :data:`FIGURE_FRAMES` frames ``k`` is 1 and
+    the bins are the frames themselves, exactly.
 
-    d = np.empty_like(traces)
-    for j in range(0, traces.shape[1], DFF_BLOCK_CELLS):
-        d[:, j : j + DFF_BLOCK_CELLS] = dff_of(
-            traces[:, j : j + DFF_BLOCK_CELLS], args.frame_rate_hz,
-            window_s=args.baseline_window_s, percentile=args.baseline_percentile,
-        )  # fmt: skip
-    return d
+    >>> b = Binned(5, 1, most=2)
+    >>> b.add_traces(np.array([[1.0], [3.0], [np.nan], [4.0], [np.nan]]))
+    >>> b.k, b.traces()[:, 0].tolist()
+    (3, [2.0, 4.0])
+    """
+
+    def __init__(self, n_frames: int, n_cells: int, most: int | None = None):
+        most = FIGURE_FRAMES if most is None else most
+        self.k = max(1, -(-n_frames // most))
+        n_bins = -(-n_frames // self.k)
+        self._sums = {w: np.zeros((n_bins, n_cells)) for w in ("traces", "dff")}
+        self._counts = {w: np.zeros((n_bins, n_cells), np.int64) for w in ("traces", "dff")}
+        self._at = {"traces": 0, "dff": 0}
+
+    def _add(self, what: str, rows: np.ndarray) -> None:
+        rows = np.asarray(rows, dtype=float)
+        idx = (self._at[what] + np.arange(len(rows))) // self.k
+        ok = np.isfinite(rows)
+        np.add.at(self._sums[what], idx, np.where(ok, rows, 0.0))
+        np.add.at(self._counts[what], idx, ok)
+        self._at[what] += len(rows)
+
+    def add_traces(self, rows: np.ndarray) -> None:
+        """The traces of the next frames (photons, shape (m, n_cells))."""
+        self._add("traces", rows)
+
+    def add_dff(self, rows: np.ndarray) -> None:
+        """The dF/F of the next frames (shape (m, n_cells))."""
+        self._add("dff", rows)
+
+    def _means(self, what: str) -> np.ndarray:
+        n = self._counts[what]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(n > 0, self._sums[what] / np.maximum(n, 1), np.nan)
+
+    def traces(self) -> np.ndarray:
+        """The bins' mean traces (photons), shape (n_bins, n_cells)."""
+        return self._means("traces")
+
+    def dff(self) -> np.ndarray:
+        """The bins' mean dF/F, shape (n_bins, n_cells)."""
+        return self._means("dff")
+
+
+def _rows(start: int, values: np.ndarray) -> dict[str, np.ndarray]:
+    """traces.csv's (or dff.csv's) columns for the frames from ``start``."""
+    rows = {"frame": np.arange(start, start + len(values))}
+    rows.update({f"cell_{i}": values[:, i] for i in range(values.shape[1])})
+    return rows
+
+
+def _write_dff(running, dtable, binned: Binned) -> None:
+    """Append to dff.csv every row of dF/F that is ready."""
+    for start, block in running.pop():
+        if start != dtable.rows:  # cannot happen: RunningDff returns the frames in order
+            raise RuntimeError(f"dF/F of frame {start} came when {dtable.rows} were written")
+        dtable.append(_rows(start, block))
+        binned.add_dff(block)
+
+
+def _resume_tables(names: dict[str, Path], cols: list[str], first: int, dff_first: int,
+                   running, binned: Binned):  # fmt: skip
+    """``--resume``: traces.csv and dff.csv cut to the rows the run recorded, opened for
+    appending; the kept dF/F rows and trace rows read back a block at a time (for the
+    figure's bins, and to refill the baseline's window: the trace rows are pushed into
+    ``running``, which computes nothing before ``dff_first`` and writes the dF/F of the
+    frames from there on that the interrupted run had not written)."""
+    dff_path = names["dff.csv"]
+    try:
+        if dff_first > 0 or dff_path.exists():
+            dtable, _ = lio.TableWriter.resume(dff_path, cols, dff_first,
+                                               sink=lambda b: binned.add_dff(b[:, 1:]))
+        else:
+            dtable = lio.TableWriter(dff_path, cols, overwrite=True)
+    except InputError as exc:
+        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
+    done = [0]
+
+    def replay(block: np.ndarray) -> None:
+        if not np.array_equal(block[:, 0], np.arange(done[0], done[0] + len(block))):
+            raise InputError(f"{names['traces.csv']} does not hold frames 0..{first - 1} "
+                             "in order")  # fmt: skip
+        done[0] += len(block)
+        binned.add_traces(block[:, 1:])
+        running.push(block[:, 1:])
+        _write_dff(running, dtable, binned)
+
+    try:
+        table, _ = lio.TableWriter.resume(names["traces.csv"], cols, first, sink=replay)
+    except InputError as exc:
+        dtable.close()
+        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
+    return table, dtable
+
+
+def _read_values(path: Path, cols: list[str]) -> np.ndarray:
+    """Every row of traces.csv or dff.csv but the frame column, shape (n_frames, n_cells)
+    (for ``--spikes`` and ``--nwb``, which need all of them)."""
+    blocks = [b[:, 1:] for b in lio.read_table_blocks(path, cols)]
+    return np.concatenate(blocks) if blocks else np.empty((0, len(cols) - 1))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -471,26 +573,27 @@ def run(args: argparse.Namespace) -> int:
             sidecar["settings"]["background_components"] = demixer.n_background
             lio.write_json(names["traces.json"], sidecar, overwrite=args.force)
 
-        # ---- the traces, written in frame order as chunks finish
+        # ---- the traces and their dF/F, written in frame order as chunks finish: memory is
+        # a chunk, the baseline's window and the figure's bins, not the recording
+        from ..traces.dff import RunningDff
+
         cols = ["frame"] + [f"cell_{i}" for i in range(n_cells)]
-        traces = np.full((n_frames, n_cells), np.nan)
         first = int(sidecar["frames_done"])
+        dff_first = min(int(sidecar.get("dff_frames_done") or 0), first)
+        running = RunningDff(n_frames, n_cells, args.frame_rate_hz,
+                             window_s=args.baseline_window_s,
+                             percentile=args.baseline_percentile, skip=dff_first)  # fmt: skip
+        binned = Binned(n_frames, n_cells)
         if prev is not None and (first > 0 or names["traces.csv"].exists()):
-            try:
-                table, kept = lio.TableWriter.resume(names["traces.csv"], cols, first)
-            except InputError as exc:
-                raise LfmlocError(f"--resume: {exc}; run again with --force") from None
-            if not np.array_equal(kept[:, 0], np.arange(first)):
-                table.close()
-                raise LfmlocError(f"--resume: {names['traces.csv']} does not hold frames "
-                                  f"0..{first - 1} in order; run again with --force")  # fmt: skip
-            traces[:first] = kept[:, 1:]
+            table, dtable = _resume_tables(names, cols, first, dff_first, running, binned)
             sidecar["failed_frames"] = [f for f in sidecar["failed_frames"]
                                         if f["frame"] < first]  # fmt: skip
             sidecar.setdefault("resumed_at_frames", []).append(first)
         else:
             table = lio.TableWriter(names["traces.csv"], cols, overwrite=True)
+            dtable = lio.TableWriter(names["dff.csv"], cols, overwrite=True)
         stack.enter_context(table)
+        stack.enter_context(dtable)
         from ..traces import chunks as tc
 
         spans = tc.chunk_starts(first, n_frames, args.chunk_frames)
@@ -515,17 +618,22 @@ def run(args: argparse.Namespace) -> int:
             for r in tc.in_order(results, first):
                 for f in r.failed:
                     c.warn(f"frame {f['frame']}: {f['error']}; its row is NaN")
-                traces[r.start : r.stop] = lio.as_written(r.traces)
-                rows = {"frame": np.arange(r.start, r.stop)}
-                rows.update({f"cell_{i}": traces[r.start : r.stop, i] for i in range(n_cells)})
-                table.append(rows)
+                written = lio.as_written(r.traces)  # dF/F from the values as traces.csv holds
+                table.append(_rows(r.start, written))
+                binned.add_traces(written)
+                running.push(written)
+                _write_dff(running, dtable, binned)
                 sidecar["failed_frames"] += r.failed
                 sidecar["nnls_active_set_frames"] += r.bounded_frames
                 sidecar["frames_done"] = r.stop
+                sidecar["dff_frames_done"] = running.ready
                 lio.write_json(names["traces.json"], sidecar, overwrite=True)
                 t_solve += r.solve_s
                 if bar is not None:
                     bar.update()
+            running.finish()
+            _write_dff(running, dtable, binned)
+            sidecar["dff_frames_done"] = running.ready
             timings["traces_s"] = time.perf_counter() - t  # not the cluster's closing
         except KeyboardInterrupt:
             print(f"lfmloc: {sidecar['frames_done']} frames are written in "
@@ -543,10 +651,10 @@ def run(args: argparse.Namespace) -> int:
     if args.solver != "nnls":
         sidecar["nnls_active_set_frames"] = None
 
-    # ---- 3. dF/F, the figure, the sidecar
-    d = _dff_by_blocks(traces, args)
-    dcols = {"frame": np.arange(n_frames), **{f"cell_{i}": d[:, i] for i in range(n_cells)}}
-    lio.write_table(names["dff.csv"], dcols, overwrite=True)
+    # ---- 3. spikes, the figure, the NWB file, the sidecar
+    traces = d = None
+    if args.spikes is not None or nwb is not None:  # these need every frame of every cell
+        traces = _read_values(names["traces.csv"], cols)
     if args.spikes is not None:
         from ..traces.spikes import write_spikes
 
@@ -557,12 +665,15 @@ def run(args: argparse.Namespace) -> int:
 
     half_x = shape[1] * sized.pixel_size_specimen_um / 2
     half_y = shape[0] * sized.pixel_size_specimen_um / 2
-    traces_figure(cells, traces, d, args.frame_rate_hz, names["traces.png"],
-                  summary=mean, extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
+    traces_figure(cells, binned.traces(), binned.dff(), args.frame_rate_hz / binned.k,
+                  names["traces.png"], summary=mean,
+                  extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
     if nwb is not None:  # before the run is marked complete: --resume can still write it
+        d = _read_values(names["dff.csv"], cols)
         write_nwb(nwb, cells, traces, d, args.frame_rate_hz, {
             "session_description": f"lfmloc traces of {args.stack}", **sidecar},
             overwrite=args.force or again)  # fmt: skip
+    del traces, d
     timings["total_s"] = time.perf_counter() - t_start
     sidecar.update(complete=True)
     lio.write_json(names["traces.json"], {**sidecar, "timings": {

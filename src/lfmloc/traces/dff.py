@@ -34,6 +34,10 @@ __all__ = ["dff", "running_baseline", "RunningDff", "DFF_WINDOW_S", "DFF_PERCENT
 DFF_WINDOW_S = 30.0
 #: Default percentile of the running baseline.
 DFF_PERCENTILE = 8.0
+#: Fewest frames :class:`RunningDff` computes together (or the window, if longer): each block
+#: also filters the window's frames on either side of it, so a block much shorter than the
+#: window would filter every frame many times.
+DFF_BLOCK_FRAMES = 256
 
 
 def _window_frames(frame_rate_hz: float, window_s: float, percentile: float) -> int:
@@ -143,7 +147,7 @@ class RunningDff:
     pushed (``W`` = the window in frames), and a NaN frame's filling (linear
     between the good frames on either side of it) once the next good frame
     has: the object holds the last ``W`` frames and those not yet ready, a few
-    blocks of ``max(W, 256)`` frames at most, however long the recording. A run
+    blocks of ``max(W, DFF_BLOCK_FRAMES)`` frames at most, however long the recording. A run
     of frames that are NaN in every cell (failed frames) is held as its length
     only. A recording of at most ``W`` frames has one baseline (the percentile
     over all of it), so it is held whole (at most ``W`` frames) until
@@ -180,7 +184,7 @@ class RunningDff:
         self.n_frames, self.n_cells, self.skip = int(n_frames), int(n_cells), int(skip)
         self.frame_rate_hz, self.window_s, self.percentile = frame_rate_hz, window_s, percentile
         self.half = self.size // 2
-        self.block = max(self.size, 256)
+        self.block = max(self.size, DFF_BLOCK_FRAMES)
         self.whole = self.size >= self.n_frames  # one baseline: dff() of all of it at the end
         self.pushed = 0  # frames received
         self.finished = False
