@@ -29,9 +29,14 @@ def test_cells_traces_and_dff_round_trip_and_the_masks_sit_on_the_cells(tmp_path
     path = tmp_path / "r.nwb"
     md = {"session_description": "three cells", "optics": Microscope.preset("song2020").to_dict(),
           "indicator": "GCaMP6s", "stack": "raw.tif"}  # fmt: skip
-    write_nwb(path, cells, traces, dff, 12.5, md)
+    spikes = np.where(rng.random((40, 3)) < 0.1, rng.random((40, 3)) * 300, 0.0)
+    spikes[11] = np.nan
+    write_nwb(path, cells, traces, dff, 12.5, md, spikes=spikes)
     with pynwb.NWBHDF5IO(str(path), "r") as io:
         f = io.read()
+        sp = f.processing["ophys"]["Deconvolved"]["spikes"]
+        assert sp.unit == "photons" and sp.rate == 12.5 and list(sp.rois.table.id[:]) == [3, 0, 7]
+        assert np.array_equal(sp.data[:], spikes, equal_nan=True)
         assert f.session_description == "three cells" and f.session_start_time.tzinfo
         assert "stack" in f.notes and "optics" not in f.notes  # other keys kept as notes
         seg = f.processing["ophys"]["ImageSegmentation"]["cells"]

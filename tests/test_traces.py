@@ -410,6 +410,16 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
         assert _traces(recording, out, *args, "--resume", "--spikes", "--nwb", str(nwb)) == 0
     capsys.readouterr()
     assert nwb.read_bytes()[:8] == b"\x89HDF\r\n\x1a\n"  # the resumed run wrote its NWB file
+    import pynwb
+
+    spikes = lio.read_table(out / "spikes.csv")
+    with pynwb.NWBHDF5IO(str(nwb), "r") as io:  # --spikes --nwb: the spikes in the file too
+        ophys = io.read().processing["ophys"]
+        got = ophys["Deconvolved"]["spikes"].data[:]
+        tr = ophys["Fluorescence"]["traces"].data[:]
+    want = np.column_stack([spikes[c] for c in spikes if c != "frame"])
+    assert np.array_equal(got, want, equal_nan=True) and np.nansum(want) > 0
+    assert np.isnan(tr[BAD_BLANK]).all() and np.isfinite(tr[0]).all()
     # the resumed run's outputs are those of the run that was never interrupted (the spikes
     # from every frame's trace, the rows kept and the new)
     for name in ("traces.csv", "dff.csv", "cells.csv", "spikes.csv"):

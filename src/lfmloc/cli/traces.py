@@ -119,8 +119,9 @@ def add(sub) -> None:
     c.add_camera(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--nwb", metavar="FILE", default=None,
-                   help="also write the cells, traces and dF/F as a Neurodata Without Borders "
-                        "file (pip install 'lfmloc[nwb]'; layout: lfmloc.traces.nwb)")  # fmt: skip
+                   help="also write the cells, traces and dF/F (and the spikes, with "
+                        "--spikes) as a Neurodata Without Borders file (pip install "
+                        "'lfmloc[nwb]'; layout: lfmloc.traces.nwb)")  # fmt: skip
     g = p.add_argument_group("runs")
     g.add_argument("--dask", metavar="ADDRESS", default=None,
                    help="demix the chunks with dask.distributed: local:N (N worker processes "
@@ -652,7 +653,7 @@ def run(args: argparse.Namespace) -> int:
         sidecar["nnls_active_set_frames"] = None
 
     # ---- 3. spikes, the figure, the NWB file, the sidecar
-    traces = d = None
+    traces = None
     if args.spikes is not None or nwb is not None:  # these need every frame of every cell
         traces = _read_values(names["traces.csv"], cols)
     if args.spikes is not None:
@@ -670,10 +671,12 @@ def run(args: argparse.Namespace) -> int:
                   extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
     if nwb is not None:  # before the run is marked complete: --resume can still write it
         d = _read_values(names["dff.csv"], cols)
+        spk = None if args.spikes is None else _read_values(names["spikes.csv"], cols)
         write_nwb(nwb, cells, traces, d, args.frame_rate_hz, {
             "session_description": f"lfmloc traces of {args.stack}", **sidecar},
-            overwrite=args.force or again)  # fmt: skip
-    del traces, d
+            spikes=spk, overwrite=args.force or again)  # fmt: skip
+        del d, spk
+    del traces
     timings["total_s"] = time.perf_counter() - t_start
     sidecar.update(complete=True)
     lio.write_json(names["traces.json"], {**sidecar, "timings": {

@@ -21,7 +21,12 @@ physiology:
 * ``processing/ophys/Fluorescence/traces``: a ``RoiResponseSeries`` of shape
   (frames, cells), detected photons per frame (unit ``photons``), ``rate`` the frame
   rate, starting at 0 s; a frame that could not be used is a row of NaN;
-* ``processing/ophys/DfOverF/dff``: the same for ΔF/F (unit ``n.a.``).
+* ``processing/ophys/DfOverF/dff``: the same for ΔF/F (unit ``n.a.``);
+* ``processing/ophys/Deconvolved/spikes`` (when spikes are given, ``lfmloc traces
+  --spikes``): a ``RoiResponseSeries`` in a ``Fluorescence`` container named
+  ``Deconvolved``, the same shape, each frame's inferred spike in photons (0 where
+  none, NaN in a frame that failed; :mod:`lfmloc.traces.spikes`; the settings and
+  each cell's decay, noise and least spike size are in ``notes``).
 
 The file is written beside its destination and moved into place when complete (an
 interrupted run leaves no partial file), and an existing file is refused unless
@@ -128,6 +133,7 @@ def write_nwb(
     frame_rate_hz: float,
     metadata: dict[str, Any] | None = None,
     *,
+    spikes: np.ndarray | None = None,
     overwrite: bool = False,
     voxel_um: float = VOXEL_UM,
 ) -> Path:
@@ -154,6 +160,9 @@ def write_nwb(
         ``indicator``, ``location``, ``excitation_lambda_nm`` (default "unknown",
         "unknown", NaN: lfmloc does not know them); every other key is kept, as JSON,
         in the file's ``notes`` (``lfmloc traces`` puts its ``traces.json`` there).
+    spikes : ndarray, shape (n_frames, n_cells), optional
+        Each frame's inferred spike (photons; :func:`lfmloc.traces.spikes.infer_spikes`),
+        written as ``processing/ophys/Deconvolved/spikes``.
     overwrite : bool
         Replace an existing file.
     voxel_um : float
@@ -182,6 +191,11 @@ def write_nwb(
         raise InputError(
             f"traces {traces.shape} and dF/F {dff.shape} must both be (n_frames, {n_cells})"
         )
+    if spikes is not None:
+        spikes = np.asarray(spikes, dtype=np.float64)
+        if spikes.shape != traces.shape:
+            raise InputError(f"spikes {spikes.shape} must be (n_frames, {n_cells}) like the "
+                             f"traces {traces.shape}")  # fmt: skip
     if not np.all(np.isfinite(pos)):
         raise InputError("a cell's position is not finite; the NWB masks need finite positions")
     if not (np.isfinite(frame_rate_hz) and frame_rate_hz > 0):
@@ -269,6 +283,17 @@ def write_nwb(
         name="dff", data=H5DataIO(dff, compression="gzip"), rois=rois, unit="n.a.",
         rate=float(frame_rate_hz), starting_time=0.0,
         description="(F - F0) / F0 of the traces, F0 a running low percentile")  # fmt: skip
+    if spikes is not None:
+        deconvolved = Fluorescence(name="Deconvolved")
+        ophys.add(deconvolved)
+        rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
+        deconvolved.create_roi_response_series(
+            name="spikes", data=H5DataIO(spikes, compression="gzip"), rois=rois, unit="photons",
+            rate=float(frame_rate_hz), starting_time=0.0,
+            description="each frame's inferred spike: the jump of an AR(1) model of the "
+                        "indicator fitted to the trace (lfmloc.traces.spikes, OASIS's pooling), "
+                        "in photons, not a spike count; 0 where none, NaN for a frame that "
+                        "could not be used")  # fmt: skip
 
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.nwb")
