@@ -67,7 +67,7 @@ def test_chunks_give_the_whole_array_dff_bit_for_bit(blocks):
 
 def test_random_recordings_edges_and_settings():
     """Windows shorter and longer than the recording, percentiles 0 and 100, a cell NaN
-    throughout, zero rows, random block sizes: always the whole-array result."""
+    throughout, zero rows, infinities, random block sizes: always the whole-array result."""
     rng = np.random.default_rng(11)
     for _ in range(150):
         n, m = int(rng.integers(1, 300)), int(rng.integers(1, 4))
@@ -79,6 +79,8 @@ def test_random_recordings_edges_and_settings():
             x[:, 0] = np.nan
         if rng.random() < 0.2:
             x[int(rng.integers(0, n))] = 0.0  # baseline 0: NaN
+        if rng.random() < 0.1:
+            x[int(rng.integers(0, n)), -1] = rng.choice([np.inf, -np.inf])  # not finite: filled
         kw = {"window_s": float(rng.choice([0.1, 1.0, 2.5, 40.0])),
               "percentile": float(rng.choice([0.0, 8.0, 50.0, 100.0]))}  # fmt: skip
         with np.errstate(all="ignore"), warnings.catch_warnings():

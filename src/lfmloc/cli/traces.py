@@ -63,8 +63,9 @@ OUTPUTS = ("cells.csv", "mean.tif", "traces.csv", "dff.csv", "traces.json", "tra
 DERIVED_SETTINGS = ("summary_frames", "background_components")
 #: Seconds ``--dask tcp://...`` waits for the scheduler to answer.
 CONNECT_TIMEOUT_S = 10.0
-#: Most bins of frames the figure draws (a longer recording is drawn as means of bins).
-FIGURE_FRAMES = 2000
+#: Most bins of frames the figure draws (a longer recording is drawn as means of bins; the
+#: heat map is about 800 pixels wide).
+FIGURE_FRAMES = 1000
 
 
 def add(sub) -> None:

@@ -120,6 +120,9 @@ def dff(
     return out
 
 
+_NOT_FINITE = np.array([np.nan, np.nan, np.inf, -np.inf])
+
+
 class RunningDff:
     """:func:`dff` of a recording whose traces arrive a block of frames at a time.
 
@@ -197,7 +200,7 @@ class RunningDff:
         self._last_v = np.full(self.n_cells, np.nan)
         # stage 2, the baseline: filled and raw rows of frames [self._lo, self._filled)
         self._f = np.empty((0, self.n_cells))
-        self._x = np.empty((0, self.n_cells))
+        self._ok = np.empty((0, self.n_cells), np.int8)  # what the trace was where not finite
         self._lo = 0
         self._out = self.skip  # next frame pop() returns
 
@@ -220,7 +223,7 @@ class RunningDff:
             self.pushed += len(x)
             return
         good = np.isfinite(x)
-        dead = ~good.any(axis=1)  # rows NaN in every cell: kept as a count
+        dead = np.isnan(x).all(axis=1)  # rows NaN in every cell: kept as a count
         edges = np.flatnonzero(np.diff(dead.astype(np.int8))) + 1
         for a, b in zip(np.r_[0, edges], np.r_[edges, len(x)], strict=True):
             if dead[a]:
@@ -354,11 +357,15 @@ class RunningDff:
         start = self._filled
         keep = max(self._out - self.half, self._lo, start)  # older frames are not needed
         f, x = f[keep - start :], x[keep - start :]
+        # the trace is the filled value where it is finite: keep only what it was elsewhere
+        # (0 finite, 1 NaN, 2 +inf, 3 -inf), a byte, not another float
+        ok = np.where(np.isfinite(x), 0, np.where(np.isnan(x), 1, np.where(x > 0, 2, 3)))
+        ok = ok.astype(np.int8)
         if keep > self._lo + len(self._f):  # nothing held reaches this block
-            self._f, self._x, self._lo = f, x, keep
+            self._f, self._ok, self._lo = f, ok, keep
         else:
             self._f = np.concatenate([self._f, f])
-            self._x = np.concatenate([self._x, x])
+            self._ok = np.concatenate([self._ok, ok])
 
     def _baseline_block(self) -> tuple[int, np.ndarray] | None:
         """The next block of ΔF/F, or None when not enough frames are filled yet."""
@@ -371,14 +378,23 @@ class RunningDff:
         seg = self._f[a - self._lo : b - self._lo]
         base = np.empty((end - self._out, self.n_cells))
         off = self._out - a
-        for j in range(self.n_cells):  # 1-D filters: the same order statistic, much faster
-            base[:, j] = percentile_filter(seg[:, j], self.percentile, size=self.size,
-                                           mode="reflect")[off : off + len(base)]  # fmt: skip
-        x = self._x[self._out - self._lo : end - self._lo]
+        finite = np.isfinite(seg).all(axis=0)
+        for j in range(self.n_cells):
+            if finite[j]:  # a 1-D filter: the same order statistic as dff()'s, much faster
+                b_j = percentile_filter(seg[:, j], self.percentile, size=self.size,
+                                        mode="reflect")  # fmt: skip
+            else:  # a cell with no finite frame at all: dff()'s own 2-D filter, whose order
+                # of NaN and infinities the 1-D one need not share
+                b_j = percentile_filter(seg[:, j : j + 1], self.percentile,
+                                        size=(self.size, 1), mode="reflect")[:, 0]  # fmt: skip
+            base[:, j] = b_j[off : off + len(base)]
+        rows = slice(self._out - self._lo, end - self._lo)
+        code = self._ok[rows]
+        x = np.where(code == 0, self._f[rows], _NOT_FINITE[code])  # the trace itself
         with np.errstate(invalid="ignore", divide="ignore"):
             out = (x - base) / base
         out[~(base > 0)] = np.nan
         start, self._out = self._out, end
         drop = max(0, self._out - self.half - self._lo)  # frames no window needs any more
-        self._f, self._x, self._lo = self._f[drop:], self._x[drop:], self._lo + drop
+        self._f, self._ok, self._lo = self._f[drop:], self._ok[drop:], self._lo + drop
         return start, out
