@@ -61,6 +61,8 @@ OUTPUTS = ("cells.csv", "mean.tif", "traces.csv", "dff.csv", "traces.json", "tra
 #: Settings in traces.json that follow from the data, not from the command line (not compared
 #: by ``--resume``).
 DERIVED_SETTINGS = ("summary_frames", "background_components")
+#: Chunks ``--dask`` keeps submitted per worker (more are submitted as these finish).
+IN_FLIGHT_PER_WORKER = 3
 #: Seconds ``--dask tcp://...`` waits for the scheduler to answer.
 CONNECT_TIMEOUT_S = 10.0
 #: Most bins of frames the figure draws (a longer recording is drawn as means of bins; the
@@ -253,7 +255,8 @@ def _workers(client) -> int:
 
 def _dask_results(client, path: str, spans, demixer, camera, solver: str, log):
     """Every chunk demixed by a task on the cluster, yielded as the tasks finish (any
-    order). The demixer goes to every worker once; each task reads its own frames."""
+    order), :data:`IN_FLIGHT_PER_WORKER` chunks per worker submitted at a time. The
+    demixer goes to every worker once; each task reads its own frames."""
     from distributed import as_completed
 
     if _workers(client) == 0:
@@ -262,12 +265,26 @@ def _dask_results(client, path: str, spans, demixer, camera, solver: str, log):
     from ..traces import chunks as tc
 
     dm = client.scatter(demixer, broadcast=True, hash=False)
-    futures = [client.submit(tc.demix_chunk_from_path, path, s, e, dm, camera, solver,
-                             pure=False) for s, e in spans]  # fmt: skip
-    span = {f.key: se for f, se in zip(futures, spans, strict=True)}
-    done = as_completed(futures)
-    del futures  # as_completed holds each future until it is yielded, then it is released
-    for fut in done:
+    todo = iter(spans)
+    span: dict = {}  # key -> (start, stop) of the chunks in flight
+    done = as_completed()
+
+    def top_up() -> None:
+        # a few chunks per worker in flight, not all of them: the chunks that finish ahead
+        # of their turn wait in memory (lfmloc.traces.chunks.in_order), so this bounds them
+        # too; counted again each time, so workers that join later get work
+        while len(span) < max(4, IN_FLIGHT_PER_WORKER * _workers(client)):
+            se = next(todo, None)
+            if se is None:
+                return
+            f = client.submit(tc.demix_chunk_from_path, path, *se, dm, camera, solver,
+                              pure=False)  # fmt: skip
+            span[f.key] = se
+            done.add(f)
+
+    top_up()
+    for fut in done:  # as_completed holds each future until it is yielded
+        s, e = span.pop(fut.key)
         try:
             res = fut.result()
         except LfmlocError:
@@ -275,13 +292,13 @@ def _dask_results(client, path: str, spans, demixer, camera, solver: str, log):
         except Exception as exc:
             if type(exc).__name__ != "KilledWorker":
                 raise
-            s, e = span[fut.key]
             raise LfmlocError(
                 f"a dask worker died demixing frames {s}..{e - 1} ({lio._short(exc)}); the rows "
                 "written are kept: give the workers more memory (or fewer --chunk-frames) and "
                 "run the same command with --resume"
             ) from None
         fut.release()
+        top_up()
         yield res
 
 
