@@ -24,6 +24,18 @@ each task reading its own chunk, :func:`lfmloc.traces.chunks.demix_chunk_from_pa
 These two rows count the reading and checking of the frames too, so they are
 comparable with each other, not with the in-memory rows; the cluster's start
 is not counted (it is printed).
+
+Memory of the traces stage (``--memory-only`` runs just this): the chunk loop of
+``lfmloc traces`` (read a chunk of frames, :func:`lfmloc.traces.chunks.demix_chunk`,
+append to traces.csv, :class:`lfmloc.traces.dff.RunningDff` and dff.csv as the
+window fills, the figure's bins) over ``--memory-frames`` recording lengths,
+its peak traced memory (tracemalloc: every numpy and Python allocation of the
+stage) beside the same loop done as before this change (the whole traces array
+kept, dF/F over it at the end). The second table does the tables and dF/F alone
+for ``--wide-cells`` cells of synthetic traces over ``--wide-frames`` lengths,
+where the traces array, not the frames, is what grew: the bounded stage holds
+at most the baseline's window (30 s, 601 frames) plus two blocks of frames and
+the figure's 1000 bins, so it stops growing past about 1000 frames.
 """
 
 from __future__ import annotations
@@ -65,6 +77,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--dask", type=int, default=2,
                     help="worker processes of the dask rows (0: no dask rows)")  # fmt: skip
+    ap.add_argument("--memory-frames", type=int, nargs="+", default=[100, 2000],
+                    help="recording lengths of the traces stage's memory table")  # fmt: skip
+    ap.add_argument("--wide-cells", type=int, default=500,
+                    help="cells of the tables-and-dF/F memory table (0: none)")  # fmt: skip
+    ap.add_argument("--wide-frames", type=int, nargs="+", default=[100, 2000, 10000],
+                    help="recording lengths of the tables-and-dF/F memory table")  # fmt: skip
+    ap.add_argument("--memory-only", action="store_true",
+                    help="only the memory tables of the traces stage")  # fmt: skip
     a = ap.parse_args()
 
     scope = Microscope.preset("song2020")
@@ -98,6 +118,9 @@ def main() -> None:
     print(f"{a.side} x {a.side} px, {a.cells} cells, {a.frames} frames; simulation {t_sim:.1f} s, "
           f"footprints and Gram matrix {t_setup:.1f} s ({dm.n_background} background "
           f"components, mean footprint box {box_px:.0f} px)")  # fmt: skip
+    _stage_memory(a, dm, cam, frame)
+    if a.memory_only:
+        return
 
     def run(solver: str, n_frames: int) -> tuple[float, np.ndarray]:
         out = np.zeros((n_frames, a.cells))  # traces: n_frames x cells, the only growth
@@ -146,6 +169,82 @@ def main() -> None:
                        f"peak MB ({a.frames // 2} / {2 * a.frames} frames)",
                        "trace correlation with truth (median)"])  # fmt: skip
     print(f"demixing is {med * float(rows[0][1]):.0f}x cheaper per frame than localize (nnls)")
+
+
+def _stage(n_frames: int, n_cells: int, chunks, out: Path, bounded: bool) -> float:
+    """The chunk loop of ``lfmloc traces`` on ``chunks`` (an iterable of (start, traces)),
+    writing traces.csv and dff.csv into ``out``; bounded (now) or whole-array (before).
+    Returns the peak traced memory (MB) of the loop."""
+    from lfmloc import io as lio
+    from lfmloc.cli.traces import Binned, _rows, _write_dff
+    from lfmloc.traces.dff import RunningDff, dff
+
+    cols = ["frame"] + [f"cell_{i}" for i in range(n_cells)]
+    tracemalloc.start()
+    with lio.TableWriter(out / "traces.csv", cols, overwrite=True) as table:
+        if bounded:
+            running, binned = RunningDff(n_frames, n_cells, 20.0), Binned(n_frames, n_cells)
+            with lio.TableWriter(out / "dff.csv", cols, overwrite=True) as dtable:
+                for start, tr in chunks:
+                    w = lio.as_written(tr)
+                    table.append(_rows(start, w))
+                    binned.add_traces(w)
+                    running.push(w)
+                    _write_dff(running, dtable, binned)
+                running.finish()
+                _write_dff(running, dtable, binned)
+        else:  # before: the whole array, dF/F at the end
+            whole = np.full((n_frames, n_cells), np.nan)
+            for start, tr in chunks:
+                whole[start : start + len(tr)] = lio.as_written(tr)
+                table.append(_rows(start, whole[start : start + len(tr)]))
+            lio.write_table(out / "dff.csv", _rows(0, dff(whole, 20.0)), overwrite=True)
+    peak = tracemalloc.get_traced_memory()[1] / 1e6
+    tracemalloc.stop()
+    return peak
+
+
+def _stage_memory(a, dm, cam, frame) -> None:
+    """The memory tables of the traces stage (see the module's doc)."""
+    import tempfile
+
+    from lfmloc.traces.chunks import demix_chunk
+
+    def demixed(n):
+        for s in range(0, n, a.chunk):
+            r = demix_chunk([frame(f) for f in range(s, min(s + a.chunk, n))], s, dm, cam)
+            yield r.start, r.traces
+
+    rng = np.random.default_rng(0)
+
+    def synthetic(n, m):
+        for s in range(0, n, a.chunk):
+            k = min(a.chunk, n - s)
+            tr = rng.gamma(2.0, 500.0, (k, m))
+            tr[rng.random(k) < 0.01] = np.nan  # a failed frame now and then
+            yield s, tr
+
+    lengths = a.memory_frames
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        rows = []
+        for bounded in (True, False):
+            peaks = [_stage(n, a.cells, demixed(n), out, bounded) for n in lengths]
+            rows.append(["bounded (RunningDff, now)" if bounded else "whole array (before)",
+                         *[f"{p:.1f}" for p in peaks]])  # fmt: skip
+        print(f"traces stage, {a.side} x {a.side} px, {a.cells} cells, chunks of {a.chunk} "
+              "frames (read, demix, traces.csv, dF/F, dff.csv):")  # fmt: skip
+        print_table(rows, ["traces stage", *[f"peak MB, {n} frames" for n in lengths]])
+        if a.wide_cells > 0:
+            rows, lengths = [], a.wide_frames
+            for bounded in (True, False):
+                peaks = [_stage(n, a.wide_cells, synthetic(n, a.wide_cells), out, bounded)
+                         for n in lengths]  # fmt: skip
+                rows.append(["bounded (RunningDff, now)" if bounded else "whole array (before)",
+                             *[f"{p:.1f}" for p in peaks]])  # fmt: skip
+            print(f"tables and dF/F alone, {a.wide_cells} cells of synthetic traces, 30 s "
+                  "window at 20 Hz:")  # fmt: skip
+            print_table(rows, ["tables and dF/F", *[f"peak MB, {n} frames" for n in lengths]])
 
 
 def _from_file(a, dm, cam, frame, truth) -> list[list[str]]:
