@@ -420,6 +420,7 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
     want = np.column_stack([spikes[c] for c in spikes if c != "frame"])
     assert np.array_equal(got, want, equal_nan=True) and np.nansum(want) > 0
     assert np.isnan(tr[BAD_BLANK]).all() and np.isfinite(tr[0]).all()
+    assert not list(out.glob(".lfmloc-traces-*"))  # the memory-mapped tables are removed
     # the resumed run's outputs are those of the run that was never interrupted (the spikes
     # from every frame's trace, the rows kept and the new)
     for name in ("traces.csv", "dff.csv", "cells.csv", "spikes.csv"):

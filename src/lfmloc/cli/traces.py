@@ -506,17 +506,64 @@ def _resume_tables(names: dict[str, Path], cols: list[str], first: int, dff_firs
     return table, dtable
 
 
-def _read_values(path: Path, cols: list[str]) -> np.ndarray:
-    """Every row of traces.csv or dff.csv but the frame column, shape (n_frames, n_cells)
-    (for ``--spikes`` and ``--nwb``, which need all of them)."""
-    blocks = [b[:, 1:] for b in lio.read_table_blocks(path, cols)]
-    return np.concatenate(blocks) if blocks else np.empty((0, len(cols) - 1))
+def _whole_table_outputs(args, names, cols, n_frames, out, sidecar, cells, nwb,
+                         again) -> None:  # fmt: skip
+    """``--spikes`` and ``--nwb``, which need every frame of every cell: the tables are
+    read into memory-mapped files in a temporary folder in ``out`` (removed at the end),
+    not into memory. The NWB file is written before the run is marked complete, so that
+    ``--resume`` can still write it."""
+    import tempfile
+
+    from ..traces.nwb import write_nwb
+
+    n_cells = len(cols) - 1
+    with tempfile.TemporaryDirectory(dir=out, prefix=".lfmloc-traces-") as tmp:
+        scratch = Path(tmp)
+        traces = _table_map(names["traces.csv"], cols, n_frames, scratch / "traces.npy")
+        if args.spikes is not None:
+            from ..traces.spikes import write_spikes
+
+            spk = np.lib.format.open_memmap(scratch / "spikes.npy", mode="w+",
+                                            dtype=np.float64, shape=(n_frames, n_cells))
+            sidecar["spikes"] = write_spikes(names["spikes.csv"], traces, args.frame_rate_hz,
+                                             args.spikes, np.arange(n_cells), overwrite=True,
+                                             out=spk)  # fmt: skip
+            del spk
+        if nwb is not None:
+            d = _table_map(names["dff.csv"], cols, n_frames, scratch / "dff.npy")
+            # the spikes as spikes.csv holds them (6 digits), as the traces and dF/F are
+            written = (None if args.spikes is None
+                       else _table_map(names["spikes.csv"], cols, n_frames, scratch / "s.npy"))
+            write_nwb(nwb, cells, traces, d, args.frame_rate_hz, {
+                "session_description": f"lfmloc traces of {args.stack}", **sidecar},
+                spikes=written, overwrite=args.force or again)  # fmt: skip
+            del d, written
+        del traces  # the maps closed before their folder is removed
+
+
+def _table_map(path: Path, cols: list[str], n_frames: int, to: Path) -> np.ndarray:
+    """Every row of traces.csv (or dff.csv, spikes.csv) but the frame column, read a block
+    at a time into the memory-mapped ``.npy`` file ``to``: shape (n_frames, n_cells), for
+    ``--spikes`` and ``--nwb``, which need all of them, in the page cache, not in the
+    process's memory."""
+    arr = np.lib.format.open_memmap(to, mode="w+", dtype=np.float64,
+                                    shape=(n_frames, len(cols) - 1))  # fmt: skip
+    at = 0
+    for block in lio.read_table_blocks(path, cols):
+        if at + len(block) > n_frames:
+            raise LfmlocError(f"{path} holds more than the recording's {n_frames} frames")
+        arr[at : at + len(block)] = block[:, 1:]
+        at += len(block)
+    if at != n_frames:
+        raise LfmlocError(f"{path} holds {at} rows, not the recording's {n_frames} frames")
+    arr.flush()
+    return arr
 
 
 def run(args: argparse.Namespace) -> int:
     from ..forward.simulate import white_image
     from ..traces.demix import Demixer
-    from ..traces.nwb import check_nwb_output, write_nwb
+    from ..traces.nwb import check_nwb_output
 
     t_start = time.perf_counter()
     # ---- everything is checked before the work starts
@@ -671,15 +718,6 @@ def run(args: argparse.Namespace) -> int:
         sidecar["nnls_active_set_frames"] = None
 
     # ---- 3. spikes, the figure, the NWB file, the sidecar
-    traces = None
-    if args.spikes is not None or nwb is not None:  # these need every frame of every cell
-        traces = _read_values(names["traces.csv"], cols)
-    if args.spikes is not None:
-        from ..traces.spikes import write_spikes
-
-        sidecar["spikes"] = write_spikes(names["spikes.csv"], traces, args.frame_rate_hz,
-                                         args.spikes, np.arange(n_cells),
-                                         overwrite=True)  # fmt: skip
     from ..figures import traces_figure
 
     half_x = shape[1] * sized.pixel_size_specimen_um / 2
@@ -687,14 +725,8 @@ def run(args: argparse.Namespace) -> int:
     traces_figure(cells, binned.traces(), binned.dff(), args.frame_rate_hz / binned.k,
                   names["traces.png"], summary=mean,
                   extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
-    if nwb is not None:  # before the run is marked complete: --resume can still write it
-        d = _read_values(names["dff.csv"], cols)
-        spk = None if args.spikes is None else _read_values(names["spikes.csv"], cols)
-        write_nwb(nwb, cells, traces, d, args.frame_rate_hz, {
-            "session_description": f"lfmloc traces of {args.stack}", **sidecar},
-            spikes=spk, overwrite=args.force or again)  # fmt: skip
-        del d, spk
-    del traces
+    if args.spikes is not None or nwb is not None:
+        _whole_table_outputs(args, names, cols, n_frames, out, sidecar, cells, nwb, again)
     timings["total_s"] = time.perf_counter() - t_start
     sidecar.update(complete=True)
     lio.write_json(names["traces.json"], {**sidecar, "timings": {

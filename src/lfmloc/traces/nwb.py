@@ -125,6 +125,20 @@ def _optics_text(optics: dict) -> str:
     )
 
 
+#: Bytes of a series that :func:`write_nwb` hands to HDF5 at a time.
+WRITE_BLOCK_BYTES = 8 << 20
+
+
+def _rows_io(values: np.ndarray):
+    """``values`` (frames, cells) for a series, gzip-compressed and handed to HDF5 a block
+    of rows at a time (a memory-mapped table is then never read whole into memory)."""
+    from hdmf.backends.hdf5.h5_utils import H5DataIO
+    from hdmf.data_utils import DataChunkIterator
+
+    rows = max(1, WRITE_BLOCK_BYTES // max(1, 8 * values.shape[1]))
+    return H5DataIO(DataChunkIterator(data=values, buffer_size=rows), compression="gzip")
+
+
 def write_nwb(
     path: str | Path,
     cells: dict[str, np.ndarray],
@@ -148,7 +162,9 @@ def write_nwb(
         (integers, the ROIs' ids; default 0..n_cells-1), ``model_radius_um`` (um, the
         masks' radius; default 5) and any other numeric column (written as a column).
     traces : ndarray, shape (n_frames, n_cells)
-        Detected photons per frame (NaN for a frame that could not be used).
+        Detected photons per frame (NaN for a frame that could not be used). This and
+        ``dff`` and ``spikes`` may be memory-mapped (``np.load(..., mmap_mode="r")``):
+        they are written a block of rows at a time.
     dff : ndarray, shape (n_frames, n_cells)
         ΔF/F of the traces.
     frame_rate_hz : float
@@ -173,7 +189,6 @@ def write_nwb(
     Path
     """
     pynwb = _pynwb()
-    from hdmf.backends.hdf5.h5_utils import H5DataIO
     from pynwb.ophys import DfOverF, Fluorescence, ImageSegmentation, OpticalChannel
 
     path = check_writable(path, overwrite)
@@ -273,14 +288,14 @@ def write_nwb(
     ophys.add(fluorescence)
     ophys.add(ratio)
     fluorescence.create_roi_response_series(
-        name="traces", data=H5DataIO(traces, compression="gzip"), rois=rois, unit="photons",
+        name="traces", data=_rows_io(traces), rois=rois, unit="photons",
         rate=float(frame_rate_hz), starting_time=0.0,
         description="detected photons of each cell per frame: the non-negative least-squares "
                     "weight of its forward-model footprint; NaN for a frame that could not "
                     "be used")  # fmt: skip
     rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
     ratio.create_roi_response_series(
-        name="dff", data=H5DataIO(dff, compression="gzip"), rois=rois, unit="n.a.",
+        name="dff", data=_rows_io(dff), rois=rois, unit="n.a.",
         rate=float(frame_rate_hz), starting_time=0.0,
         description="(F - F0) / F0 of the traces, F0 a running low percentile")  # fmt: skip
     if spikes is not None:
@@ -288,7 +303,7 @@ def write_nwb(
         ophys.add(deconvolved)
         rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
         deconvolved.create_roi_response_series(
-            name="spikes", data=H5DataIO(spikes, compression="gzip"), rois=rois, unit="photons",
+            name="spikes", data=_rows_io(spikes), rois=rois, unit="photons",
             rate=float(frame_rate_hz), starting_time=0.0,
             description="each frame's inferred spike: the jump of an AR(1) model of the "
                         "indicator fitted to the trace (lfmloc.traces.spikes, OASIS's pooling), "

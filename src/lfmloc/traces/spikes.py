@@ -599,6 +599,8 @@ def write_spikes(
     ids: np.ndarray,
     *,
     overwrite: bool = False,
+    out: np.ndarray | None = None,
+    block_cells: int = 64,
 ) -> dict:
     """``lfmloc traces --spikes``: :func:`infer_spikes` of ``traces`` written as ``spikes.csv``.
 
@@ -607,11 +609,22 @@ def write_spikes(
     failed). Returns the record for ``traces.json``: the method, the defaults,
     the time taken and, per cell, its ``id``, ``decay_s``, ``g``, ``b``,
     ``sigma``, ``lam``, ``s_min`` and ``spike_frames`` (or ``error``).
+
+    The cells are deconvolved ``block_cells`` at a time (each independently, so
+    the result does not depend on it), the spikes put into ``out`` (an array of
+    ``traces``' shape, e.g. memory-mapped) when it is given: with a memory-mapped
+    ``traces`` too, memory is a block of cells, not the table.
     """
     from .. import io as lio
 
     t0 = time.perf_counter()
-    spikes, info = infer_spikes(traces, frame_rate_hz, decay_s)
+    spikes = np.full(np.shape(traces), np.nan) if out is None else out
+    info: list[dict] = []
+    for j in range(0, spikes.shape[1], max(1, block_cells)):
+        block = np.asarray(traces[:, j : j + block_cells], dtype=float)
+        s_j, info_j = infer_spikes(block, frame_rate_hz, decay_s)
+        spikes[:, j : j + block_cells] = s_j
+        info += info_j
     cols = {"frame": np.arange(spikes.shape[0])}
     cols.update({f"cell_{i}": spikes[:, j] for j, i in enumerate(ids)})
     lio.write_table(path, cols, overwrite=overwrite)
