@@ -36,8 +36,9 @@ for ``--wide-cells`` cells of synthetic traces over ``--wide-frames`` lengths,
 where the traces array, not the frames, is what grew: the bounded stage holds
 at most the baseline's window (30 s, 601 frames) plus two blocks of frames and
 the figure's 1000 bins, so it stops growing past about 1000 frames. The third
-table is what ``--spikes --nwb`` do after the stage for ``--end-cells`` cells
-(the tables memory-mapped, the spikes and the NWB series a block at a time).
+table is what ``--spikes --nwb`` do after the stage, ``--end-frames`` frames of
+each of ``--end-cells`` cells (the tables memory-mapped, the spikes 16 cells
+and the NWB series 8 MB of rows at a time).
 """
 
 from __future__ import annotations
@@ -85,8 +86,10 @@ def main() -> None:
                     help="cells of the tables-and-dF/F memory table (0: none)")  # fmt: skip
     ap.add_argument("--wide-frames", type=int, nargs="+", default=[100, 2000, 10000],
                     help="recording lengths of the tables-and-dF/F memory table")  # fmt: skip
-    ap.add_argument("--end-cells", type=int, default=200,
-                    help="cells of the --spikes --nwb memory table (0: none)")  # fmt: skip
+    ap.add_argument("--end-cells", type=int, nargs="*", default=[20, 200],
+                    help="cells of the --spikes --nwb memory table (none: no table)")
+    ap.add_argument("--end-frames", type=int, default=5000,
+                    help="frames of the --spikes --nwb memory table")  # fmt: skip
     ap.add_argument("--memory-only", action="store_true",
                     help="only the memory tables of the traces stage")  # fmt: skip
     a = ap.parse_args()
@@ -249,14 +252,15 @@ def _stage_memory(a, dm, cam, frame) -> None:
             print(f"tables and dF/F alone, {a.wide_cells} cells of synthetic traces, 30 s "
                   "window at 20 Hz:")  # fmt: skip
             print_table(rows, ["tables and dF/F", *[f"peak MB, {n} frames" for n in lengths]])
-        if a.end_cells > 0:
+        if a.end_cells:
             _end_memory(a, synthetic, out)
 
 
 def _end_memory(a, synthetic, out: Path) -> None:
     """Peak traced memory of what ``--spikes --nwb`` do after the traces stage (the tables
-    memory-mapped, the spikes a block of cells at a time, the NWB series a block of rows
-    at a time), against holding the three tables whole (their size, printed)."""
+    memory-mapped, the spikes 16 cells at a time, the NWB series a block of rows at a
+    time) for ``--end-frames`` frames and each of ``--end-cells``, beside the size of the
+    three tables (traces, dF/F, spikes) held whole, as before."""
     import argparse as ap_
 
     from lfmloc.cli.traces import _whole_table_outputs
@@ -264,27 +268,26 @@ def _end_memory(a, synthetic, out: Path) -> None:
     try:
         import pynwb  # noqa: F401 - imported before the tracing
     except ImportError:
-        print("(no --spikes --nwb row: pip install 'lfmloc[nwb]')")
+        print("(no --spikes --nwb rows: pip install 'lfmloc[nwb]')")
         return
-    m = a.end_cells
-    cells = {"id": np.arange(m), "x_um": np.linspace(-50, 50, m), "y_um": np.zeros(m),
-             "z_um": np.zeros(m), "model_radius_um": np.full(m, 5.0)}  # fmt: skip
-    cols = ["frame"] + [f"cell_{i}" for i in range(m)]
+    n = a.end_frames
     rows = []
-    for n in a.wide_frames[1:]:
+    for m in a.end_cells:
+        cells = {"id": np.arange(m), "x_um": np.linspace(-50, 50, m), "y_um": np.zeros(m),
+                 "z_um": np.zeros(m), "model_radius_um": np.full(m, 5.0)}  # fmt: skip
+        cols = ["frame"] + [f"cell_{i}" for i in range(m)]
         _stage(n, m, synthetic(n, m), out, True)  # traces.csv and dff.csv to start from
         names = {k: out / k for k in ("traces.csv", "dff.csv", "spikes.csv")}
         args = ap_.Namespace(spikes=0.4, frame_rate_hz=20.0, stack="synthetic", force=True)
-        nwb = out / "t.nwb"
         tracemalloc.start()
         t0 = time.perf_counter()
-        _whole_table_outputs(args, names, cols, n, out, {}, cells, nwb, True)
+        _whole_table_outputs(args, names, cols, n, out, {}, cells, out / "t.nwb", True)
         spent = time.perf_counter() - t0
         peak = tracemalloc.get_traced_memory()[1] / 1e6
         tracemalloc.stop()
-        rows.append([f"{n}", f"{peak:.1f}", f"{3 * 8 * n * m / 1e6:.1f}", f"{spent:.0f}"])
-    print(f"--spikes --nwb after the traces stage, {m} cells of synthetic traces:")
-    print_table(rows, ["frames", "peak MB (now)", "the three tables whole (MB)", "s"])
+        rows.append([f"{m}", f"{peak:.1f}", f"{3 * 8 * n * m / 1e6:.1f}", f"{spent:.0f}"])
+    print(f"--spikes --nwb after the traces stage, {n} frames of synthetic traces:")
+    print_table(rows, ["cells", "peak MB (now)", "the three tables (MB)", "s (traced)"])
 
 
 def _from_file(a, dm, cam, frame, truth) -> list[list[str]]:

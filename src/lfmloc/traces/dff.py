@@ -206,7 +206,8 @@ class RunningDff:
 
     # ------------------------------------------------------------------ feeding
     def push(self, rows: np.ndarray) -> None:
-        """The traces of the next ``len(rows)`` frames, shape (m, n_cells)."""
+        """The traces of the next ``len(rows)`` frames, shape (m, n_cells) (photons, or any
+        unit: ΔF/F has none)."""
         x = np.array(rows, dtype=float, ndmin=2)
         if self.finished:
             raise InputError("RunningDff.push after finish()")
@@ -276,8 +277,8 @@ class RunningDff:
 
     @property
     def held_frames(self) -> int:
-        """Rows of traces held now (the memory: this times ``2 * n_cells`` floats at most;
-        a run of frames NaN in every cell counts nothing)."""
+        """Rows of traces held now (the memory: this times ``n_cells`` floats and bytes,
+        about; a run of frames NaN in every cell counts nothing)."""
         dense = sum(len(r) for _, r in self._raw if isinstance(r, np.ndarray))
         return dense + len(self._f)
 

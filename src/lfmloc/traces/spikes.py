@@ -600,7 +600,7 @@ def write_spikes(
     *,
     overwrite: bool = False,
     out: np.ndarray | None = None,
-    block_cells: int = 64,
+    block_cells: int = 16,
 ) -> dict:
     """``lfmloc traces --spikes``: :func:`infer_spikes` of ``traces`` written as ``spikes.csv``.
 
