@@ -12,8 +12,9 @@
    as the chunks finish (:class:`~lfmloc.traces.dff.RunningDff`, the whole-array
    result bit for bit) and written with a lag of half the baseline's window: the
    run holds a chunk of frames, the window's traces and the figure's bins
-   (:class:`Binned`), not the recording's traces (``--spikes`` and ``--nwb``
-   read traces.csv back whole at the end).
+   (:class:`Binned`), not the recording's traces (``--spikes`` and ``--nwb``,
+   which need every frame of every cell, read the tables at the end into
+   memory-mapped files in a temporary folder in DIR).
 
 Writes into DIR: ``cells.csv`` (``id``, positions, standard errors,
 brightness in photons per frame), ``mean.tif`` (the recording's mean, photons
@@ -549,7 +550,8 @@ def _table_map(path: Path, cols: list[str], n_frames: int, to: Path) -> np.ndarr
     arr = np.lib.format.open_memmap(to, mode="w+", dtype=np.float64,
                                     shape=(n_frames, len(cols) - 1))  # fmt: skip
     at = 0
-    for block in lio.read_table_blocks(path, cols):
+    rows = max(16, (1 << 16) // len(cols))  # parsed as Python floats first: about 2 MB
+    for block in lio.read_table_blocks(path, cols, rows):
         if at + len(block) > n_frames:
             raise LfmlocError(f"{path} holds more than the recording's {n_frames} frames")
         arr[at : at + len(block)] = block[:, 1:]

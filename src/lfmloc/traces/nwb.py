@@ -126,7 +126,7 @@ def _optics_text(optics: dict) -> str:
 
 
 #: Bytes of a series that :func:`write_nwb` hands to HDF5 at a time.
-WRITE_BLOCK_BYTES = 8 << 20
+WRITE_BLOCK_BYTES = 1 << 20
 
 
 def _rows_io(values: np.ndarray):
