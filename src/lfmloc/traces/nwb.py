@@ -21,7 +21,12 @@ physiology:
 * ``processing/ophys/Fluorescence/traces``: a ``RoiResponseSeries`` of shape
   (frames, cells), detected photons per frame (unit ``photons``), ``rate`` the frame
   rate, starting at 0 s; a frame that could not be used is a row of NaN;
-* ``processing/ophys/DfOverF/dff``: the same for ΔF/F (unit ``n.a.``).
+* ``processing/ophys/DfOverF/dff``: the same for ΔF/F (unit ``n.a.``);
+* ``processing/ophys/Deconvolved/spikes`` (when spikes are given, ``lfmloc traces
+  --spikes``): a ``RoiResponseSeries`` in a ``Fluorescence`` container named
+  ``Deconvolved``, the same shape, each frame's inferred spike in photons (0 where
+  none, NaN in a frame that failed; :mod:`lfmloc.traces.spikes`; the settings and
+  each cell's decay, noise and least spike size are in ``notes``).
 
 The file is written beside its destination and moved into place when complete (an
 interrupted run leaves no partial file), and an existing file is refused unless
@@ -120,6 +125,20 @@ def _optics_text(optics: dict) -> str:
     )
 
 
+#: Bytes of a series that :func:`write_nwb` hands to HDF5 at a time.
+WRITE_BLOCK_BYTES = 1 << 20
+
+
+def _rows_io(values: np.ndarray):
+    """``values`` (frames, cells) for a series, gzip-compressed and handed to HDF5 a block
+    of rows at a time (a memory-mapped table is then never read whole into memory)."""
+    from hdmf.backends.hdf5.h5_utils import H5DataIO
+    from hdmf.data_utils import DataChunkIterator
+
+    rows = max(1, WRITE_BLOCK_BYTES // max(1, 8 * values.shape[1]))
+    return H5DataIO(DataChunkIterator(data=values, buffer_size=rows), compression="gzip")
+
+
 def write_nwb(
     path: str | Path,
     cells: dict[str, np.ndarray],
@@ -128,6 +147,7 @@ def write_nwb(
     frame_rate_hz: float,
     metadata: dict[str, Any] | None = None,
     *,
+    spikes: np.ndarray | None = None,
     overwrite: bool = False,
     voxel_um: float = VOXEL_UM,
 ) -> Path:
@@ -142,7 +162,9 @@ def write_nwb(
         (integers, the ROIs' ids; default 0..n_cells-1), ``model_radius_um`` (um, the
         masks' radius; default 5) and any other numeric column (written as a column).
     traces : ndarray, shape (n_frames, n_cells)
-        Detected photons per frame (NaN for a frame that could not be used).
+        Detected photons per frame (NaN for a frame that could not be used). This and
+        ``dff`` and ``spikes`` may be memory-mapped (``np.load(..., mmap_mode="r")``):
+        they are written a block of rows at a time.
     dff : ndarray, shape (n_frames, n_cells)
         ΔF/F of the traces.
     frame_rate_hz : float
@@ -154,6 +176,9 @@ def write_nwb(
         ``indicator``, ``location``, ``excitation_lambda_nm`` (default "unknown",
         "unknown", NaN: lfmloc does not know them); every other key is kept, as JSON,
         in the file's ``notes`` (``lfmloc traces`` puts its ``traces.json`` there).
+    spikes : ndarray, shape (n_frames, n_cells), optional
+        Each frame's inferred spike (photons; :func:`lfmloc.traces.spikes.infer_spikes`),
+        written as ``processing/ophys/Deconvolved/spikes``.
     overwrite : bool
         Replace an existing file.
     voxel_um : float
@@ -164,7 +189,6 @@ def write_nwb(
     Path
     """
     pynwb = _pynwb()
-    from hdmf.backends.hdf5.h5_utils import H5DataIO
     from pynwb.ophys import DfOverF, Fluorescence, ImageSegmentation, OpticalChannel
 
     path = check_writable(path, overwrite)
@@ -182,6 +206,11 @@ def write_nwb(
         raise InputError(
             f"traces {traces.shape} and dF/F {dff.shape} must both be (n_frames, {n_cells})"
         )
+    if spikes is not None:
+        spikes = np.asarray(spikes, dtype=np.float64)
+        if spikes.shape != traces.shape:
+            raise InputError(f"spikes {spikes.shape} must be (n_frames, {n_cells}) like the "
+                             f"traces {traces.shape}")  # fmt: skip
     if not np.all(np.isfinite(pos)):
         raise InputError("a cell's position is not finite; the NWB masks need finite positions")
     if not (np.isfinite(frame_rate_hz) and frame_rate_hz > 0):
@@ -259,16 +288,27 @@ def write_nwb(
     ophys.add(fluorescence)
     ophys.add(ratio)
     fluorescence.create_roi_response_series(
-        name="traces", data=H5DataIO(traces, compression="gzip"), rois=rois, unit="photons",
+        name="traces", data=_rows_io(traces), rois=rois, unit="photons",
         rate=float(frame_rate_hz), starting_time=0.0,
         description="detected photons of each cell per frame: the non-negative least-squares "
                     "weight of its forward-model footprint; NaN for a frame that could not "
                     "be used")  # fmt: skip
     rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
     ratio.create_roi_response_series(
-        name="dff", data=H5DataIO(dff, compression="gzip"), rois=rois, unit="n.a.",
+        name="dff", data=_rows_io(dff), rois=rois, unit="n.a.",
         rate=float(frame_rate_hz), starting_time=0.0,
         description="(F - F0) / F0 of the traces, F0 a running low percentile")  # fmt: skip
+    if spikes is not None:
+        deconvolved = Fluorescence(name="Deconvolved")
+        ophys.add(deconvolved)
+        rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
+        deconvolved.create_roi_response_series(
+            name="spikes", data=_rows_io(spikes), rois=rois, unit="photons",
+            rate=float(frame_rate_hz), starting_time=0.0,
+            description="each frame's inferred spike: the jump of an AR(1) model of the "
+                        "indicator fitted to the trace (lfmloc.traces.spikes, OASIS's pooling), "
+                        "in photons, not a spike count; 0 where none, NaN for a frame that "
+                        "could not be used")  # fmt: skip
 
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.nwb")
