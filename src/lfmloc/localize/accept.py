@@ -9,7 +9,12 @@ A fit is kept when
   (:func:`lfmloc.localize.fit.explained_fraction`). This is what rejects
   blobs of background fluorescence, which a ball fits only in part;
 * if ``min_blob_delta`` is set, it explains its window better than a diffuse
-  blob of light at its place would (:attr:`CellFit.blob_delta`);
+  blob of light at its place would (:attr:`CellFit.blob_delta`); a fit whose
+  fitted radius grew beyond ``r*`` must beat the blob in any case: a large
+  ball is diffuse enough to imitate a blob of scattered light (on the
+  demo's small scattering frame such fits reached radius 8 um, ``score`` 30,
+  explained 1.0, but ``blob_delta`` -1500 and -3000 against +9000 and
+  +21000 for the cells);
 * it did not end on the edge of the depth range (within a quarter of a
   depth step of ``depth_min_um`` or ``depth_max_um``): the fit's bound holds
   a cell outside the range, or a blob, whose depth is not known;
@@ -25,16 +30,21 @@ from scipy.spatial import cKDTree
 from .fit import CellFit
 from .settings import Settings
 
-__all__ = ["accept"]
+__all__ = ["accept", "BIG_RADIUS_MARGIN_UM"]
+
+#: A fitted radius this much above r* (um) counts as grown (see the module docstring).
+BIG_RADIUS_MARGIN_UM = 0.5
 
 
 def accept(fits: list[CellFit], settings: Settings) -> list[CellFit]:
     """The fits that are cells, brightest first (see the module docstring)."""
     edge = 0.25 * settings.depth_step_um
+    grown = settings.fit_radius_um + BIG_RADIUS_MARGIN_UM if settings.fits_radius else np.inf
     good = [
         f for f in fits
         if f.snr >= settings.min_snr and f.brightness > 0 and f.explained >= settings.min_explained
         and (settings.min_blob_delta is None or f.blob_delta > settings.min_blob_delta)
+        and (f.radius_um <= grown or f.blob_delta > 0)
         and settings.depth_min_um + edge < f.z_um < settings.depth_max_um - edge
     ]  # fmt: skip
     good.sort(key=lambda f: -f.brightness)
