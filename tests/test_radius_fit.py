@@ -165,3 +165,22 @@ def test_use_radii_refuses_stacks_that_do_not_share_a_lattice(base):
     other = dic_mod.source_stack(lf0.optics, np.arange(-3.0, 4.0), 2.0)
     with pytest.raises(ValueError, match="lattice"):
         fitter.use_radii([(2.0, other), (5.0, s5)])
+
+
+def test_a_grown_radius_must_beat_a_diffuse_blob():
+    """A fit whose radius grew beyond r* is kept only if it explains its window better than
+    a diffuse blob; at r* the blob test stays off by default; with the radius held it never
+    applies."""
+    from lfmloc.localize.accept import accept
+    from lfmloc.localize.fit import CellFit
+
+    def fit(radius, blob, x):
+        return CellFit(x, 0.0, 0.0, 1e4, 1.0, 0.1, 0.1, 0.1, 100.0, 0.95, radius, (0, 1, 0, 1),
+                       np.zeros((1, 1)), 1.0, 3, blob)  # fmt: skip
+
+    fits = [fit(8.0, -100.0, 0.0), fit(8.0, 50.0, 40.0), fit(5.0, -100.0, 80.0),
+            fit(5.4, -100.0, 120.0)]  # fmt: skip
+    kept = accept(fits, Settings())
+    assert sorted(f.x_lenslet_um for f in kept) == [40.0, 80.0, 120.0]
+    held = accept(fits, Settings(radius_range_rel=None))
+    assert len(held) == 4
