@@ -168,9 +168,9 @@ def test_use_radii_refuses_stacks_that_do_not_share_a_lattice(base):
 
 
 def test_a_grown_radius_must_beat_a_diffuse_blob():
-    """A fit whose radius grew beyond r* is kept only if it explains its window better than
-    a diffuse blob; at r* the blob test stays off by default; with the radius held it never
-    applies."""
+    """A fit whose radius grew to the range's upper end (8 um) is kept only if it explains its
+    window better than a diffuse blob; below it the blob test stays off by default; with the
+    radius held it never applies."""
     from lfmloc.localize.accept import accept
     from lfmloc.localize.fit import CellFit
 
@@ -179,7 +179,7 @@ def test_a_grown_radius_must_beat_a_diffuse_blob():
                        np.zeros((1, 1)), 1.0, 3, blob)  # fmt: skip
 
     fits = [fit(8.0, -100.0, 0.0), fit(8.0, 50.0, 40.0), fit(5.0, -100.0, 80.0),
-            fit(5.4, -100.0, 120.0)]  # fmt: skip
+            fit(7.2, -100.0, 120.0)]  # fmt: skip
     kept = accept(fits, Settings())
     assert sorted(f.x_lenslet_um for f in kept) == [40.0, 80.0, 120.0]
     held = accept(fits, Settings(radius_range_rel=None))

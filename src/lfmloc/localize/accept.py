@@ -10,8 +10,8 @@ A fit is kept when
   blobs of background fluorescence, which a ball fits only in part;
 * if ``min_blob_delta`` is set, it explains its window better than a diffuse
   blob of light at its place would (:attr:`CellFit.blob_delta`); a fit whose
-  fitted radius grew beyond ``r*`` must beat the blob in any case: a large
-  ball is diffuse enough to imitate a blob of scattered light (on the
+  fitted radius grew to the range's upper end must beat the blob in any case:
+  the largest ball is diffuse enough to imitate a blob of scattered light (on the
   demo's small scattering frame such fits reached radius 8 um, ``score`` 30,
   explained 1.0, but ``blob_delta`` -1500 and -3000 against +9000 and
   +21000 for the cells);
@@ -32,14 +32,16 @@ from .settings import Settings
 
 __all__ = ["accept", "BIG_RADIUS_MARGIN_UM"]
 
-#: A fitted radius this much above r* (um) counts as grown (see the module docstring).
+#: A fitted radius within this much (um) of the range's upper end counts as grown to it
+#: (see the module docstring).
 BIG_RADIUS_MARGIN_UM = 0.5
 
 
 def accept(fits: list[CellFit], settings: Settings) -> list[CellFit]:
     """The fits that are cells, brightest first (see the module docstring)."""
     edge = 0.25 * settings.depth_step_um
-    grown = settings.fit_radius_um + BIG_RADIUS_MARGIN_UM if settings.fits_radius else np.inf
+    nodes = settings.radius_nodes_um
+    grown = nodes[-1] - BIG_RADIUS_MARGIN_UM if settings.fits_radius else np.inf
     good = [
         f for f in fits
         if f.snr >= settings.min_snr and f.brightness > 0 and f.explained >= settings.min_explained
