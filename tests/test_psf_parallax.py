@@ -116,8 +116,11 @@ def parallax_depth(o: Microscope, z0: float, kl, meas, paraxial: bool = False) -
 
 @pytest.mark.parametrize(
     ("which", "z"),
-    [("20x", 50.0), ("20x", -50.0), ("20x", 70.0), ("20x", -70.0), ("paper", 50.0),
-     ("paper", -50.0)],
+    [("20x", 50.0), ("20x", -50.0), ("paper", 50.0),
+     # the same check deeper and for the other sign of the paper's optics: make test-all
+     pytest.param("20x", 70.0, marks=pytest.mark.slow),
+     pytest.param("20x", -70.0, marks=pytest.mark.slow),
+     pytest.param("paper", -50.0, marks=pytest.mark.slow)],
 )  # fmt: skip
 def test_defocused_point_has_the_parallax_of_ray_optics(which, z, scope):
     o = _twenty_x_air() if which == "20x" else scope

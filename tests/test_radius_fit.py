@@ -91,7 +91,7 @@ def test_fit_recovers_a_planted_radius_and_position_on_its_own_model(base):
     assert held.radius_um == 5.0 and math.isnan(held.radius_sig_um)
 
 
-@pytest.mark.parametrize("radius_um", [3.0, 7.0])
+@pytest.mark.parametrize("radius_um", [pytest.param(3.0, marks=pytest.mark.slow), 7.0])
 def test_fitted_radius_recovers_the_size_of_exact_balls(base, radius_um):
     """Balls integrated exactly (every lattice point inside them, not the interpolation)
     of radius 3 and 7 um, noise-free and off the lattice: the fitted radius comes within
