@@ -68,3 +68,24 @@ def cli_sim(tmp_path_factory, session_cache):
             "--rotation-deg", "0.7", "--quiet"]  # fmt: skip
     assert main(args) == 0
     return out
+
+
+_EXIT = {"status": None}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT["status"] = int(exitstatus)
+
+
+def pytest_unconfigure(config):
+    """After a session that loaded Qt (the napari tests), leave without the interpreter's
+    teardown: Qt's and OpenGL's finalisers have crashed there (a segmentation fault after
+    every test had passed, once in a clean-clone run), which turns a green run red. Output
+    is flushed and the session's exit status kept."""
+    import os
+    import sys
+
+    if _EXIT["status"] is not None and any(m in sys.modules for m in ("PySide6", "PyQt5", "PyQt6")):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT["status"])
