@@ -1,4 +1,5 @@
-"""Shared helpers of the benchmark scripts: timing with peak memory, table printing."""
+"""Shared helpers of the benchmark scripts: timing with peak memory, table printing, scoring
+a traces run against its simulated truth."""
 
 from __future__ import annotations
 
@@ -31,3 +32,28 @@ def print_table(rows: list[list[Any]], header: list[str]) -> None:
         print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)))
         if n == 0:
             print("  ".join("-" * w for w in widths))
+
+
+def match_recording(truth_dir, out_dir, max_dist_um: float) -> dict:
+    """A ``lfmloc traces`` run in ``out_dir`` against the truth ``lfmloc simulate`` wrote in
+    ``truth_dir``: the tables (``truth``, ``cells``, ``truth_traces``, ``traces``), the true
+    and found positions ``q`` and ``p`` (n, 3), the evaluation and the one-to-one match
+    (found indices ``ei``, true indices ``ti``) within ``max_dist_um``."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from lfmloc import io as lio
+    from lfmloc.localize.evaluate import evaluate, match
+
+    truth_dir, out_dir = Path(truth_dir), Path(out_dir)
+    out = {"truth": lio.read_table(truth_dir / "truth.csv"),
+           "cells": lio.read_table(out_dir / "cells.csv"),
+           "truth_traces": lio.read_table(truth_dir / "truth_traces.csv"),
+           "traces": lio.read_table(out_dir / "traces.csv")}  # fmt: skip
+    cols = ("x_um", "y_um", "z_um")
+    out["q"] = np.column_stack([out["truth"][k] for k in cols])
+    out["p"] = np.column_stack([out["cells"][k] for k in cols])
+    out["ev"] = evaluate(out["p"], out["q"], max_dist_um)
+    out["ei"], out["ti"] = match(out["p"], out["q"], max_dist_um)
+    return out

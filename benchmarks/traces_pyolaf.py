@@ -51,13 +51,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path[:0] = [str(Path(__file__).parent)]
+from _util import match_recording  # noqa: E402
 
 from lfmloc import io as lio  # noqa: E402
 from lfmloc.camera import Camera  # noqa: E402
 from lfmloc.decode.grid import LensletGrid  # noqa: E402
 from lfmloc.forward.activity import Activity  # noqa: E402
 from lfmloc.forward.simulate import white_image  # noqa: E402
-from lfmloc.localize.evaluate import evaluate, match  # noqa: E402
 from lfmloc.optics import Microscope  # noqa: E402
 
 _RUN = "import sys; from lfmloc.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -152,15 +152,9 @@ def make_recording(a, work: Path) -> dict:
 
 
 def score(a, work: Path) -> dict:
-    truth = lio.read_table(work / "truth.csv")
-    cells = lio.read_table(work / "tr" / "cells.csv")
-    tt = lio.read_table(work / "truth_traces.csv")
-    got = lio.read_table(work / "tr" / "traces.csv")
-    cols = ("x_um", "y_um", "z_um")
-    q = np.column_stack([truth[k] for k in cols])
-    p = np.column_stack([cells[k] for k in cols])
-    ev = evaluate(p, q, a.max_dist_um)
-    ei, ti = match(p, q, a.max_dist_um)
+    m = match_recording(work, work / "tr", a.max_dist_um)
+    cells, tt, got, q, p = m["cells"], m["truth_traces"], m["traces"], m["q"], m["p"]
+    ev, ei, ti = m["ev"], m["ei"], m["ti"]
     per_cell = []
     for j, i in zip(ei.tolist(), ti.tolist(), strict=True):
         x, y = got[f"cell_{int(cells['id'][j])}"], tt[f"cell_{i}"]

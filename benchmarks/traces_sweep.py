@@ -63,10 +63,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path[:0] = [str(Path(__file__).parent)]
-from _util import print_table  # noqa: E402
+from _util import match_recording, print_table  # noqa: E402
 
 from lfmloc import io as lio  # noqa: E402
-from lfmloc.localize.evaluate import evaluate, match  # noqa: E402
 from lfmloc.optics import Microscope  # noqa: E402
 
 _RUN = "import sys; from lfmloc.cli import main; sys.exit(main(sys.argv[1:]))"
@@ -118,16 +117,11 @@ def run_condition(a, photons: float, n_cells: int, work: Path) -> dict:
     if not a.keep:  # 100 MB a recording at 512 px and 200 frames: one on disk at a time
         (rec / "raw.tif").unlink()
 
-    truth = lio.read_table(rec / "truth.csv")
-    cells = lio.read_table(rec / "tr" / "cells.csv")
-    tt = lio.read_table(rec / "truth_traces.csv")
-    got = lio.read_table(rec / "tr" / "traces.csv")
+    m = match_recording(rec, rec / "tr", a.max_dist_um)
+    truth, cells, tt, got, q, p = (m[k] for k in ("truth", "cells", "truth_traces", "traces",
+                                                   "q", "p"))  # fmt: skip
+    ev, ei, ti = m["ev"], m["ei"], m["ti"]
     side = lio.read_json(rec / "tr" / "traces.json")
-    cols = ("x_um", "y_um", "z_um")
-    q = np.column_stack([truth[k] for k in cols])
-    p = np.column_stack([cells[k] for k in cols])
-    ev = evaluate(p, q, a.max_dist_um)
-    ei, ti = match(p, q, a.max_dist_um)
 
     # geometry of each true cell: nearest true neighbour (3D, lateral), distance to the edge
     scope = Microscope.preset("song2020")
