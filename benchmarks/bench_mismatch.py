@@ -137,6 +137,35 @@ def _pyolaf_frames() -> list:
     return out
 
 
+def matched_cells(results) -> dict:
+    """Every matched cell's error, reported sigma and true position (um), pooled over frames."""
+    rows = []
+    for pos, sig, truth, _ in results:
+        ie, it = match(pos, truth, GATE_UM)
+        rows += [np.r_[pos[a] - truth[b], sig[a], truth[b]] for a, b in zip(ie, it, strict=True)]
+    a = np.array(rows).reshape(-1, 9)
+    return {"error_um": a[:, :3], "sigma_um": a[:, 3:6], "truth_um": a[:, 6:]}
+
+
+def coverage_summary(per_cell: dict) -> str:
+    """Coverage per axis, pooled over every condition but the exact model's."""
+    pooled = [
+        d for name, d in per_cell.items() if not name.startswith("nominal") and len(d["error_um"])
+    ]
+    if not pooled:
+        return ""
+    e = np.vstack([d["error_um"] for d in pooled])
+    s = np.vstack([d["sigma_um"] for d in pooled])
+    r = np.abs(e) / s
+    one, two = np.mean(r <= 1, axis=0), np.mean(r <= 2, axis=0)
+    return (
+        f"coverage pooled over the {len(pooled)} perturbed conditions ({len(e)} cells): "
+        f"within 1 sigma x/y/z {one[0]:.2f} / {one[1]:.2f} / {one[2]:.2f} "
+        f"(all {np.mean(r <= 1):.2f}), within 2 sigma {two[0]:.2f} / {two[1]:.2f} / "
+        f"{two[2]:.2f} (all {np.mean(r <= 2):.2f})"
+    )
+
+
 def score(results) -> dict:
     """Pooled metrics over (estimate positions, sigmas, truth, fitted radii) per frame."""
     n_est = n_true = tp = 0
@@ -170,6 +199,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="one frame per condition")
     ap.add_argument("--only", default=None, help="comma-separated groups (radius, focal, ...)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--cells", type=Path, default=None,
+                    help="also write every matched cell (errors, sigmas, truth) to this .npz")
     ap.add_argument("--fixed-radius", action="store_true",
                     help="fit with the radius held at r* (lfmloc before the fitted radius)")
     ap.add_argument("--radius-range-rel", type=float, nargs=2, default=None,
@@ -186,7 +217,7 @@ def main(argv: list[str] | None = None) -> None:
     t = time.perf_counter()
     models = lz.prepare(nominal, settings, progress=True, log=print)
     print(f"models: {time.perf_counter() - t:.0f} s", flush=True)
-    rows, out = [], {}
+    rows, out, per_cell = [], {}, {}
     for c in conditions():
         if args.only and c.group not in args.only.split(","):
             continue
@@ -221,6 +252,7 @@ def main(argv: list[str] | None = None) -> None:
                 sig = np.column_stack([res.x_sig_um, res.y_sig_um, res.z_sig_um])
                 results.append((res.positions, sig, truth, res.model_radius_um))
         s = score(results)
+        per_cell[c.name] = matched_cells(results)
         s["s_per_frame"] = statistics.median(times) if times else float("nan")
         out[c.name] = s
         rows.append([
@@ -234,8 +266,12 @@ def main(argv: list[str] | None = None) -> None:
     print_table(rows, ["condition", "cells", "recall", "precision", "RMSE x/y/z (um)",
                        "bias x/y/z (um)", "<=1 sigma", "<=2 sigma", "fitted radius (um)",
                        "s/frame"])  # fmt: skip
+    print(coverage_summary(per_cell))
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
+    if args.cells:
+        flat = {f"{name}|{k}": v for name, d in per_cell.items() for k, v in d.items()}
+        np.savez(args.cells, **flat)
 
 
 if __name__ == "__main__":

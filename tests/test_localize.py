@@ -283,3 +283,23 @@ def test_keep_intermediate_is_off_by_default(small_case):
     assert res.lightfield is None and res.coef_h is None and res.fits is None
     kept = _run(small_case, keep_intermediate=True)
     assert kept.lightfield is not None and len(kept.fits) == len(kept)
+
+
+def test_the_instruments_depth_error_joins_z_sigma_only(small_case):
+    """The shared depth error (origin and scale) widens z_sig_um by exactly its quadrature
+    term and changes nothing else: not the positions, not x/y sigma, not the split-aperture
+    disagreement (both halves share it)."""
+    m = small_case["models"]
+    exact = dataclasses.replace(
+        m, optics=m.optics.replace(depth_offset_sig_um=0.0, depth_scale_sig_rel=0.0)
+    )
+    known = dataclasses.replace(
+        m, optics=m.optics.replace(depth_offset_sig_um=0.25, depth_scale_sig_rel=0.03)
+    )
+    raw, grid, cam = small_case["sim"].raw, small_case["grid"], small_case["camera"]
+    a = lz.localize(raw, exact, grid, cam, split=True)
+    b = lz.localize(raw, known, grid, cam, split=True)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.x_sig_um, b.x_sig_um)
+    np.testing.assert_array_equal(a.split_normalised, b.split_normalised)
+    np.testing.assert_allclose(b.z_sig_um**2 - a.z_sig_um**2, 0.25**2 + (0.03 * a.z_um) ** 2)

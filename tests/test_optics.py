@@ -3,6 +3,7 @@
 import math
 import warnings
 
+import numpy as np
 import pytest
 
 from lfmloc.errors import OpticsError
@@ -169,3 +170,44 @@ def test_aberrations_accepted_at_the_limits(scope):
     assert ok.zernike_rad[-1] == (231, -20.0)
     text = ok.to_toml().replace("zernike_rad = [[1, 3.0]", "zernike_rad = [[1, 3]")  # TOML int
     assert Microscope.from_toml_string(text) == ok
+
+
+def test_depth_uncertainty_round_trips_and_old_files_get_the_defaults(scope):
+    from lfmloc.optics import DEPTH_OFFSET_SIG_UM, DEPTH_SCALE_SIG_REL
+
+    known = scope.replace(depth_offset_sig_um=0.05, depth_scale_sig_rel=0.0)
+    back = Microscope.from_toml_string(known.to_toml())
+    assert back == known and back.depth_scale_sig_rel == 0.0
+    old = "\n".join(line for line in scope.to_toml().splitlines() if "_sig_" not in line)
+    got = Microscope.from_toml_string(old)
+    assert (got.depth_offset_sig_um, got.depth_scale_sig_rel) == (
+        DEPTH_OFFSET_SIG_UM,
+        DEPTH_SCALE_SIG_REL,
+    )
+    # the patterns do not depend on how well the depth is known: same cache keys
+    from lfmloc.forward import psf
+
+    assert psf.optics_key(known) == psf.optics_key(scope)
+
+
+@pytest.mark.parametrize("changes, match", [
+    (dict(depth_offset_sig_um=-0.1), "depth_offset_sig_um must be a number from 0"),
+    (dict(depth_scale_sig_rel=1.5), "depth_scale_sig_rel must be a number from 0 to 1"),
+    (dict(depth_scale_sig_rel=math.nan), "depth_scale_sig_rel must be a number"),
+    (dict(depth_offset_sig_um=True), "depth_offset_sig_um must be a number"),
+])  # fmt: skip
+def test_bad_depth_uncertainty_one_line_error(scope, changes, match):
+    with pytest.raises(OpticsError, match=match):
+        scope.replace(**changes)
+
+
+def test_depth_sigma_adds_the_shared_error_in_quadrature_from_the_native_plane(scope):
+    m = scope.replace(depth_offset_sig_um=0.3, depth_scale_sig_rel=0.02, native_plane_offset_um=5.0)
+    z = np.array([5.0, 25.0, -15.0, 5.0])
+    fit = np.array([0.0, 0.0, 0.0, 0.4])
+    got = m.depth_sigma_um(z, fit)
+    # at the native plane only the origin's error; 20 um away the scale's 0.4 um joins it
+    np.testing.assert_allclose(got, [0.3, 0.5, 0.5, 0.5])
+    none = m.replace(depth_offset_sig_um=0.0, depth_scale_sig_rel=0.0)
+    np.testing.assert_array_equal(none.depth_sigma_um(z, fit), fit)
+    assert np.all(m.depth_sigma_um(z, fit) >= fit)

@@ -32,6 +32,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .errors import OpticsError
 
 __all__ = [
@@ -57,7 +59,13 @@ MAX_NOLL_INDEX = 231
 #: The largest native-plane offset accepted (um).
 MAX_NATIVE_PLANE_OFFSET_UM = 1000.0
 #: Fields that old TOML files may lack, with the value they then take.
-OPTIONAL_FIELDS = {"zernike_rad": (), "native_plane_offset_um": 0.0}
+#: Default uncertainty of an instrument's depth origin (um) and depth scale (relative) when
+#: its optics are nominal: see :attr:`Microscope.depth_offset_sig_um`.
+DEPTH_OFFSET_SIG_UM = 0.2
+DEPTH_SCALE_SIG_REL = 0.015
+OPTIONAL_FIELDS = {"zernike_rad": (), "native_plane_offset_um": 0.0,
+                   "depth_offset_sig_um": DEPTH_OFFSET_SIG_UM,
+                   "depth_scale_sig_rel": DEPTH_SCALE_SIG_REL}  # fmt: skip
 
 
 class FNumberMismatchWarning(UserWarning):
@@ -157,6 +165,21 @@ class Microscope:
         plane: a bead at the true native plane (where its light falls into its
         own lenslet's micro-image, the sharp image of the pupil) is reported at
         ``z = native_plane_offset_um``. Reported depths keep the nominal origin.
+    depth_offset_sig_um, depth_scale_sig_rel : float
+        How well this description fixes the instrument's depth origin (um) and
+        depth scale (relative): an error shared by every cell of a frame, which
+        no fit to the frame can see (its lenslets agree with each other), added
+        to each cell's ``z_sig_um`` as
+        ``sqrt(z_sig_fit**2 + depth_offset_sig_um**2 + (depth_scale_sig_rel * dz)**2)``
+        with ``dz = z - native_plane_offset_um``. Defaults 0.2 um and 0.015: the
+        shared depth errors of frames from models other than the fit's, nominal
+        optics (benchmarks/bench_mismatch.py: pyolaf's independent model of the
+        same optics reads depths 1-2.2 % apart; 0.5 rad rms of spherical
+        aberration shifts them by 0.3 um). A wrong lenslet focal length on a
+        real instrument is a larger scale error (10 % in f_ML: about 7 % in
+        depth); fit it with ``lfmloc fit-psf``, or state what is known here.
+        Set both to 0 for the fit's own (statistical) standard errors alone.
+        The depth patterns do not depend on them.
 
     Raises
     ------
@@ -187,6 +210,8 @@ class Microscope:
     relay_magnification: float = 1.0
     zernike_rad: tuple[tuple[int, float], ...] = ()
     native_plane_offset_um: float = 0.0
+    depth_offset_sig_um: float = DEPTH_OFFSET_SIG_UM
+    depth_scale_sig_rel: float = DEPTH_SCALE_SIG_REL
 
     def __post_init__(self) -> None:
         for name, (lo, hi) in _POSITIVE_FIELDS.items():
@@ -253,6 +278,28 @@ class Microscope:
                 f"+-{MAX_NATIVE_PLANE_OFFSET_UM:g} um"
             )
         object.__setattr__(self, "native_plane_offset_um", float(off))
+        for name, hi in (("depth_offset_sig_um", MAX_NATIVE_PLANE_OFFSET_UM),
+                         ("depth_scale_sig_rel", 1.0)):  # fmt: skip
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= hi:
+                raise OpticsError(f"{name} must be a number from 0 to {hi:g}, got {v!r}")
+            object.__setattr__(self, name, float(v))
+
+    def depth_sigma_um(self, z_um: np.ndarray, z_sig_fit_um: np.ndarray) -> np.ndarray:
+        """A depth's standard error with the instrument's shared depth error added (um).
+
+        ``sqrt(z_sig_fit_um**2 + depth_offset_sig_um**2 + (depth_scale_sig_rel * dz)**2)``,
+        ``dz = z_um - native_plane_offset_um`` (see :attr:`depth_offset_sig_um`).
+
+        Examples
+        --------
+        >>> m = Microscope.preset().replace(depth_offset_sig_um=0.3, depth_scale_sig_rel=0.02)
+        >>> m.depth_sigma_um(np.array([0.0, 20.0]), np.array([0.4, 0.0])).round(3).tolist()
+        [0.5, 0.5]
+        """
+        dz = np.asarray(z_um, float) - self.native_plane_offset_um
+        return np.sqrt(np.asarray(z_sig_fit_um, float) ** 2 + self.depth_offset_sig_um**2
+                       + (self.depth_scale_sig_rel * dz) ** 2)  # fmt: skip
 
     # ------------------------------------------------------------------ presets, I/O
     @classmethod
@@ -268,7 +315,8 @@ class Microscope:
         """Build from a mapping with the field names as keys.
 
         Every field is required except those of :data:`OPTIONAL_FIELDS`
-        (``zernike_rad``, ``native_plane_offset_um``), which files written
+        (``zernike_rad``, ``native_plane_offset_um``, ``depth_offset_sig_um``,
+        ``depth_scale_sig_rel``), which files written
         before they existed lack; they then take their defaults.
         """
         names = [f.name for f in dataclasses.fields(cls)]

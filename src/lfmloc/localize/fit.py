@@ -44,7 +44,9 @@ parameters, coherently within each lenslet, and the sandwich sees it. On
 benchmarks/bench_mismatch.py's frames, with this and the noise-scaled
 detection together (docs/benchmarks.md), the fraction of errors within one
 sigma rose from 0.54 to 0.65 on pyolaf-made frames and from 0.25 to 0.42
-under 1 rad of spherical aberration.
+under 1 rad of spherical aberration. These are the fit's own: the
+:class:`~lfmloc.localize.pipeline.Localization` adds to ``z`` the error every
+cell shares, which no fit can see (:meth:`lfmloc.optics.Microscope.depth_sigma_um`).
 """
 
 from __future__ import annotations

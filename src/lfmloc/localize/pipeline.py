@@ -73,7 +73,10 @@ class Localization:
         Significance: fitted brightness over its standard error (with the
         fit), or the detection score relative to the strongest (without).
     x_sig_um, y_sig_um, z_sig_um, brightness_sig : ndarray or None, shape (n,)
-        Standard errors from the fit's covariance (None without the fit).
+        Standard errors from the fit's covariance (None without the fit);
+        ``z_sig_um`` with the instrument's shared depth error added
+        (:meth:`lfmloc.optics.Microscope.depth_sigma_um`: the fit's alone is
+        ``sqrt(z_sig_um**2 - depth_offset_sig_um**2 - (depth_scale_sig_rel * dz)**2)``).
     explained : ndarray or None, shape (n,)
         Fraction of the light's variation around each cell that the cell
         explains (with the fit).
@@ -395,12 +398,14 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
         xl = np.array([f.x_lenslet_um for f in fits])
         yl = np.array([f.y_lenslet_um for f in fits])
         x, y = _lenslet_um_to_sensor(lf, xl, yl)
+        z_fit = np.array([f.z_um for f in fits])
         res = Localization(
-            np.asarray(x, float), np.asarray(y, float), np.array([f.z_um for f in fits]),
+            np.asarray(x, float), np.asarray(y, float), z_fit,
             np.array([f.brightness for f in fits]), np.array([f.snr for f in fits]), settings,
             x_sig_um=np.array([f.x_sig_um for f in fits]),
             y_sig_um=np.array([f.y_sig_um for f in fits]),
-            z_sig_um=np.array([f.z_sig_um for f in fits]),
+            # the instrument's shared depth error, which no fit to the frame can see
+            z_sig_um=lf.optics.depth_sigma_um(z_fit, [f.z_sig_um for f in fits]),
             brightness_sig=np.array([f.brightness_sig for f in fits]),
             explained=np.array([f.explained for f in fits]),
             model_radius_um=np.array([f.radius_um for f in fits]),

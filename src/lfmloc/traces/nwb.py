@@ -65,7 +65,7 @@ COLUMN_DOCS = {
     "z_um": "fitted depth of the cell's centre (um; from the native object plane, > 0 deeper)",
     "x_sig_um": "standard error of x_um (um)",
     "y_sig_um": "standard error of y_um (um)",
-    "z_sig_um": "standard error of z_um (um)",
+    "z_sig_um": "standard error of z_um (um), with the instrument's shared depth error",
     "brightness": "detected photons per frame of the cell in the summary image",
     "brightness_sig": "standard error of brightness (photons per frame)",
     "score": "the detection's response relative to the strongest",
