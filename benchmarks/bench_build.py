@@ -12,7 +12,10 @@ commit, the peer), else this checkout with the first ``--workers`` count.
 Target: < 60 s on 2 cores.
 
 Usage: ``python benchmarks/bench_build.py [--depths-um LO HI] [--repeats N]
-[--workers N ...] [--baseline-src DIR] [--optics TOML]``
+[--workers N ...] [--baseline-src DIR] [--optics TOML] [--fixed-radius]``
+
+(``--fixed-radius`` adds a first row: this checkout's build with the radius
+held at r*, i.e. without the fitted radius's extra ball stacks.)
 """
 
 from __future__ import annotations
@@ -34,17 +37,20 @@ import json, resource, sys, time
 from lfmloc import Microscope
 from lfmloc.localize import Settings, prepare
 lo, hi, kind, toml = float(sys.argv[1]), float(sys.argv[2]), sys.argv[3], sys.argv[4]
+fixed = sys.argv[5] == "fixed"
 optics = Microscope.from_toml(toml) if toml else Microscope.preset("song2020")
+extra = {"radius_range_rel": None} if fixed else {}
 t = time.perf_counter()
 models = prepare(optics,
-                 Settings(kind=kind, depth_min_um=lo, depth_max_um=hi))
+                 Settings(kind=kind, depth_min_um=lo, depth_max_um=hi, **extra))
 seconds = time.perf_counter() - t
 print(json.dumps({"s": seconds, "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                   "atoms": list(models.dictionary.atoms.shape)}))
 """
 
 
-def build(src: Path, lo: float, hi: float, kind: str, workers: int | None, toml: str) -> dict:
+def build(src: Path, lo: float, hi: float, kind: str, workers: int | None, toml: str,
+          fixed: bool = False) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src), MPLBACKEND="Agg")
     env.pop("LFMLOC_WORKERS", None)
     if workers is not None:
@@ -52,7 +58,8 @@ def build(src: Path, lo: float, hi: float, kind: str, workers: int | None, toml:
     with tempfile.TemporaryDirectory(prefix="lfmloc-build-") as cache:
         env["LFMLOC_CACHE_DIR"] = cache
         out = subprocess.run(
-            [sys.executable, "-c", _CHILD, str(lo), str(hi), kind, toml],
+            [sys.executable, "-c", _CHILD, str(lo), str(hi), kind, toml,
+             "fixed" if fixed else "fitted"],
             env=env, capture_output=True, text=True, check=True,
         )  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -67,16 +74,24 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--baseline-src", type=Path, default=None,
                     help="another checkout's src/ to time the same build with (the peer)")
+    ap.add_argument("--fixed-radius", action="store_true",
+                    help="also time this checkout's build with the radius held at r* (no "
+                         "radius stacks beyond r* and the small ball), as the first row")
     args = ap.parse_args()
     here = Path(__file__).resolve().parents[1] / "src"
     lo, hi = args.depths_um
-    configs: list[tuple[str, Path, int | None]] = []
+    configs: list[tuple[str, Path, int | None, bool]] = []
     if args.baseline_src is not None:
-        configs.append((f"baseline ({args.baseline_src})", args.baseline_src, None))
-    configs += [(f"this checkout, {w} thread{'s' if w > 1 else ''}", here, w) for w in args.workers]
+        configs.append((f"baseline ({args.baseline_src})", args.baseline_src, None, False))
+    if args.fixed_radius:
+        w = args.workers[-1]
+        configs.append((f"this checkout, radius held, {w} thread{'s' if w > 1 else ''}", here, w,
+                        True))  # fmt: skip
+    configs += [(f"this checkout, {w} thread{'s' if w > 1 else ''}", here, w, False)
+                for w in args.workers]  # fmt: skip
     results = {}
-    for name, src, w in configs:
-        runs = [build(src, lo, hi, args.kind, w, args.optics) for _ in range(args.repeats)]
+    for name, src, w, fixed in configs:
+        runs = [build(src, lo, hi, args.kind, w, args.optics, fixed) for _ in range(args.repeats)]
         results[name] = (statistics.median(r["s"] for r in runs), max(r["rss_mb"] for r in runs))
         print(f"{name}: {results[name][0]:.1f} s", flush=True)
     ref = results[configs[0][0]][0]
