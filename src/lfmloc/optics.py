@@ -58,11 +58,11 @@ MAX_ZERNIKE_RAD = 20.0
 MAX_NOLL_INDEX = 231
 #: The largest native-plane offset accepted (um).
 MAX_NATIVE_PLANE_OFFSET_UM = 1000.0
-#: Fields that old TOML files may lack, with the value they then take.
 #: Default uncertainty of an instrument's depth origin (um) and depth scale (relative) when
 #: its optics are nominal: see :attr:`Microscope.depth_offset_sig_um`.
 DEPTH_OFFSET_SIG_UM = 0.2
 DEPTH_SCALE_SIG_REL = 0.015
+#: Fields that old TOML files may lack, with the value they then take.
 OPTIONAL_FIELDS = {"zernike_rad": (), "native_plane_offset_um": 0.0,
                    "depth_offset_sig_um": DEPTH_OFFSET_SIG_UM,
                    "depth_scale_sig_rel": DEPTH_SCALE_SIG_REL}  # fmt: skip
