@@ -199,6 +199,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="one frame per condition")
     ap.add_argument("--only", default=None, help="comma-separated groups (radius, focal, ...)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="the frames' seeds (default 11 12; 11 with --quick): others give "
+                         "frames the defaults were not chosen on")
     ap.add_argument("--cells", type=Path, default=None,
                     help="also write every matched cell (errors, sigmas, truth) to this .npz")
     ap.add_argument("--fixed-radius", action="store_true",
@@ -206,7 +209,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--radius-range-rel", type=float, nargs=2, default=None,
                     metavar=("LOW", "HIGH"), help="the fitted radius's range over r*")
     args = ap.parse_args(argv)
-    seeds = [11] if args.quick else [11, 12]
+    seeds = args.seeds or ([11] if args.quick else [11, 12])
     nominal = Microscope.preset().replace(sensor_shape_px=(SIDE, SIDE))
     settings = lz.Settings(depth_min_um=-40.0, depth_max_um=40.0)
     if args.fixed_radius:

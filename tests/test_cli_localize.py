@@ -62,6 +62,11 @@ def test_stack_is_localized_frame_by_frame_with_a_report(simulated, tmp_path, ca
     assert sorted(set(t["frame"].astype(int))) == [0, 1, 2]
     per = [t["x_um"][t["frame"] == f] for f in range(3)]
     assert all(np.array_equal(per[0], p) for p in per)  # same frame, same answer
+    # the split-aperture summary sets the halves' disagreement beside the fit's own z sigma,
+    # not beside z_sig_um, which carries the depth error the halves share
+    sa = lio.read_json(cells.with_suffix(".json"))["split_aperture"]
+    z_sig = t["z_sig_um"][t["frame"] == 0]
+    assert 0 < sa["median_sigma_um"][2] < np.median(z_sig)
     for name in ("detections", "epis", "coefficients", "cells3d"):
         png = rep / f"{name}.png"
         assert png.stat().st_size > 10_000  # a drawn figure, not an empty canvas

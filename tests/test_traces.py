@@ -401,6 +401,12 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
     assert "give one of the two" in _one_line(capsys)
     assert (out / "traces.csv").read_bytes() == torn
 
+    # a sidecar written before the optics had their depth-uncertainty fields resumes too
+    old = lio.read_json(out / "traces.json")
+    for k in ("depth_offset_sig_um", "depth_scale_sig_rel"):
+        del old["optics"][k]
+    lio.write_json(out / "traces.json", old, overwrite=True)
+
     def no_localization(*a, **k):
         raise AssertionError("--resume localized again")
 

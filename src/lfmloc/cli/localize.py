@@ -254,7 +254,8 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     if first is not None and first.split_x_um is not None and len(first):
         e = np.column_stack([first.split_x_um, first.split_y_um, first.split_z_um])
-        sig = np.column_stack([first.x_sig_um, first.y_sig_um, first.z_sig_um])
+        # the fit's own sigmas: the halves share the instrument's depth error
+        sig = np.column_stack([first.x_sig_um, first.y_sig_um, first.z_sig_fit_um])
         sidecar["split_aperture"] = {
             "frame": first_index,
             "rms_um": np.sqrt(np.mean(e**2, axis=0)).round(4).tolist(),

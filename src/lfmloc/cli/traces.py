@@ -56,6 +56,7 @@ import numpy as np
 from .. import __version__
 from .. import io as lio
 from ..errors import InputError, LfmlocError
+from ..optics import Microscope
 from . import _common as c
 
 OUTPUTS = ("cells.csv", "mean.tif", "traces.csv", "dff.csv", "traces.json", "traces.png")
@@ -362,6 +363,10 @@ def _check_same_run(prev: dict, args, n_frames: int, now_settings: dict, now_dat
                           "recording changed: run again with --force")  # fmt: skip
     was = {"settings": {k: v for k, v in prev["settings"].items() if k not in DERIVED_SETTINGS},
            **{k: prev.get(k) for k in ("grid", "optics", "camera")}}  # fmt: skip
+    try:  # optics recorded before a field existed take its default, as their TOML would
+        was["optics"] = Microscope.from_dict(was["optics"]).to_dict()
+    except (LfmlocError, TypeError, KeyError):
+        pass  # compared as recorded
     diff = _differences(was, _plain({"settings": now_settings,
                                      **{k: now_data[k] for k in ("grid", "optics", "camera")}}))
     if diff:

@@ -76,7 +76,11 @@ class Localization:
         Standard errors from the fit's covariance (None without the fit);
         ``z_sig_um`` with the instrument's shared depth error added
         (:meth:`lfmloc.optics.Microscope.depth_sigma_um`: the fit's alone is
-        ``sqrt(z_sig_um**2 - depth_offset_sig_um**2 - (depth_scale_sig_rel * dz)**2)``).
+        ``z_sig_fit_um``).
+    z_sig_fit_um : ndarray or None, shape (n,)
+        The fit's own standard error of ``z`` (um), without the shared depth
+        error: for differences between cells of one frame and for comparison
+        with the split-aperture disagreement (not a ``cells.csv`` column).
     explained : ndarray or None, shape (n,)
         Fraction of the light's variation around each cell that the cell
         explains (with the fit).
@@ -127,6 +131,7 @@ class Localization:
     y_sig_um: np.ndarray | None = None
     z_sig_um: np.ndarray | None = None
     brightness_sig: np.ndarray | None = None
+    z_sig_fit_um: np.ndarray | None = None
     explained: np.ndarray | None = None
     model_radius_um: np.ndarray | None = None
     radius_sig_um: np.ndarray | None = None
@@ -407,6 +412,7 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
             # the instrument's shared depth error, which no fit to the frame can see
             z_sig_um=lf.optics.depth_sigma_um(z_fit, [f.z_sig_um for f in fits]),
             brightness_sig=np.array([f.brightness_sig for f in fits]),
+            z_sig_fit_um=np.array([f.z_sig_um for f in fits]),
             explained=np.array([f.explained for f in fits]),
             model_radius_um=np.array([f.radius_um for f in fits]),
             radius_sig_um=np.array([f.radius_sig_um for f in fits]),
