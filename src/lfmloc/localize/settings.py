@@ -96,7 +96,14 @@ class Settings:
         A candidate needs at least ``detect_sigma * sigma_EPI / median(norms)``
         photons in its coefficients (the noise-equivalent photons of one
         atom). Default 10 (see ``lam_sigma``): a cell of 2e4 photons is
-        hundreds of sigma; the fit's significance (``min_snr``) decides.
+        hundreds of sigma; the fit's significance (``min_snr``) decides. The
+        cost is dim cells: on experiment 8's clear 1024 px frame no cell of
+        3e3 detected photons passes 10 (0 of 9), where 3 passes all 9 and the
+        fit puts them at the Cramer-Rao bound (0.10 / 0.08 / 0.14 um); but 3
+        lets a background blob through on a small scattering frame
+        (tests/test_localize.py), and on the headline's scattering frames
+        gave recall 1.00 against 0.96, precision 0.98 against 1.00, 33
+        against 24 s per frame. For dim cells in a clear specimen, 3.
     threshold : float or None
         Also a relative threshold: candidates' scores above this fraction of
         the strongest (the paper's configuration, 0.25). Default None.
