@@ -137,16 +137,6 @@ def _pyolaf_frames() -> list:
     return out
 
 
-def matched_cells(results) -> dict:
-    """Every matched cell's error, reported sigma and true position (um), pooled over frames."""
-    rows = []
-    for pos, sig, truth, _ in results:
-        ie, it = match(pos, truth, GATE_UM)
-        rows += [np.r_[pos[a] - truth[b], sig[a], truth[b]] for a, b in zip(ie, it, strict=True)]
-    a = np.array(rows).reshape(-1, 9)
-    return {"error_um": a[:, :3], "sigma_um": a[:, 3:6], "truth_um": a[:, 6:]}
-
-
 def coverage_summary(per_cell: dict) -> str:
     """Coverage per axis, pooled over every condition but the exact model's."""
     pooled = [
@@ -166,10 +156,11 @@ def coverage_summary(per_cell: dict) -> str:
     )
 
 
-def score(results) -> dict:
-    """Pooled metrics over (estimate positions, sigmas, truth, fitted radii) per frame."""
+def score(results) -> tuple[dict, dict]:
+    """Pooled metrics over (estimate positions, sigmas, truth, fitted radii) per frame, and
+    every matched cell's error, reported sigma and true position (um)."""
     n_est = n_true = tp = 0
-    errs, sigs, radii = [], [], []
+    errs, sigs, truths, radii = [], [], [], []
     for pos, sig, truth, rad in results:
         n_est += len(pos)
         n_true += len(truth)
@@ -178,11 +169,14 @@ def score(results) -> dict:
         if len(ie):
             errs.append(pos[ie] - truth[it])
             sigs.append(sig[ie])
+            truths.append(truth[it])
             radii.append(rad[ie])
     e = np.vstack(errs) if errs else np.zeros((0, 3))
     s = np.vstack(sigs) if sigs else np.ones((0, 3))
+    cells = {"error_um": e, "sigma_um": s,
+             "truth_um": np.vstack(truths) if truths else np.zeros((0, 3))}  # fmt: skip
     z = np.abs(e) / np.where(s > 0, s, np.inf)
-    return {
+    return cells, {
         "recall": tp / n_true if n_true else float("nan"),
         "precision": tp / n_est if n_est else float("nan"),
         "rmse_um": np.sqrt(np.mean(e**2, axis=0)).tolist() if len(e) else [np.nan] * 3,
@@ -254,8 +248,7 @@ def main(argv: list[str] | None = None) -> None:
                 times.append(time.perf_counter() - t)
                 sig = np.column_stack([res.x_sig_um, res.y_sig_um, res.z_sig_um])
                 results.append((res.positions, sig, truth, res.model_radius_um))
-        s = score(results)
-        per_cell[c.name] = matched_cells(results)
+        per_cell[c.name], s = score(results)
         s["s_per_frame"] = statistics.median(times) if times else float("nan")
         out[c.name] = s
         rows.append([
