@@ -167,10 +167,11 @@ def test_use_radii_refuses_stacks_that_do_not_share_a_lattice(base):
         fitter.use_radii([(2.0, other), (5.0, s5)])
 
 
-def test_a_grown_radius_must_beat_a_diffuse_blob():
+def test_a_grown_radius_must_beat_a_diffuse_blob_by_min_snr_standard_errors():
     """A fit whose radius grew to the range's upper end (8 um) is kept only if it explains its
-    window better than a diffuse blob; below it the blob test stays off by default; with the
-    radius held it never applies."""
+    window better than a diffuse blob by ``min_snr**2`` in chi-square (the ball better than
+    the blob by min_snr standard errors, as a cell must be better than nothing); below the
+    upper end the blob test stays off by default; with the radius held it never applies."""
     from lfmloc.localize.accept import accept
     from lfmloc.localize.fit import CellFit
 
@@ -178,9 +179,14 @@ def test_a_grown_radius_must_beat_a_diffuse_blob():
         return CellFit(x, 0.0, 0.0, 1e4, 1.0, 0.1, 0.1, 0.1, 100.0, 0.95, radius, (0, 1, 0, 1),
                        np.zeros((1, 1)), 1.0, 3, blob)  # fmt: skip
 
-    fits = [fit(8.0, -100.0, 0.0), fit(8.0, 50.0, 40.0), fit(5.0, -100.0, 80.0),
-            fit(7.2, -100.0, 120.0)]  # fmt: skip
+    # min_snr 25: the grown fit must beat the blob by 625; 277 is what a scattering blob
+    # reached on the small scattering frame (module docstring of lfmloc.localize.accept)
+    fits = [fit(8.0, -100.0, 0.0), fit(8.0, 277.0, 40.0), fit(8.0, 700.0, 60.0),
+            fit(5.0, -100.0, 80.0), fit(7.2, -100.0, 120.0)]  # fmt: skip
     kept = accept(fits, Settings())
-    assert sorted(f.x_lenslet_um for f in kept) == [40.0, 80.0, 120.0]
+    assert sorted(f.x_lenslet_um for f in kept) == [60.0, 80.0, 120.0]
+    # the bar moves with the significance asked of every cell
+    lenient = accept(fits, Settings(min_snr=15.0))
+    assert sorted(f.x_lenslet_um for f in lenient) == [40.0, 60.0, 80.0, 120.0]
     held = accept(fits, Settings(radius_range_rel=None))
-    assert len(held) == 4
+    assert len(held) == 5

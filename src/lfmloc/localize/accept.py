@@ -9,12 +9,20 @@ A fit is kept when
   (:func:`lfmloc.localize.fit.explained_fraction`). This is what rejects
   blobs of background fluorescence, which a ball fits only in part;
 * if ``min_blob_delta`` is set, it explains its window better than a diffuse
-  blob of light at its place would (:attr:`CellFit.blob_delta`); a fit whose
-  fitted radius grew to the range's upper end must beat the blob in any case:
-  the largest ball is diffuse enough to imitate a blob of scattered light (on the
-  demo's small scattering frame such fits reached radius 8 um, ``score`` 30,
-  explained 1.0, but ``blob_delta`` -1500 and -3000 against +9000 and
-  +21000 for the cells);
+  blob of light at its place would (:attr:`CellFit.blob_delta`);
+* a fit whose fitted radius grew to the range's upper end must beat the blob
+  in any case, and by as much as a cell must beat nothing: ``blob_delta >=
+  min_snr**2``, i.e. the ball is better than the blob by ``min_snr`` standard
+  errors (``blob_delta`` is a chi-square difference; ``snr**2`` is the
+  chi-square a cell gains over no cell). The largest ball is diffuse enough
+  to imitate a blob of scattered light. Measured with ``detect_sigma`` 3:
+  over 30 noise seeds of the small scattering frame of tests/test_localize.py
+  every false fit had radius 8 um (the upper end), ``score`` 22-95 and
+  ``blob_delta`` below 280 (three of them above 0, which the earlier rule,
+  ``blob_delta > 0``, let through); on the headline's scattering frames one
+  had ``blob_delta`` 387. The cells that grew to the upper end in
+  bench_mismatch.py (radius 8-12 um against the range's 8) and passed the
+  earlier rule had ``blob_delta`` 1040 to 70000;
 * it did not end on the edge of the depth range (within a quarter of a
   depth step of ``depth_min_um`` or ``depth_max_um``): the fit's bound holds
   a cell outside the range, or a blob, whose depth is not known;
@@ -46,7 +54,7 @@ def accept(fits: list[CellFit], settings: Settings) -> list[CellFit]:
         f for f in fits
         if f.snr >= settings.min_snr and f.brightness > 0 and f.explained >= settings.min_explained
         and (settings.min_blob_delta is None or f.blob_delta > settings.min_blob_delta)
-        and (f.radius_um <= grown or f.blob_delta > 0)
+        and (f.radius_um <= grown or f.blob_delta >= settings.min_snr**2)
         and settings.depth_min_um + edge < f.z_um < settings.depth_max_um - edge
     ]  # fmt: skip
     good.sort(key=lambda f: -f.brightness)

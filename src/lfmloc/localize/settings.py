@@ -95,15 +95,18 @@ class Settings:
     detect_sigma : float
         A candidate needs at least ``detect_sigma * sigma_EPI / median(norms)``
         photons in its coefficients (the noise-equivalent photons of one
-        atom). Default 10 (see ``lam_sigma``): a cell of 2e4 photons is
-        hundreds of sigma; the fit's significance (``min_snr``) decides. The
-        cost is dim cells: on experiment 8's clear 1024 px frame no cell of
-        3e3 detected photons passes 10 (0 of 9), where 3 passes all 9 and the
-        fit puts them at the Cramer-Rao bound (0.10 / 0.08 / 0.14 um); but 3
-        lets a background blob through on a small scattering frame
-        (tests/test_localize.py), and on the headline's scattering frames
-        gave recall 1.00 against 0.96, precision 0.98 against 1.00, 33
-        against 24 s per frame. For dim cells in a clear specimen, 3.
+        atom). Default 4, chosen for dim cells; the fit's significance
+        (``min_snr``) and the blob test of :mod:`lfmloc.localize.accept`
+        decide what is a cell. Measured on experiment 8's clear 1024 px
+        frame (9 cells of 3e3 detected photons, fitted ``score`` 32-35): 10
+        found none, 5 found 8, 4 and 3 all 9 in each of 3 noise draws, at
+        the Cramer-Rao bound (0.10 / 0.08 / 0.14 um against 0.11 / 0.11 /
+        0.18). On the headline's two 1024 px scattering frames (50 cells):
+        recall 1.00 and precision 1.00 with 4, 0.96 and 1.00 with 10, at 42
+        against 28 s per frame; clear frames take the same time either way.
+        Lower values let background blobs become candidates; the blob test
+        rejects them (none accepted over 30 noise seeds of the small
+        scattering frame of tests/test_localize.py, with 3 or 4).
     threshold : float or None
         Also a relative threshold: candidates' scores above this fraction of
         the strongest (the paper's configuration, 0.25). Default None.
@@ -195,7 +198,7 @@ class Settings:
     lam_rel: float | None = None
     csc_tol: float = 1e-3
     csc_max_iter: int = 300
-    detect_sigma: float = 10.0
+    detect_sigma: float = 4.0
     threshold: float | None = None
     detect_rounds: int = 1
     refine: bool = True
