@@ -176,7 +176,10 @@ def test_ellipsoids_stretch_balls_along_their_axes(scope):
     ball = render((1.0, 1.0, 1.0))
     assert np.array_equal(ball, render((1, 1, 1)))
     wx, wy = render((1.5, 1.0, 1.0)), render((1.0, 1.5, 1.0))
-    assert np.allclose(wx, wy.T, rtol=1e-6, atol=1e-12 * wx.max())
+    # the stack is computed in single precision (lfmloc.forward.psf._Propagator): a diagonal
+    # offset's pattern is its own transpose to about 1e-7 of the peak; swapped axes would be
+    # off by several per cent of it (the last assertion)
+    assert np.allclose(wx, wy.T, rtol=1e-6, atol=1e-6 * wx.max())
     assert wx.sum() == pytest.approx(ball.sum(), rel=1e-3)
     assert not np.allclose(wx, ball, atol=0.05 * ball.max())
     sc = sim.Scene([0.0], [0.0], [0.0], [5.0], [1e4], [[1.0, 1.0, 1.5]])

@@ -97,6 +97,7 @@ __all__ = [
     "PatternComputer",
     "lattice_offsets_um",
     "ball_weights",
+    "ball_slice_weights",
     "render_weights",
     "ball_pattern",
     "PSF_FIELDS",
@@ -638,9 +639,12 @@ def debye_profile(
 class _Propagator:
     """Lenslet phase and Fresnel transfer function on grids of a given size."""
 
-    def __init__(self, optics: Microscope, sampling: Sampling) -> None:
+    def __init__(self, optics: Microscope, sampling: Sampling, single: bool = False) -> None:
         self.optics = optics
         self.sampling = sampling
+        # single precision (the pattern stacks, stored as float32): complex64 FFTs take 0.6
+        # of the time and change the intensity by about 1e-7 of its peak
+        self.dtype = np.complex64 if single else np.complex128
         self.spacing_um = optics.lenslet_pitch_um / sampling.samples_per_lenslet
         self._cache: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._pupils: dict[tuple[int, bool], tuple[np.ndarray, ...]] = {}
@@ -657,7 +661,7 @@ class _Propagator:
             lens = np.exp(-1j * k0 * (x - centre) ** 2 / (2.0 * o.lenslet_focal_length_um))
             f = scipy.fft.fftfreq(n, d=self.spacing_um)
             tf = np.exp(-1j * math.pi * o.wavelength_um * o.lenslet_focal_length_um * f**2)
-            self._cache[n] = (x, lens.astype(np.complex128), tf.astype(np.complex128))
+            self._cache[n] = (x, lens.astype(self.dtype), tf.astype(self.dtype))
         return self._cache[n]
 
     def sensor_intensity(
@@ -705,13 +709,35 @@ class _Propagator:
         field /= m
         return field
 
+    def shifted_field(self, spectrum: np.ndarray, x_um: float, y_um: float) -> np.ndarray:
+        """The native-plane field of a source moved by ``(x_um, y_um)`` (specimen um, at most
+        a lenslet) from the one whose field, on a grid one lenslet wider on every side
+        (:meth:`native_field` with ``n_lenslets + 2``), has the 2-D DFT ``spectrum``.
+
+        A phase ramp on the spectrum: the field is band-limited to NA / lambda, a third of
+        the grid's Nyquist frequency, so the move is exact but for the light it wraps
+        round the wider grid, which the crop to the window drops. One FFT instead of
+        evaluating the radial profile's spline on the grid (2.5 times slower); the sensor
+        intensity differs from the spline's by at most 5e-6 of its peak (paper's optics,
+        0-60 um from focus; tests/test_psf.py)."""
+        n = spectrum.shape[0]
+        c = self.sampling.samples_per_lenslet
+        f = scipy.fft.fftfreq(n, d=self.spacing_um / self.optics.magnification)
+        ex = np.exp(-2j * math.pi * f * x_um).astype(self.dtype)
+        ey = np.exp(-2j * math.pi * f * y_um).astype(self.dtype)
+        moved = spectrum * ey[:, None]
+        moved *= ex[None, :]
+        return scipy.fft.ifft2(moved, workers=FFT_WORKERS, overwrite_x=True)[c:n - c, c:n - c]
+
     def _to_sensor(self, field: np.ndarray) -> np.ndarray:
         """Lenslet phase, Fresnel propagation and intensity of a native-image-plane field
-        (overwritten), cropped of its padding; photons per emitted photon per sample."""
+        (overwritten when it has the propagator's precision), cropped of its padding;
+        photons per emitted photon per sample (float64)."""
         s = self.sampling
         pad = s.pad_lenslets
         n = field.shape[0]
         x, lens, tf = self.axis(n)
+        field = field.astype(self.dtype, copy=False)
         field *= lens[:, None]
         field *= lens[None, :]
         spec = scipy.fft.fft2(field, workers=FFT_WORKERS, overwrite_x=True)
@@ -720,7 +746,8 @@ class _Propagator:
         out = scipy.fft.ifft2(spec, workers=FFT_WORKERS, overwrite_x=True)
         c = pad * s.samples_per_lenslet
         out = out[c : n - c, c : n - c]
-        inten = out.real**2 + out.imag**2
+        inten = np.square(out.real, dtype=np.float64)
+        inten += np.square(out.imag, dtype=np.float64)
         inten *= self.spacing_um**2
         return inten
 
@@ -1118,7 +1145,7 @@ class PatternComputer:
         self.optics = optics
         self.sampling = choose_sampling(optics) if sampling is None else sampling
         self._engine: _DebyeEngine | None = None
-        self._prop = _Propagator(optics, self.sampling)
+        self._prop = _Propagator(optics, self.sampling, single=True)
 
     def _engine_for(self, z_max: float, r_max: float) -> _DebyeEngine:
         order = max(self.sampling.theta_order, gauss_legendre_order(self.optics, z_max, r_max))
@@ -1160,8 +1187,8 @@ class PatternComputer:
             )
         p = optics.lenslet_pitch_specimen_um
         r_all = (
-            math.sqrt(2.0) * ((2 * radii.max() + 1 + 2 * sampling.pad_lenslets) / 2.0 * p + p / 2.0)
-            + 1.0
+            math.sqrt(2.0) * ((2 * radii.max() + 3 + 2 * sampling.pad_lenslets) / 2.0 * p + p / 2.0)
+            + 1.0  # + 2 lenslets: the centred field of the shifted ones is one lenslet wider
         )
         z_all = float(np.max(np.abs(_model_depth(optics, depths))))
         unique: list[np.ndarray | None] = [None] * len(depths)
@@ -1219,7 +1246,7 @@ class PatternComputer:
 
                 def one(unit: list[int]) -> None:
                     if not hasattr(local, "prop"):  # each thread its own grids
-                        local.prop = _Propagator(optics, sampling)
+                        local.prop = _Propagator(optics, sampling, single=True)
                     compute([unit], local.prop)
 
                 order = sorted(units, key=lambda u: -(len(u) * int(radii[u[0]])))
@@ -1250,18 +1277,35 @@ class PatternComputer:
         nl = 2 * radius + 1
         side = nl * (sampling.samples_per_lenslet // binf)
         z_model = float(_model_depth(optics, zs[0]))
+        # without aberrations U(-z) = conj(U(z)): the field is computed at |z| and conjugated
+        # behind the native plane, so a depth computed alone has the patterns (to the bit)
+        # it has when computed with its opposite
+        conj = engine is not None and not _terms(optics)
+        flip = [conj and float(_model_depth(optics, z)) < 0 for z in zs]
+        shift = engine is not None and any(ua or ub for ua, ub in pairs)
         if engine is not None:
-            half = (nl + 2 * sampling.pad_lenslets) / 2.0
-            r, u = engine.profile(z_model, math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)
+            half = (nl + 2 * shift + 2 * sampling.pad_lenslets) / 2.0
+            r, u = engine.profile(abs(z_model) if conj else z_model,
+                                  math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)  # fmt: skip
         arrs = [np.empty((len(pairs), side, side), dtype=np.float32) for _ in zs]
         pixs: list[np.ndarray | None] = [None] * len(zs)
         if level == "fine" and cache:
             q_pix = sampling.pixels_per_lenslet
             pixs = [np.empty((len(pairs), nl * q_pix, nl * q_pix), dtype=np.float32) for _ in zs]
+        if shift:  # the centred source's field, one lenslet wider; the others moved from it
+            wide = prop.native_field(r, u, 0.0, 0.0, nl + 2).astype(prop.dtype)
+            c = sampling.samples_per_lenslet
+            centred = wide[c:-c, c:-c].copy()
+            spectrum = scipy.fft.fft2(wide, workers=FFT_WORKERS, overwrite_x=True)
         for i, (ua, ub) in enumerate(pairs):
             if engine is not None:
-                field = prop.native_field(r, u, ub * step, ua * step, nl)
-                fields = [field] + [np.conj(field) for _ in zs[1:]]
+                if not shift:
+                    field = prop.native_field(r, u, ub * step, ua * step, nl)
+                elif ua or ub:
+                    field = prop.shifted_field(spectrum, ub * step, ua * step)
+                else:
+                    field = centred.copy()
+                fields = [np.conj(field) if f else field for f in flip]
             else:
                 fields = [prop.pupil_field(z_model, ub * step, ua * step, nl)]
             for arr, pix, field in zip(arrs, pixs, fields, strict=True):
@@ -1471,26 +1515,66 @@ def ball_weights_raw(
             f"ball at z = {z_um} um with radius {radius_um} um (x {az:g} in z) reaches outside "
             f"the stack's depths [{depths[0]}, {depths[-1]}] um"
         )
-    xs = (gx - c) * h
-    ys = (gy - c) * h
     out = []
     total = 0.0
     for m in ms:
         st = int(strides[m])
-        ky, kx = gy % st == 0, gx % st == 0
-        dzz = depths[m] - z_um
-        d = np.sqrt(((ys[ky, None] - y_um) / ay) ** 2 + ((xs[None, kx] - x_um) / ax) ** 2
-                    + (dzz / az) ** 2)  # fmt: skip
-        w = np.clip(0.5 + (radius_um - d) / max(h * st, dz), 0.0, 1.0) * float(st * st)
-        iy, ix = np.nonzero(w > 0)
-        sy, sx = gy[ky], gx[kx]
-        for a_, b_ in zip(iy, ix, strict=True):
-            ly, lx = int(sy[a_]), int(sx[b_])
-            out.append((int(m), ly % n, lx % n, ly // n, lx // n, float(w[a_, b_])))
-            total += float(w[a_, b_])
+        ly, lx, w = ball_slice_weights(h, n, x_um, y_um, depths[m] - z_um, radius_um,
+                                       (ax, ay, az), st, max(h * st, dz), gx, gy)  # fmt: skip
+        for a_, b_, w_ in zip(ly.tolist(), lx.tolist(), w.tolist(), strict=True):
+            out.append((int(m), a_ % n, b_ % n, a_ // n, b_ // n, w_))
+            total += w_
     if total <= 0:
         raise InputError(f"radius_um = {radius_um} is too small for the stack's lattice")
     return out, total
+
+
+def ball_slice_weights(
+    step_um: float,
+    n_offsets: int,
+    x_um: float,
+    y_um: float,
+    dz_um: float,
+    radius_um: float,
+    axes: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    stride: int = 1,
+    ramp_um: float | None = None,
+    gx: np.ndarray | None = None,
+    gy: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The raw weights of one depth slice of a ball (:func:`ball_weights_raw`).
+
+    The lattice points (lateral step ``step_um``, ``n_offsets`` per lenslet,
+    lattice index ``g`` at ``x = (g - (n_offsets - 1) / 2) step_um``) of the
+    slice ``dz_um`` from the centre ``(x_um, y_um)`` with a non-zero weight:
+    the fraction of the point's cell inside the ball, a ramp ``ramp_um`` wide
+    across the surface (default ``step_um * stride``), times ``stride**2`` where
+    only every ``stride``-th point is used.
+
+    Returns
+    -------
+    gy, gx : ndarray of int
+        Lattice indices of the points (row, column).
+    w : ndarray of float
+        Their weights, in ``(0, stride**2]``.
+    """
+    h, n, st = float(step_um), int(n_offsets), int(stride)
+    ax, ay, az = (float(a) for a in axes)
+    ramp = h * st if ramp_um is None else float(ramp_um)
+    c = (n - 1) / 2.0
+
+    def lattice_range(centre: float, reach: float) -> np.ndarray:
+        return np.arange(math.floor((centre - reach) / h + c) - 1,
+                         math.ceil((centre + reach) / h + c) + 2)  # fmt: skip
+
+    gx = lattice_range(x_um, radius_um * ax + ramp / 2) if gx is None else gx
+    gy = lattice_range(y_um, radius_um * ay + ramp / 2) if gy is None else gy
+    sy, sx = gy[gy % st == 0], gx[gx % st == 0]
+    d = np.sqrt(((((sy - c) * h)[:, None] - y_um) / ay) ** 2
+                + ((((sx - c) * h)[None, :] - x_um) / ax) ** 2 + (dz_um / az) ** 2)  # fmt: skip
+    w = np.clip(0.5 + (radius_um - d) / ramp, 0.0, 1.0) * float(st * st)
+    iy, ix = np.nonzero(w > 0)
+    return sy[iy], sx[ix], w[iy, ix]
 
 
 def render_weights(

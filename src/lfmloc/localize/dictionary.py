@@ -287,19 +287,20 @@ def source_stack(
             bar = tqdm(total=len(todo), desc="one-time build: balls", unit="depth")
 
         def render(run: list[int], stop=None) -> None:  # neighbours share their slices
-            slices = _BallSlices(points, n_offsets, step, radius_um, depths[run])
-            for m in run:
-                if stop is not None and stop.is_set():
-                    return
-                z = float(depths[m])
-                arr, reach = _trim(slices.balls(z, pairs), q, slices.last_reach)
+            sweep = _BallSweep(points, n_offsets, step, radius_um, depths[run], pairs, depths[todo])
+
+            def done(b: int, ball: np.ndarray, reach: int) -> None:
+                m = run[b]
+                arr, reach = _trim(ball, q, reach)
                 unique[m] = arr
                 radii[m] = reach
                 if cache:
-                    key = _source_key(optics, sampling, radius_um, n_offsets, z)
+                    key = _source_key(optics, sampling, radius_um, n_offsets, float(depths[m]))
                     _cache.save_array(_cache.cache_dir() / "sources" / f"{key}.npz", key, arr)
                 if bar is not None:
                     bar.update()
+
+            sweep.run(done, stop)
 
         from .. import parallel
 
@@ -346,84 +347,153 @@ def ball_strides(optics: Microscope, depths_um: np.ndarray, n_offsets: int) -> n
     return np.where(fine & (reach >= STRIDE_FOOTPRINT_LENSLETS), 2, 1)
 
 
-class _BallSlices:
-    """Renders balls centred on source-lattice nodes, each depth slice once for all balls.
+class _BallSweep:
+    """Renders balls centred on source-lattice nodes, sweeping the point lattice's depths once.
 
-    A ball's raw lattice weights (:func:`lfmloc.forward.psf.ball_weights_raw`)
+    A ball's raw lattice weights (:func:`lfmloc.forward.psf.ball_slice_weights`)
     on the point lattice's depth ``p`` depend only on the lateral offset of the
-    centre and on ``|p - z|``: the slice of a ball at depth ``z`` is the slice
-    of the ball at ``z + 2 (p - z)`` too, and of every other ball at that
-    distance. So a slice (a sum of point patterns over the ball's lateral
-    cross-section, float32), keyed by ``(p, |p - z|, offset)``, is kept until
-    the ball ``2 p - z`` is rendered when that ball is still to come (in
-    increasing ``z``): about half the pattern additions of rendering each ball
-    by itself, for the same sums
-    (float32 rounding, about 1e-7 relative). On lattices finer than
-    :data:`STRIDE_LATTICE_UM` the slices far from focus are integrated on
+    centre and on ``d = |p - z|``, and they do not decrease as ``d`` shrinks:
+    the slices at one depth of all the balls that reach it are nested discs.
+    So at each depth ``p`` (increasing) and offset pair the slices are summed
+    from the smallest disc (largest ``d``) outwards, each one the previous plus
+    the ring of weights that grew, and each is added to the balls at
+    ``p - d`` and ``p + d``: about one pattern addition per lattice point of
+    the largest disc, where rendering every slice by itself costs one per
+    point of every disc (5.4 times more for a radius of 8 um, 2.8 for 5 um).
+    The sums are those of rendering each ball alone (float32 rounding, about
+    1e-7 relative). A ball is finished (normalised, rectification-blurred,
+    handed on) as soon as the sweep is past its last slice. On lattices finer
+    than :data:`STRIDE_LATTICE_UM` the slices far from focus are integrated on
     every other lattice point (:func:`ball_strides`).
     """
 
     def __init__(self, points: psf.PatternStack, n_offsets: int, step_um: float,
-                 radius_um: float, ball_depths_um: np.ndarray) -> None:  # fmt: skip
+                 radius_um: float, ball_depths_um: np.ndarray,
+                 pairs: list[tuple[float, float]],
+                 chain_depths_um: np.ndarray) -> None:  # fmt: skip
         self.points, self.n, self.step, self.radius = points, n_offsets, step_um, radius_um
-        self._balls = np.asarray(ball_depths_um, dtype=float)  # to be rendered, increasing
+        self.pairs = pairs
+        # the discs are summed through the slices of all the balls being built, not only
+        # this sweep's: the same sums (to the bit) however the balls are split between threads
+        self.chain = np.asarray(chain_depths_um, dtype=float)
         self.q = points.samples_per_lenslet
-        self.strides = ball_strides(points.optics, points.depths_um, n_offsets)
-        self._slices: dict[tuple[int, float, tuple[float, float]], tuple[np.ndarray, int]] = {}
-        self.last_reach = 0
+        depths = points.depths_um
+        self.dz = float(depths[1] - depths[0]) if len(depths) > 1 else 1.0
+        self.strides = ball_strides(points.optics, depths, n_offsets)
+        self.ramp = max(step_um * int(np.max(self.strides)), self.dz)
+        self._weights: dict[tuple, tuple[np.ndarray, ...]] = {}
+        self._rings: dict[tuple, list[tuple]] = {}
+        self.balls = np.asarray(ball_depths_um, dtype=float)
+        self.slices: list[np.ndarray] = []  # per ball: the lattice depths it covers
+        for z in self.balls:
+            ms = np.nonzero(np.abs(depths - z) <= radius_um + self.dz)[0]
+            if len(ms) == 0 or z - radius_um < depths[0] - self.dz / 2 or (
+                    z + radius_um > depths[-1] + self.dz / 2):  # fmt: skip
+                raise InputError(
+                    f"ball at z = {z} um with radius {radius_um} um reaches outside the "
+                    f"stack's depths [{depths[0]}, {depths[-1]}] um"
+                )
+            self.slices.append(ms)
 
-    def _slice(
-        self, mp: int, d: float, pair: tuple[float, float], entries: list[tuple], z: float
-    ) -> tuple[np.ndarray, int]:
-        key = (mp, d, pair)
-        hit = self._slices.pop(key, None)  # each kept slice has one more use
-        if hit is None:
-            reach = int(self.points.radius_lenslets[mp]) + max(
-                max(abs(e[3]), abs(e[4])) for e in entries
-            )
-            img = np.zeros(((2 * reach + 1) * self.q,) * 2, dtype=np.float32)
-            psf.render_weights(self.points, entries, img, (-reach, -reach))
-            hit = (img, reach)
-            # kept only for the one other ball it belongs to, the mirror image 2p - z of
-            # this one, if that is still to come
-            mirror = 2.0 * float(self.points.depths_um[mp]) - z
-            if mirror > z + 1e-6 and np.any(np.abs(self._balls - mirror) < 1e-6):
-                self._slices[key] = hit
-        return hit
+    def _d(self, m: int, z: float) -> float:
+        return round(abs(float(self.points.depths_um[m]) - z), 6)
 
-    def balls(self, z: float, pairs: list[tuple[float, float]]) -> np.ndarray:
-        """The balls at depth ``z`` centred on each offset pair, rectification-blurred:
-        ``(len(pairs), side, side)`` float32, ``last_reach`` lenslets from the middle."""
-        depths = self.points.depths_um
-        # slices no ball at this depth or deeper can use: p + |p - z'| < z for all z' >= z
-        for key in [k for k in self._slices if depths[k[0]] + k[1] < z - 1e-6]:
-            del self._slices[key]
-        rendered = []
-        for ua, ub in pairs:
-            raw, total = psf.ball_weights_raw(
-                self.points.optics, depths, self.n, ub * self.step, ua * self.step, z,
-                self.radius, strides=self.strides,
+    def weights(self, i: int, d: float, stride: int) -> tuple[dict, int]:
+        """Slice ``d`` from the centre of pair ``i``'s ball: its weights keyed by
+        ``(a, b, k, l)`` (offset indices, lenslets) and its lateral reach in lenslets."""
+        key = (i, d, stride)
+        if key not in self._weights:
+            ua, ub = self.pairs[i]
+            gy, gx, w = psf.ball_slice_weights(
+                self.step, self.n, ub * self.step, ua * self.step, d, self.radius,
+                stride=stride, ramp_um=max(self.step * stride, self.dz),
             )  # fmt: skip
-            by_depth: dict[int, list] = {}
-            for e in raw:
-                by_depth.setdefault(e[0], []).append(e)
-            parts = [
-                self._slice(mp, round(abs(float(depths[mp]) - z), 6), (ua, ub), entries, z)
-                for mp, entries in by_depth.items()
-            ]
-            rendered.append((parts, total))
-        reach = max(r for parts, _ in rendered for _, r in parts)
-        side = (2 * reach + 1) * self.q
-        arr = np.empty((len(pairs), side, side), dtype=np.float32)
-        for i, (parts, total) in enumerate(rendered):
-            img = np.zeros((side, side), dtype=np.float32)
-            for part, r in parts:
-                o = (reach - r) * self.q
-                img[o : o + part.shape[0], o : o + part.shape[1]] += part
-            img *= np.float32(1.0 / total)
-            arr[i] = _blur(img)
-        self.last_reach = reach
-        return arr
+            n = self.n
+            keys = zip((gy % n).tolist(), (gx % n).tolist(), (gy // n).tolist(),
+                       (gx // n).tolist(), strict=True)  # fmt: skip
+            ext = int(max(np.max(np.abs(gy // n)), np.max(np.abs(gx // n)))) if len(w) else 0
+            self._weights[key] = (dict(zip(keys, w.tolist(), strict=True)), ext)
+        return self._weights[key]
+
+    def ring(self, m: int, i: int, d: float, d_prev: float | None) -> list[tuple]:
+        """Entries (:func:`lfmloc.forward.psf.render_weights`) that take the slice
+        ``d_prev`` (a smaller disc; None: nothing) of depth ``m`` to the slice ``d``."""
+        st = int(self.strides[m])
+        key = (i, d, d_prev, st)
+        if key not in self._rings:
+            grown = dict(self.weights(i, d, st)[0])
+            if d_prev is not None:
+                for kk, v in self.weights(i, d_prev, st)[0].items():
+                    grown[kk] = grown.get(kk, 0.0) - v
+            self._rings[key] = [(kk, v) for kk, v in grown.items() if v != 0.0]
+        return [(m, *kk, v) for kk, v in self._rings[key]]
+
+    def reach(self, b: int) -> int:
+        """Lateral reach (lenslets) of ball ``b``'s window: its widest slice."""
+        z = float(self.balls[b])
+        rl = self.points.radius_lenslets
+        return max(
+            int(rl[m]) + self.weights(i, self._d(m, z), int(self.strides[m]))[1]
+            for m in self.slices[b] for i in range(len(self.pairs))
+            if self.weights(i, self._d(m, z), int(self.strides[m]))[0]
+        )  # fmt: skip
+
+    def total(self, b: int, i: int) -> float:
+        z = float(self.balls[b])
+        return float(sum(
+            sum(self.weights(i, self._d(m, z), int(self.strides[m]))[0].values())
+            for m in self.slices[b]
+        ))  # fmt: skip
+
+    def run(self, done, stop=None) -> None:
+        """Render every ball; ``done(b, arr, reach)`` gets ball ``b`` when it is finished:
+        ``(len(pairs), side, side)`` float32, ``reach`` lenslets from the middle."""
+        q, rl = self.q, self.points.radius_lenslets
+        last = {b: int(ms[-1]) for b, ms in enumerate(self.slices)}
+        users: dict[int, list[int]] = {}
+        for b, ms in enumerate(self.slices):
+            for m in ms:
+                users.setdefault(int(m), []).append(b)
+        acc: dict[int, tuple[np.ndarray, int]] = {}
+        for m in sorted(users):
+            if stop is not None and stop.is_set():
+                return
+            for b in users[m]:
+                if b not in acc:
+                    r = self.reach(b)
+                    acc[b] = (np.zeros((len(self.pairs), (2 * r + 1) * q, (2 * r + 1) * q),
+                                       dtype=np.float32), r)  # fmt: skip
+            st = int(self.strides[m])
+            by_d: dict[float, list[int]] = {}
+            for b in users[m]:
+                by_d.setdefault(self._d(m, float(self.balls[b])), []).append(b)
+            p = float(self.points.depths_um[m])
+            near = self.chain[np.abs(self.chain - p) <= self.radius + self.dz]
+            ds = sorted({self._d(m, float(z)) for z in near} | set(by_d), reverse=True)
+            ds = [d for d in ds if d >= min(by_d)]  # smallest disc first, to the largest used
+            for i in range(len(self.pairs)):
+                ds_i = [d for d in ds if self.weights(i, d, st)[0]]
+                if not ds_i:
+                    continue
+                big = int(rl[m]) + self.weights(i, ds_i[-1], st)[1]
+                img = np.zeros(((2 * big + 1) * q,) * 2, dtype=np.float32)
+                prev = None
+                for d in ds_i:
+                    psf.render_weights(self.points, self.ring(m, i, d, prev), img, (-big, -big))
+                    prev = d
+                    r = int(rl[m]) + self.weights(i, d, st)[1]
+                    part = img[(big - r) * q : (big + r + 1) * q, (big - r) * q : (big + r + 1) * q]
+                    for b in by_d.get(d, ()):
+                        arr, rb = acc[b]
+                        o = (rb - r) * q
+                        arr[i, o : o + part.shape[0], o : o + part.shape[1]] += part
+            for b in users[m]:
+                if last[b] == m:
+                    arr, rb = acc.pop(b)
+                    for i in range(len(self.pairs)):
+                        arr[i] *= np.float32(1.0 / self.total(b, i))
+                        arr[i] = _blur(arr[i])
+                    done(b, arr, rb)
 
 
 def _trim(arr: np.ndarray, q: int, reach: int, rel: float = 5e-4) -> tuple[np.ndarray, int]:
