@@ -68,6 +68,31 @@ def test_shared_slices_give_each_ball_rendered_alone(scope):
                 assert _rel(stack.unique[m][i], dic._blur(img)) < 1e-5
 
 
+def test_swept_balls_with_strides_give_each_ball_rendered_alone(scope, monkeypatch):
+    """The nested-disc sweep with every other lattice depth integrated on every other point
+    (what fine lattices get far from focus) against each ball summed from its own weights."""
+    n, r = 3, 2.0
+    step = scope.lenslet_pitch_specimen_um / n
+
+    def strides(optics, depths_um, n_offsets):
+        return np.where(np.round(np.asarray(depths_um)) % 2 == 0, 2, 1)
+
+    monkeypatch.setattr(dic, "ball_strides", strides)
+    depths = np.arange(-2.0, 2.5, 1.0)
+    stack = dic.source_stack(scope, depths, r, n, cache=False)
+    points = psf.pattern_stack(scope, dic.stack_depths(depths, r, 1.0), n, cache=False)
+    q = stack.samples_per_lenslet
+    for m, z in enumerate(depths):
+        reach = int(stack.radius_lenslets[m])
+        for i, (ua, ub) in enumerate(psf.stored_offset_pairs(scope, n)):
+            w, total = psf.ball_weights_raw(scope, points.depths_um, n, ub * step, ua * step, z,
+                                            r, strides=strides(scope, points.depths_um, n))  # fmt: skip
+            assert any(e[5] > 1.0 for e in w)  # the strided slices are in it (weights up to 4)
+            img = np.zeros(((2 * reach + 1) * q,) * 2)
+            psf.render_weights(points, w, img, (-reach, -reach), scale=1.0 / total)
+            assert _rel(stack.unique[m][i], dic._blur(img)) < 1e-5
+
+
 @pytest.mark.parametrize("value", ["0", "-2", "two", "1.5"])
 def test_a_bad_worker_count_is_refused(monkeypatch, value):
     monkeypatch.setenv("LFMLOC_WORKERS", value)
