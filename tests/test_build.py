@@ -68,6 +68,29 @@ def test_shared_slices_give_each_ball_rendered_alone(scope):
                 assert _rel(stack.unique[m][i], dic._blur(img)) < 1e-5
 
 
+@pytest.mark.parametrize("n, step_um", [(3, 1.0), (7, 2.0)])
+def test_a_radius_0_source_stack_holds_the_point_patterns_themselves(scope, n, step_um):
+    """Points (the point dictionary's and the bead fit's stacks) sit on lattice nodes: each is
+    the node's own pattern, blurred, not a disc of its neighbours (with 7 offsets and 2 um
+    depth steps a surface ramp one depth step wide would reach the lateral neighbours)."""
+    depths = np.arange(-2.0, 2.5, step_um)
+    stack = dic.source_stack(scope, depths, 0.0, n, cache=False)
+    points = psf.pattern_stack(scope, depths, n, cache=False)
+    q = stack.samples_per_lenslet
+    for m in range(len(depths)):
+        reach = int(stack.radius_lenslets[m])
+        for i, (ua, ub) in enumerate(psf.stored_offset_pairs(scope, n)):
+            a, b = int(ua + (n - 1) / 2), int(ub + (n - 1) / 2)
+            pat = points.pattern(m, a, b)
+            img = np.zeros(((2 * reach + 1) * q,) * 2)
+            o = (reach - int(points.radius_lenslets[m])) * q
+            if o >= 0:
+                img[o : o + pat.shape[0], o : o + pat.shape[1]] = pat
+            else:
+                img = pat[-o : o or None, -o : o or None]
+            assert _rel(stack.unique[m][i], dic._blur(img)) < 1e-5
+
+
 def test_swept_balls_with_strides_give_each_ball_rendered_alone(scope, monkeypatch):
     """The nested-disc sweep with every other lattice depth integrated on every other point
     (what fine lattices get far from focus) against each ball summed from its own weights."""
@@ -85,8 +108,9 @@ def test_swept_balls_with_strides_give_each_ball_rendered_alone(scope, monkeypat
     for m, z in enumerate(depths):
         reach = int(stack.radius_lenslets[m])
         for i, (ua, ub) in enumerate(psf.stored_offset_pairs(scope, n)):
+            st = strides(scope, points.depths_um, n)
             w, total = psf.ball_weights_raw(scope, points.depths_um, n, ub * step, ua * step, z,
-                                            r, strides=strides(scope, points.depths_um, n))  # fmt: skip
+                                            r, strides=st)  # fmt: skip
             assert any(e[5] > 1.0 for e in w)  # the strided slices are in it (weights up to 4)
             img = np.zeros(((2 * reach + 1) * q,) * 2)
             psf.render_weights(points, w, img, (-reach, -reach), scale=1.0 / total)

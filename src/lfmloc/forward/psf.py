@@ -718,8 +718,9 @@ class _Propagator:
         the grid's Nyquist frequency, so the move is exact but for the light it wraps
         round the wider grid, which the crop to the window drops. One FFT instead of
         evaluating the radial profile's spline on the grid (2.5 times slower); the sensor
-        intensity differs from the spline's by at most 5e-6 of its peak (paper's optics,
-        0-60 um from focus; tests/test_psf.py)."""
+        intensity differs from the spline's by at most 5e-6 of its peak (measured for the
+        paper's optics at -6, 0, 10 and 60 um; tests/test_psf.py asserts 1e-5 at -6 and
+        11 um)."""
         n = spectrum.shape[0]
         c = self.sampling.samples_per_lenslet
         f = scipy.fft.fftfreq(n, d=self.spacing_um / self.optics.magnification)

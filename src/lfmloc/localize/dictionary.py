@@ -287,8 +287,6 @@ def source_stack(
             bar = tqdm(total=len(todo), desc="one-time build: balls", unit="depth")
 
         def render(run: list[int], stop=None) -> None:  # neighbours share their slices
-            sweep = _BallSweep(points, n_offsets, step, radius_um, depths[run], pairs, depths[todo])
-
             def done(b: int, ball: np.ndarray, reach: int) -> None:
                 m = run[b]
                 arr, reach = _trim(ball, q, reach)
@@ -300,7 +298,12 @@ def source_stack(
                 if bar is not None:
                     bar.update()
 
-            sweep.run(done, stop)
+            if radius_um == 0:  # points: trilinear weights on the lattice, nothing to share
+                _points_on_lattice(points, n_offsets, step, depths[run], pairs, done, stop)
+            else:
+                sweep = _BallSweep(points, n_offsets, step, radius_um, depths[run], pairs,
+                                   depths[todo])  # fmt: skip
+                sweep.run(done, stop)
 
         from .. import parallel
 
@@ -347,6 +350,28 @@ def ball_strides(optics: Microscope, depths_um: np.ndarray, n_offsets: int) -> n
     return np.where(fine & (reach >= STRIDE_FOOTPRINT_LENSLETS), 2, 1)
 
 
+def _points_on_lattice(points: psf.PatternStack, n_offsets: int, step_um: float,
+                       depths_um: np.ndarray, pairs: list[tuple[float, float]], done,
+                       stop=None) -> None:  # fmt: skip
+    """Point sources at ``depths_um`` on each offset pair, trilinearly interpolated on the
+    point lattice (:func:`lfmloc.forward.psf.ball_weights_raw` with radius 0), handed to
+    ``done(b, arr, reach)`` as :meth:`_BallSweep.run` does."""
+    q, rl = points.samples_per_lenslet, points.radius_lenslets
+    for b, z in enumerate(np.asarray(depths_um, dtype=float)):
+        if stop is not None and stop.is_set():
+            return
+        raw = [psf.ball_weights_raw(points.optics, points.depths_um, n_offsets, ub * step_um,
+                                    ua * step_um, float(z), 0.0) for ua, ub in pairs]  # fmt: skip
+        reach = max(int(rl[e[0]]) + max(abs(e[3]), abs(e[4])) for w, _ in raw for e in w)
+        side = (2 * reach + 1) * q
+        arr = np.empty((len(pairs), side, side), dtype=np.float32)
+        for i, (w, total) in enumerate(raw):
+            img = np.zeros((side, side), dtype=np.float32)
+            psf.render_weights(points, w, img, (-reach, -reach), scale=1.0 / total)
+            arr[i] = _blur(img)
+        done(b, arr, reach)
+
+
 class _BallSweep:
     """Renders balls centred on source-lattice nodes, sweeping the point lattice's depths once.
 
@@ -360,9 +385,10 @@ class _BallSweep:
     ``p - d`` and ``p + d``: about one pattern addition per lattice point of
     the largest disc, where rendering every slice by itself costs one per
     point of every disc (5.4 times more for a radius of 8 um, 2.8 for 5 um).
-    The sums are those of rendering each ball alone (float32 rounding, about
-    1e-7 relative). A ball is finished (normalised, rectification-blurred,
-    handed on) as soon as the sweep is past its last slice. On lattices finer
+    The sums are those of rendering each ball alone to float32 rounding (7e-7
+    relative L2 at most on tests/test_build.py's balls). A ball is finished
+    (normalised, rectification-blurred, handed on) as soon as the sweep is past
+    its last slice. On lattices finer
     than :data:`STRIDE_LATTICE_UM` the slices far from focus are integrated on
     every other lattice point (:func:`ball_strides`).
     """
@@ -380,7 +406,6 @@ class _BallSweep:
         depths = points.depths_um
         self.dz = float(depths[1] - depths[0]) if len(depths) > 1 else 1.0
         self.strides = ball_strides(points.optics, depths, n_offsets)
-        self.ramp = max(step_um * int(np.max(self.strides)), self.dz)
         self._weights: dict[tuple, tuple[np.ndarray, ...]] = {}
         self._rings: dict[tuple, list[tuple]] = {}
         self.balls = np.asarray(ball_depths_um, dtype=float)
@@ -394,6 +419,9 @@ class _BallSweep:
                     f"stack's depths [{depths[0]}, {depths[-1]}] um"
                 )
             self.slices.append(ms)
+        for b in range(len(self.balls)):
+            if any(self.total(b, i) <= 0 for i in range(len(pairs))):
+                raise InputError(f"radius_um = {radius_um} is too small for the stack's lattice")
 
     def _d(self, m: int, z: float) -> float:
         return round(abs(float(self.points.depths_um[m]) - z), 6)
