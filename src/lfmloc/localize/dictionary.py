@@ -382,15 +382,16 @@ class _BallSweep:
     So at each depth ``p`` (increasing) and offset pair the slices are summed
     from the smallest disc (largest ``d``) outwards, each one the previous plus
     the ring of weights that grew, and each is added to the balls at
-    ``p - d`` and ``p + d``: about one pattern addition per lattice point of
-    the largest disc, where rendering every slice by itself costs one per
-    point of every disc (5.4 times more for a radius of 8 um, 2.8 for 5 um).
-    The sums are those of rendering each ball alone to float32 rounding (7e-7
-    relative L2 at most on tests/test_build.py's balls). A ball is finished
+    ``p - d`` and ``p + d``: about two pattern additions per lattice point of
+    the largest disc (a point's weight ramps up over a few slices), where
+    rendering every slice by itself costs one per point of every disc; 1.8-2.3
+    times faster for the 5 and 8 um balls of the paper's optics. The sums are
+    those of rendering each ball alone to float32 rounding (7e-7 relative L2
+    at most on tests/test_build.py's balls). A ball is finished
     (normalised, rectification-blurred, handed on) as soon as the sweep is past
-    its last slice. On lattices finer
-    than :data:`STRIDE_LATTICE_UM` the slices far from focus are integrated on
-    every other lattice point (:func:`ball_strides`).
+    its last slice. On lattices finer than :data:`STRIDE_LATTICE_UM` the slices
+    far from focus are integrated on every other lattice point
+    (:func:`ball_strides`).
     """
 
     def __init__(self, points: psf.PatternStack, n_offsets: int, step_um: float,
