@@ -49,14 +49,15 @@ def add(sub) -> None:
     g.add_argument("--threshold", type=c.fraction, default=None,
                    help="also a detection threshold relative to the strongest response "
                         "(the paper's; default none: thresholds follow the noise)")
-    from ..localize.settings import Settings
+    from ..localize.settings import DETECT_SIGMA_FIT, DETECT_SIGMA_NO_FIT, Settings
 
     d = Settings()
     g.add_argument("--lam-sigma", type=c.positive_float, default=None,
                    help=f"sparsity weight in units of the frame's noise (default {d.lam_sigma:g})")
     g.add_argument("--detect-sigma", type=c.nonnegative_float, default=None,
                    help="a candidate's photons over one atom's noise-equivalent photons "
-                        f"(default {d.detect_sigma:g})")
+                        f"(default {DETECT_SIGMA_FIT:g}; {DETECT_SIGMA_NO_FIT:g} with "
+                        "--no-refine)")
     g.add_argument("--detect-rounds", type=c.positive_int, default=None,
                    help="detection rounds on the residual of the cells found; more find more "
                         f"in dense bead fields (default {d.detect_rounds})")

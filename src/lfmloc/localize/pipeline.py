@@ -351,7 +351,7 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
     timings: dict[str, float] = {"purify": 0.0, "csc": 0.0, "detect": 0.0, "refine": 0.0}
     sigma = epi_noise(lf, camera.read_variance_photons)
     lam = None if settings.lam_rel is not None else settings.lam_sigma * sigma
-    min_photons = settings.detect_sigma * sigma / float(np.median(np.where(
+    min_photons = settings.detect_sigma_used * sigma / float(np.median(np.where(
         dic.norms > 0, dic.norms, 1.0)))  # fmt: skip
 
     def candidates(field: LightField):

@@ -10,7 +10,8 @@ import numpy as np
 from ..errors import InputError
 from . import dictionary
 
-__all__ = ["Settings", "paper_settings", "PURIFY", "EPIS", "MODEL_FIELDS"]
+__all__ = ["Settings", "paper_settings", "PURIFY", "EPIS", "MODEL_FIELDS", "DETECT_SIGMA_FIT",
+           "DETECT_SIGMA_NO_FIT"]
 
 #: Purification choices (see :mod:`lfmloc.decode.purify`).
 PURIFY = ("svd", "rpca", "highpass", "svd+highpass", "none")
@@ -24,6 +25,10 @@ MODEL_FIELDS = (
 )  # fmt: skip
 #: The largest number of depth planes a dictionary may have (a sanity bound, 20x the default).
 MAX_DEPTHS = 2500
+#: Default ``detect_sigma`` with the fit (the fit's tests decide what is a cell) ...
+DETECT_SIGMA_FIT = 4.0
+#: ... and without it (``refine`` False: the detection is the result).
+DETECT_SIGMA_NO_FIT = 10.0
 
 
 @dataclass(frozen=True)
@@ -92,21 +97,24 @@ class Settings:
         relative residuals below ``csc_tol`` or ``csc_max_iter`` iterations.
         Defaults 1e-3 and 300: the objective is within 1e-3 of its optimum
         after 100-250 iterations on EPIs of the paper's optics.
-    detect_sigma : float
+    detect_sigma : float or None
         A candidate needs at least ``detect_sigma * sigma_EPI / median(norms)``
         photons in its coefficients (the noise-equivalent photons of one
-        atom). Default 4, chosen for dim cells; the fit's significance
-        (``min_snr``) and the blob test of :mod:`lfmloc.localize.accept`
-        decide what is a cell. Measured on experiment 8's clear 1024 px
-        frame (9 cells of 3e3 detected photons, fitted ``score`` 32-35): 10
-        found none, 5 found 8, 4 and 3 all 9 in each of 3 noise draws, at
-        the Cramer-Rao bound (0.10 / 0.08 / 0.14 um against 0.11 / 0.11 /
-        0.18). On the headline's two 1024 px scattering frames (50 cells):
-        recall 1.00 and precision 1.00 with 4, 0.96 and 1.00 with 10, at 42
-        against 28 s per frame; clear frames take the same time either way.
-        Lower values let background blobs become candidates; the blob test
-        rejects them (none accepted over 30 noise seeds of the small
-        scattering frame of tests/test_localize.py, with 3 or 4).
+        atom). Default None: 4 with the fit (``refine``), chosen for dim
+        cells, where the fit's significance (``min_snr``) and the blob test of
+        :mod:`lfmloc.localize.accept` decide what is a cell; 10 without it,
+        where the detection is the result. Measured on experiment 8's clear
+        1024 px frame (9 cells of 3e3 detected photons, fitted ``score``
+        32-35): 10 found none, 5 found 8, 4 and 3 all 9 in each of 3 noise
+        draws, at the Cramer-Rao bound (0.10 / 0.10 / 0.21 um against 0.11 /
+        0.11 / 0.18). On the headline's two 1024 px scattering frames (50
+        cells): recall 1.00 and precision 1.00 with 4, 0.96 and 1.00 with 10,
+        at 42 against 28 s per frame; clear frames take the same time either
+        way. Lower values let background blobs become candidates; the blob
+        test rejects them (none accepted over 30 noise seeds of the small
+        scattering frame of tests/test_localize.py, with 3 or 4). Without the
+        fit, 4 lowered the precision of detection alone on experiment 3's
+        frames (ball atoms 0.79 -> 0.71), hence 10 there.
     threshold : float or None
         Also a relative threshold: candidates' scores above this fraction of
         the strongest (the paper's configuration, 0.25). Default None.
@@ -198,7 +206,7 @@ class Settings:
     lam_rel: float | None = None
     csc_tol: float = 1e-3
     csc_max_iter: int = 300
-    detect_sigma: float = 4.0
+    detect_sigma: float | None = None
     threshold: float | None = None
     detect_rounds: int = 1
     refine: bool = True
@@ -276,7 +284,7 @@ class Settings:
             raise InputError(f"lam_rel = {self.lam_rel:g} must be in (0, 1)")
         if not self.lam_sigma > 0:
             raise InputError(f"lam_sigma = {self.lam_sigma:g} must be > 0")
-        if not self.detect_sigma >= 0:
+        if self.detect_sigma is not None and not self.detect_sigma >= 0:
             raise InputError(f"detect_sigma = {self.detect_sigma:g} must be >= 0")
         if self.threshold is not None and not 0 < self.threshold < 1:
             raise InputError(f"threshold = {self.threshold:g} must be in (0, 1)")
@@ -337,6 +345,18 @@ class Settings:
         beyond the depth range."""
         return max((float(self.radius_um), *self.radius_nodes_um))
 
+    @property
+    def detect_sigma_used(self) -> float:
+        """``detect_sigma``, or its default: :data:`DETECT_SIGMA_FIT` with the fit,
+        :data:`DETECT_SIGMA_NO_FIT` without it.
+
+        >>> Settings().detect_sigma_used, Settings(refine=False).detect_sigma_used
+        (4.0, 10.0)
+        """
+        if self.detect_sigma is not None:
+            return float(self.detect_sigma)
+        return DETECT_SIGMA_FIT if self.refine else DETECT_SIGMA_NO_FIT
+
     def model_fields(self) -> dict:
         """The fields the prepared models depend on (:data:`MODEL_FIELDS`)."""
         return {k: getattr(self, k) for k in MODEL_FIELDS}
@@ -346,7 +366,7 @@ class Settings:
 
 
 #: Settings that may be None (not applied, or the alternative is used).
-_OPTIONAL = ("lam_rel", "threshold", "small_radius_um", "min_blob_delta")
+_OPTIONAL = ("lam_rel", "threshold", "small_radius_um", "min_blob_delta", "detect_sigma")
 
 
 def paper_settings(**changes) -> Settings:
