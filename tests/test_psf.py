@@ -1,5 +1,6 @@
 """The wave-optics light-field PSF: analytic limits, quadrature, energy, symmetry, geometry."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -178,13 +179,13 @@ def test_cache_reuse_and_corruption(scope, monkeypatch, tmp_path):
         raise AssertionError("recomputed although cached")
 
     with monkeypatch.context() as m:
-        m.setattr(psf._Propagator, "_to_sensor", boom)
+        m.setattr(psf._Propagator, "_sensor_field", boom)
         again = psf.pattern_stack(scope, depths, n_offsets=3)
     assert np.array_equal(again.unique[0], first.unique[0])
     # a different optics does not reuse it
     other = scope.replace(wavelength_um=0.6)
     with monkeypatch.context() as m:
-        m.setattr(psf._Propagator, "_to_sensor", boom)
+        m.setattr(psf._Propagator, "_sensor_field", boom)
         with pytest.raises(AssertionError, match="recomputed"):
             psf.pattern_stack(other, depths, n_offsets=3)
     # a corrupt file is recomputed, not trusted
@@ -300,8 +301,11 @@ _IDEAL_STACK = [  # depths (-6, 4) um, 3 offsets: (m, a, b)
 ]  # fmt: skip
 
 
-def test_zero_aberration_reproduces_ideal_patterns(scope):
-    # zero coefficients and piston change nothing, bitwise; the ideal model is today's
+def test_zero_aberration_reproduces_ideal_patterns(scope, monkeypatch):
+    # zero coefficients and piston change nothing, bitwise; the ideal model is today's, on
+    # the grids it was pinned on (the window and its padding, not grown to a fast FFT
+    # length: test_fast_fft_grids_move_patterns_towards_wider_padding)
+    monkeypatch.setattr(psf, "fft_length", lambda n: n)
     nothing = scope.replace(zernike_rad=((1, 0.7), (5, 0.0), (11, 0.0)))
     assert psf.pupil_is_radial(nothing)
     for (x, y, z, nl), ref in _IDEAL_POINTS:
@@ -317,6 +321,23 @@ def test_zero_aberration_reproduces_ideal_patterns(scope):
         pat = stack.pattern(m, a, b).astype(np.float64)
         assert np.array_equal(pat, other.pattern(m, a, b))
         assert np.all(np.abs(_fingerprint(pat) - ref) <= 2e-7 * pat.sum())  # float32 storage
+
+
+@pytest.mark.parametrize(("x", "y", "z", "nl"), [(0.3, -0.2, -6.0, 5), (0.7, 0.4, 11.0, 9),
+                                                  (0.0, 0.0, 60.0, None)])
+def test_fast_fft_grids_move_patterns_towards_wider_padding(scope, monkeypatch, x, y, z, nl):
+    # growing a propagation grid to a fast FFT length adds field the window's padding had
+    # cut: the pattern moves towards that of a grid with 4 lenslets of padding, not away
+    assert psf.fft_length(2337) == 2401 and psf.fft_length(1024) == 1024
+    fast, _ = psf.point_pattern(scope, x, y, z, n_lenslets=nl)
+    monkeypatch.setattr(psf, "fft_length", lambda n: n)
+    base, _ = psf.point_pattern(scope, x, y, z, n_lenslets=nl)
+    s = psf.choose_sampling(scope)
+    wide = dataclasses.replace(s, pad_lenslets=4)
+    ref, _ = psf.point_pattern(scope, x, y, z, sampling=wide, n_lenslets=nl)
+    err_fast, err_base = _rel(fast, ref), _rel(base, ref)
+    assert err_fast < err_base < 1e-4
+    assert _rel(fast, base) < 3e-5
 
 
 def test_zernike_polynomials():

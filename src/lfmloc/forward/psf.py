@@ -506,6 +506,34 @@ def choose_sampling(
     return Sampling(n_px, oversampling, theta_order, radial_step_um, margin_lenslets, pad_lenslets)
 
 
+def fft_length(n: int) -> int:
+    """The smallest length ``>= n`` of ``n``'s parity whose prime factors are all 2, 3, 5, 7
+    or 11 (the radices pocketfft is fastest on).
+
+    The propagation grids are whole lenslets of an odd number of samples
+    (57 for the paper's optics), so their lengths carry the factor 19 and
+    often a large prime (2337 = 3 x 19 x 41); an FFT of the next such length
+    (2401 = 7 ** 4) takes about 0.6 of the time. The same parity keeps a
+    sample on the grid's centre (or keeps it off, for even lengths), so the
+    grid's samples stay where they were and the grid only grows by whole
+    samples on each side.
+
+    >>> fft_length(2337), fft_length(1083), fft_length(1024)
+    (2401, 1089, 1024)
+    """
+    m = int(n)
+    if m < 1:
+        raise ValueError("n must be >= 1")
+    while True:
+        k = m
+        for f in (2, 3, 5, 7, 11):
+            while k % f == 0:
+                k //= f
+        if k == 1:
+            return m
+        m += 2
+
+
 # ----------------------------------------------------------------------------- Debye field
 def _theta_rule(optics: Microscope, order: int) -> tuple[np.ndarray, np.ndarray]:
     x, w = roots_legendre(order)
@@ -677,11 +705,22 @@ class _Propagator:
         The source sits at lenslet-frame ``(x_um, y_um)`` relative to the
         centre of the middle lenslet of an odd ``n_lenslets`` wide square.
         """
-        return self._to_sensor(self.native_field(profile_r, profile_u, x_um, y_um, n_lenslets))
+        field = self.native_field(profile_r, profile_u, x_um, y_um, n_lenslets)
+        return self._to_sensor(field, n_lenslets)
 
     def window(self, n_lenslets: int) -> int:
-        """Samples across the padded window of ``n_lenslets`` lenslets."""
-        return (n_lenslets + 2 * self.sampling.pad_lenslets) * self.sampling.samples_per_lenslet
+        """Samples across the propagation grid of ``n_lenslets`` lenslets: the window and
+        ``pad_lenslets`` on each side, grown to a fast FFT length (:func:`fft_length`) while
+        that stays within the largest grid."""
+        s = self.sampling
+        n = (n_lenslets + 2 * s.pad_lenslets) * s.samples_per_lenslet
+        fast = fft_length(n)
+        return fast if fast <= _MAX_GRID else n
+
+    def wide_window(self, n_lenslets: int) -> int:
+        """Samples across the grid whose field :meth:`shifted_field` moves: at least a lenslet
+        wider on each side than :meth:`window`, at a fast FFT length."""
+        return fft_length(self.window(n_lenslets) + 2 * self.sampling.samples_per_lenslet)
 
     def native_field(
         self,
@@ -690,16 +729,19 @@ class _Propagator:
         x_um: float,
         y_um: float,
         n_lenslets: int,
+        n: int | None = None,
     ) -> np.ndarray:
-        """The field at the native image plane on the padded grid of :meth:`sensor_intensity`,
-        from the radial profile (a cubic spline of it)."""
+        """The field at the native image plane on the grid of :meth:`sensor_intensity`
+        (:meth:`window`; ``n`` samples if given), from the radial profile (a cubic spline
+        of it)."""
         o = self.optics
-        s = self.sampling
-        pad = s.pad_lenslets
-        n = (n_lenslets + 2 * pad) * s.samples_per_lenslet
+        n = self.window(n_lenslets) if n is None else int(n)
         x = self.axis(n)[0]
         m = o.magnification
         spline = CubicSpline(profile_r, profile_u)
+        centred = x_um == 0 and y_um == 0 and n % 2 == 1
+        if centred:  # the grid is symmetric about the source: a quadrant, mirrored
+            x = x[(n - 1) // 2 :]
         dx = (x / m - x_um) ** 2
         dy = (x / m - y_um) ** 2
         r = np.sqrt(dy[:, None] + dx[None, :])
@@ -707,12 +749,22 @@ class _Propagator:
             raise RuntimeError("radial profile too short for the grid")  # internal invariant
         field = spline(r)
         field /= m
+        if centred:
+            h = (n - 1) // 2
+            full = np.empty((n, n), dtype=field.dtype)
+            full[h:, h:] = field
+            full[h:, :h] = field[:, :0:-1]
+            full[:h, :] = full[: h : -1, :]
+            field = full
         return field
 
-    def shifted_field(self, spectrum: np.ndarray, x_um: float, y_um: float) -> np.ndarray:
-        """The native-plane field of a source moved by ``(x_um, y_um)`` (specimen um, at most
-        a lenslet) from the one whose field, on a grid one lenslet wider on every side
-        (:meth:`native_field` with ``n_lenslets + 2``), has the 2-D DFT ``spectrum``.
+    def shifted_field(
+        self, spectrum: np.ndarray, x_um: float, y_um: float, n_lenslets: int
+    ) -> np.ndarray:
+        """The native-plane field on the :meth:`window` of ``n_lenslets`` of a source moved
+        by ``(x_um, y_um)`` (specimen um, at most a lenslet) from the one whose field, on
+        the grid of :meth:`wide_window` (at least a lenslet wider on every side), has the
+        2-D DFT ``spectrum``.
 
         A phase ramp on the spectrum: the field is band-limited to NA / lambda, a third of
         the grid's Nyquist frequency, so the move is exact but for the light it wraps
@@ -722,7 +774,7 @@ class _Propagator:
         paper's optics at -6, 0, 10 and 60 um; tests/test_psf.py asserts 1e-5 at -6 and
         11 um)."""
         n = spectrum.shape[0]
-        c = self.sampling.samples_per_lenslet
+        c = (n - self.window(n_lenslets)) // 2
         f = scipy.fft.fftfreq(n, d=self.spacing_um / self.optics.magnification)
         ex = np.exp(-2j * math.pi * f * x_um).astype(self.dtype)
         ey = np.exp(-2j * math.pi * f * y_um).astype(self.dtype)
@@ -730,12 +782,11 @@ class _Propagator:
         moved *= ex[None, :]
         return scipy.fft.ifft2(moved, workers=FFT_WORKERS, overwrite_x=True)[c:n - c, c:n - c]
 
-    def _to_sensor(self, field: np.ndarray) -> np.ndarray:
-        """Lenslet phase, Fresnel propagation and intensity of a native-image-plane field
-        (overwritten when it has the propagator's precision), cropped of its padding;
-        photons per emitted photon per sample (float64)."""
+    def _sensor_field(self, field: np.ndarray, n_lenslets: int) -> np.ndarray:
+        """Lenslet phase and Fresnel propagation of a native-image-plane field (overwritten
+        when it has the propagator's precision): the sensor's field, cropped of its padding
+        to the ``n_lenslets`` window."""
         s = self.sampling
-        pad = s.pad_lenslets
         n = field.shape[0]
         x, lens, tf = self.axis(n)
         field = field.astype(self.dtype, copy=False)
@@ -745,12 +796,33 @@ class _Propagator:
         spec *= tf[:, None]
         spec *= tf[None, :]
         out = scipy.fft.ifft2(spec, workers=FFT_WORKERS, overwrite_x=True)
-        c = pad * s.samples_per_lenslet
-        out = out[c : n - c, c : n - c]
+        c = (n - n_lenslets * s.samples_per_lenslet) // 2
+        return out[c : n - c, c : n - c]
+
+    def _to_sensor(self, field: np.ndarray, n_lenslets: int) -> np.ndarray:
+        """:meth:`_sensor_field`'s intensity: photons per emitted photon per sample (float64)."""
+        out = self._sensor_field(field, n_lenslets)
         inten = np.square(out.real, dtype=np.float64)
         inten += np.square(out.imag, dtype=np.float64)
         inten *= self.spacing_um**2
         return inten
+
+    def _to_sensor_binned(self, field: np.ndarray, n_lenslets: int, factor: int) -> np.ndarray:
+        """:meth:`_to_sensor` summed over ``factor x factor`` samples, in the propagator's
+        precision (float32 for a single-precision one): the squares and sums as strided
+        additions, a quarter of the time of the float64 intensity and a reshaped sum."""
+        out = self._sensor_field(field, n_lenslets)
+        real = np.float32 if self.dtype == np.complex64 else np.float64
+        sq = np.square(out.view(real))  # re, im interleaved along the rows
+        step = 2 * factor
+        cols = sq[:, 0::step].copy()
+        for k in range(1, step):
+            cols += sq[:, k::step]
+        rows = cols[0::factor].copy()
+        for k in range(1, factor):
+            rows += cols[k::factor]
+        rows *= real(self.spacing_um**2)
+        return rows
 
     # ------------------------------------------------------------------ 2-D pupil path
     def _pupil_block(self, n: int, obliquity: bool) -> tuple[np.ndarray, ...]:
@@ -813,8 +885,7 @@ class _Propagator:
         the centre of the middle lenslet.
         """
         o = self.optics
-        s = self.sampling
-        n = (n_lenslets + 2 * s.pad_lenslets) * s.samples_per_lenslet
+        n = self.window(n_lenslets)
         p, f, cos_t, base = self._pupil_block(n, obliquity)
         k0 = 2 * math.pi / o.wavelength_um
         kn = k0 * o.medium_index
@@ -843,7 +914,8 @@ class _Propagator:
         obliquity: bool = False,
     ) -> np.ndarray:
         """As :meth:`sensor_intensity`, from the 2-D pupil (:meth:`pupil_field`)."""
-        return self._to_sensor(self.pupil_field(z_model_um, x_um, y_um, n_lenslets, obliquity))
+        field = self.pupil_field(z_model_um, x_um, y_um, n_lenslets, obliquity)
+        return self._to_sensor(field, n_lenslets)
 
 
 def _cell_fraction_inside(
@@ -945,7 +1017,8 @@ def point_pattern(
     if n_lenslets < 1 or n_lenslets % 2 == 0:
         raise InputError(f"n_lenslets = {n_lenslets} must be a positive odd integer")
     z_model = float(_model_depth(optics, z_um))
-    side = (n_lenslets + 2 * sampling.pad_lenslets) * sampling.samples_per_lenslet
+    prop = _Propagator(optics, sampling)
+    side = prop.window(n_lenslets)
     if side > _MAX_GRID:
         off = optics.native_plane_offset_um
         zs = f"z - {off:g}" if off else "z"
@@ -962,11 +1035,10 @@ def point_pattern(
             "path = 'radial' needs a rotationally symmetric pupil (Zernike m = 0 terms only); "
             "use path = 'auto' or 'pupil'"
         )
-    prop = _Propagator(optics, sampling)
     if path == "pupil" or not radial:
         inten = prop.sensor_intensity_pupil(z_model, dx, dy, n_lenslets, obliquity)
         return _bin(inten, binf), kl
-    half = (n_lenslets + 2 * sampling.pad_lenslets) / 2.0
+    half = side / sampling.samples_per_lenslet / 2.0  # lenslets
     r_max = math.sqrt(2.0) * half * p + abs(dx) + abs(dy) + 1.0
     order = max(sampling.theta_order, gauss_legendre_order(optics, z_model, r_max))
     engine = _DebyeEngine(optics, order, r_max, sampling.radial_step_um, obliquity)
@@ -1187,10 +1259,9 @@ class PatternComputer:
                 f"take {nbytes / 1e9:.0f} GB; use fewer depths or a narrower range"
             )
         p = optics.lenslet_pitch_specimen_um
-        r_all = (
-            math.sqrt(2.0) * ((2 * radii.max() + 3 + 2 * sampling.pad_lenslets) / 2.0 * p + p / 2.0)
-            + 1.0  # + 2 lenslets: the centred field of the shifted ones is one lenslet wider
-        )
+        # the centred field of the shifted ones is on the wider grid
+        half_all = self._prop.wide_window(2 * int(radii.max()) + 1) / sampling.samples_per_lenslet
+        r_all = math.sqrt(2.0) * (half_all / 2.0 * p + p / 2.0) + 1.0
         z_all = float(np.max(np.abs(_model_depth(optics, depths))))
         unique: list[np.ndarray | None] = [None] * len(depths)
         missing = []
@@ -1285,7 +1356,8 @@ class PatternComputer:
         flip = [conj and float(_model_depth(optics, z)) < 0 for z in zs]
         shift = engine is not None and any(ua or ub for ua, ub in pairs)
         if engine is not None:
-            half = (nl + 2 * shift + 2 * sampling.pad_lenslets) / 2.0
+            grid = prop.wide_window(nl) if shift else prop.window(nl)
+            half = grid / sampling.samples_per_lenslet / 2.0  # lenslets
             r, u = engine.profile(abs(z_model) if conj else z_model,
                                   math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)  # fmt: skip
         arrs = [np.empty((len(pairs), side, side), dtype=np.float32) for _ in zs]
@@ -1294,8 +1366,9 @@ class PatternComputer:
             q_pix = sampling.pixels_per_lenslet
             pixs = [np.empty((len(pairs), nl * q_pix, nl * q_pix), dtype=np.float32) for _ in zs]
         if shift:  # the centred source's field, one lenslet wider; the others moved from it
-            wide = prop.native_field(r, u, 0.0, 0.0, nl + 2).astype(prop.dtype)
-            c = sampling.samples_per_lenslet
+            wide = prop.native_field(r, u, 0.0, 0.0, nl, n=prop.wide_window(nl))
+            wide = wide.astype(prop.dtype)
+            c = (wide.shape[0] - prop.window(nl)) // 2
             centred = wide[c:-c, c:-c].copy()
             spectrum = scipy.fft.fft2(wide, workers=FFT_WORKERS, overwrite_x=True)
         for i, (ua, ub) in enumerate(pairs):
@@ -1303,17 +1376,19 @@ class PatternComputer:
                 if not shift:
                     field = prop.native_field(r, u, ub * step, ua * step, nl)
                 elif ua or ub:
-                    field = prop.shifted_field(spectrum, ub * step, ua * step)
+                    field = prop.shifted_field(spectrum, ub * step, ua * step, nl)
                 else:
                     field = centred.copy()
                 fields = [np.conj(field) if f else field for f in flip]
             else:
                 fields = [prop.pupil_field(z_model, ub * step, ua * step, nl)]
             for arr, pix, field in zip(arrs, pixs, fields, strict=True):
-                inten = prop._to_sensor(field)
+                if pix is None:
+                    arr[i] = prop._to_sensor_binned(field, nl, binf)
+                    continue
+                inten = prop._to_sensor(field, nl)
                 arr[i] = _bin(inten, binf)
-                if pix is not None:
-                    pix[i] = _bin(inten, sampling.oversampling)
+                pix[i] = _bin(inten, sampling.oversampling)
         if cache:
             for z, arr, pix in zip(zs, arrs, pixs, strict=True):
                 key = _depth_key(optics, sampling, level, n_offsets, z)
