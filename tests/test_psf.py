@@ -323,21 +323,25 @@ def test_zero_aberration_reproduces_ideal_patterns(scope, monkeypatch):
         assert np.all(np.abs(_fingerprint(pat) - ref) <= 2e-7 * pat.sum())  # float32 storage
 
 
-@pytest.mark.parametrize(("x", "y", "z", "nl"), [(0.3, -0.2, -6.0, 5), (0.7, 0.4, 11.0, 9),
-                                                  (0.0, 0.0, 60.0, None)])
-def test_fast_fft_grids_move_patterns_towards_wider_padding(scope, monkeypatch, x, y, z, nl):
+@pytest.mark.parametrize(("x", "y", "z", "nl", "path"), [
+    (0.3, -0.2, -6.0, 5, "radial"), (0.7, 0.4, 11.0, 9, "radial"), (0.0, 0.0, 60.0, None, "radial"),
+    (0.7, 0.4, 11.0, 9, "pupil"),
+])  # fmt: skip
+def test_fast_fft_grids_move_patterns_towards_wider_padding(scope, monkeypatch, x, y, z, nl, path):
     # growing a propagation grid to a fast FFT length adds field the window's padding had
     # cut: the pattern moves towards that of a grid with 4 lenslets of padding, not away
     assert psf.fft_length(2337) == 2401 and psf.fft_length(1024) == 1024
-    fast, _ = psf.point_pattern(scope, x, y, z, n_lenslets=nl)
+    if path == "pupil":  # the 2-D pupil's sampling also follows the grid
+        scope = scope.replace(zernike_rad=((11, 0.5), (5, 0.3)))
+    fast, _ = psf.point_pattern(scope, x, y, z, n_lenslets=nl, path=path)
     monkeypatch.setattr(psf, "fft_length", lambda n: n)
-    base, _ = psf.point_pattern(scope, x, y, z, n_lenslets=nl)
+    base, _ = psf.point_pattern(scope, x, y, z, n_lenslets=nl, path=path)
     s = psf.choose_sampling(scope)
     wide = dataclasses.replace(s, pad_lenslets=4)
-    ref, _ = psf.point_pattern(scope, x, y, z, sampling=wide, n_lenslets=nl)
+    ref, _ = psf.point_pattern(scope, x, y, z, sampling=wide, n_lenslets=nl, path=path)
     err_fast, err_base = _rel(fast, ref), _rel(base, ref)
-    assert err_fast < err_base < 1e-4
-    assert _rel(fast, base) < 3e-5
+    assert err_fast < err_base < (2e-3 if path == "pupil" else 1e-4)
+    assert _rel(fast, base) < (5e-4 if path == "pupil" else 3e-5)
 
 
 def test_zernike_polynomials():

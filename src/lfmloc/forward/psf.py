@@ -678,6 +678,8 @@ class _Propagator:
         self._pupils: dict[tuple[int, bool], tuple[np.ndarray, ...]] = {}
         self._depth_key: tuple | None = None
         self._depth: np.ndarray | None = None
+        self._plane_key: int | None = None
+        self._plane: tuple[np.ndarray, np.ndarray] | None = None
 
     def axis(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Image-side coordinates, lenslet phase and transfer function for an ``n``-sample axis."""
@@ -782,19 +784,28 @@ class _Propagator:
         moved *= ex[None, :]
         return scipy.fft.ifft2(moved, workers=FFT_WORKERS, overwrite_x=True)[c:n - c, c:n - c]
 
+    def _planes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The lenslet phase and the transfer function on the ``n x n`` grid, as 2-D arrays
+        (one multiplication each instead of two); kept for the last grid size only (a
+        depth's twelve propagations share it; 46 MB each at 2401 samples)."""
+        if self._plane_key != n:
+            self._plane = None  # free the old pair first
+            _, lens, tf = self.axis(n)
+            self._plane = (np.multiply.outer(lens, lens), np.multiply.outer(tf, tf))
+            self._plane_key = n
+        return self._plane
+
     def _sensor_field(self, field: np.ndarray, n_lenslets: int) -> np.ndarray:
         """Lenslet phase and Fresnel propagation of a native-image-plane field (overwritten
         when it has the propagator's precision): the sensor's field, cropped of its padding
         to the ``n_lenslets`` window."""
         s = self.sampling
         n = field.shape[0]
-        x, lens, tf = self.axis(n)
+        lens, tf = self._planes(n)
         field = field.astype(self.dtype, copy=False)
-        field *= lens[:, None]
-        field *= lens[None, :]
+        field *= lens
         spec = scipy.fft.fft2(field, workers=FFT_WORKERS, overwrite_x=True)
-        spec *= tf[:, None]
-        spec *= tf[None, :]
+        spec *= tf
         out = scipy.fft.ifft2(spec, workers=FFT_WORKERS, overwrite_x=True)
         c = (n - n_lenslets * s.samples_per_lenslet) // 2
         return out[c : n - c, c : n - c]
@@ -809,15 +820,14 @@ class _Propagator:
 
     def _to_sensor_binned(self, field: np.ndarray, n_lenslets: int, factor: int) -> np.ndarray:
         """:meth:`_to_sensor` summed over ``factor x factor`` samples, in the propagator's
-        precision (float32 for a single-precision one): the squares and sums as strided
-        additions, a quarter of the time of the float64 intensity and a reshaped sum."""
+        precision (float32 for a single-precision one): the squares summed along the rows
+        in one pass and the rows by strided additions, a fifth of the time of the float64
+        intensity and a reshaped sum."""
         out = self._sensor_field(field, n_lenslets)
         real = np.float32 if self.dtype == np.complex64 else np.float64
-        sq = np.square(out.view(real))  # re, im interleaved along the rows
-        step = 2 * factor
-        cols = sq[:, 0::step].copy()
-        for k in range(1, step):
-            cols += sq[:, k::step]
+        v = out.view(real)  # re, im interleaved along the rows
+        v = v.reshape(v.shape[0], -1, 2 * factor)  # a pixel's column of samples per row
+        cols = np.einsum("ijk,ijk->ij", v, v)  # one pass: the sum of squares
         rows = cols[0::factor].copy()
         for k in range(1, factor):
             rows += cols[k::factor]
@@ -1309,9 +1319,9 @@ class PatternComputer:
         from .. import parallel
 
         workers = min(parallel.n_workers(), len(units)) if units else 1
-        if workers > 1:  # each grid takes about 80 bytes a sample while it is computed
+        if workers > 1:  # each grid takes about 96 bytes a sample while it is computed
             side = self._prop.window(2 * int(radii.max()) + 1)
-            workers = parallel.memory_cap(workers, 80.0 * side**2)
+            workers = parallel.memory_cap(workers, 96.0 * side**2)
         try:
             if workers > 1:  # one task per unit, the costliest (largest grid) first
                 local = threading.local()

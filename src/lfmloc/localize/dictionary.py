@@ -308,7 +308,10 @@ def source_stack(
 
         from .. import parallel
 
-        workers = min(parallel.n_workers(), len(todo))
+        # balls: one thread, each ring addition a BLAS saxpy that uses the cores itself (8 um
+        # balls of the paper's optics over -60..60 um, 2 cores: 14.5 s; 26 s with BLAS on one
+        # core; two threads of it contend, 21.5 s); points: a thread per run of depths
+        workers = 1 if radius_um > 0 else min(parallel.n_workers(), len(todo))
         try:
             if workers > 1:
                 reach = psf.footprint_radius_lenslets(
@@ -386,7 +389,10 @@ class _BallSweep:
     ``p - d`` and ``p + d``: about two pattern additions per lattice point of
     the largest disc (a point's weight ramps up over a few slices), where
     rendering every slice by itself costs one per point of every disc; 1.8-2.3
-    times faster for the 5 and 8 um balls of the paper's optics. The sums are
+    times faster for the 5 and 8 um balls of the paper's optics. The rings are
+    added on a :class:`_Canvas` per depth (one fused BLAS ``saxpy`` per
+    pattern over contiguous memory: 4-6 times faster than a strided multiply
+    and add). The sums are
     those of rendering each ball alone to float32 rounding (7e-7 relative L2
     at most on tests/test_build.py's balls). A ball is finished
     (normalised, rectification-blurred, handed on) as soon as the sweep is past
