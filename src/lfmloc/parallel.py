@@ -3,8 +3,11 @@
 A new instrument's first run computes wave-optics patterns at every depth;
 the depths are independent, so they are spread over threads. The work is
 numpy and scipy on arrays of a megabyte or more (FFTs, the radial field's
-spline, pattern sums), which release the GIL: on 2 cores two threads build
-the paper's models 1.6-1.8 times faster than one (``benchmarks/bench_build.py``).
+spline, pattern sums), which release the GIL: on 2 cores two threads compute
+the paper's point patterns 1.5 times faster than one (``benchmarks/bench_build.py``).
+The ball sweeps run on one thread: each of their pattern additions is a BLAS
+``saxpy`` that spreads over the cores itself, and they are bound by memory
+(two threads of them were slower than one).
 Threads rather than processes: nothing is copied or pickled, the caller's
 script needs no ``if __name__ == "__main__"`` guard, and the patterns stay
 in one process's memory. While threads run, each FFT uses its share of the

@@ -598,7 +598,8 @@ class _DebyeEngine:
         if r_max_um is not None:
             n_r = min(n_r, int(np.searchsorted(self.radii, r_max_um)) + 4)
         vec = self._weights * np.exp(1j * self._phase_coef * z_um)
-        return self.radii[:n_r], self._bessel[:n_r] @ vec
+        b = self._bessel[:n_r]  # real: two real products, not a complex copy of the matrix
+        return self.radii[:n_r], (b @ vec.real) + 1j * (b @ vec.imag)
 
 
 def debye_profile(

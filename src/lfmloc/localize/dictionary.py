@@ -451,9 +451,10 @@ class _BallSweep:
             self._weights[key] = (dict(zip(keys, w.tolist(), strict=True)), ext)
         return self._weights[key]
 
-    def ring(self, m: int, i: int, d: float, d_prev: float | None) -> list[tuple]:
-        """Entries (:func:`lfmloc.forward.psf.render_weights`) that take the slice
-        ``d_prev`` (a smaller disc; None: nothing) of depth ``m`` to the slice ``d``."""
+    def ring(self, m: int, i: int, d: float, d_prev: float | None) -> tuple[list[tuple], int]:
+        """The weights ``((a, b, k, l), w)`` (offset indices, lenslets) that take the slice
+        ``d_prev`` (a smaller disc; None: nothing) of depth ``m`` to the slice ``d``, and
+        their lateral reach in lenslets."""
         st = int(self.strides[m])
         key = (i, d, d_prev, st)
         if key not in self._rings:
@@ -461,8 +462,10 @@ class _BallSweep:
             if d_prev is not None:
                 for kk, v in self.weights(i, d_prev, st)[0].items():
                     grown[kk] = grown.get(kk, 0.0) - v
-            self._rings[key] = [(kk, v) for kk, v in grown.items() if v != 0.0]
-        return [(m, *kk, v) for kk, v in self._rings[key]]
+            entries = [(kk, v) for kk, v in grown.items() if v != 0.0]
+            ext = max((max(abs(kk[2]), abs(kk[3])) for kk, _ in entries), default=0)
+            self._rings[key] = (entries, ext)
+        return self._rings[key]
 
     def reach(self, b: int) -> int:
         """Lateral reach (lenslets) of ball ``b``'s window: its widest slice."""
@@ -583,21 +586,23 @@ class _Canvas:
             self._padded[key] = rows.ravel()
         return self._padded[key]
 
-    def add(self, entries: list[tuple]) -> None:
-        """Add ``w * pattern(m, a, b)`` at lenslet ``(k, l)`` for each entry
-        ``(m, a, b, k, l, w)`` (:func:`lfmloc.forward.psf.render_weights`'s), ``|k|, |l| <=
-        big - r``."""
-        q, w, lim = self.q, self.w, self.big - self.r
-        for m, a, b, k, l, v in entries:
-            if m != self.m or abs(k) > lim or abs(l) > lim:
-                raise ValueError("ring entry outside the canvas")  # internal invariant
-            src = self._pattern(a, b)
-            start = w + (k + lim) * q * w + l * q
-            dst = self.buf[start : start + src.size]
+    def add(self, ring: tuple[list[tuple], int]) -> None:
+        """Add ``w * pattern(m, a, b)`` at lenslet ``(k, l)`` for each ``((a, b, k, l), w)`` of
+        a :meth:`_BallSweep.ring` whose reach is at most ``big - r`` lenslets."""
+        entries, ext = ring
+        q, w, lim, buf = self.q, self.w, self.big - self.r, self.buf
+        if ext > lim:
+            raise ValueError("ring entry outside the canvas")  # internal invariant
+        padded, row = self._padded, (lim * q + 1) * w
+        for (a, b, k, l), v in entries:
+            src = padded.get((a, b))
+            if src is None:
+                src = self._pattern(a, b)
+            start = row + k * q * w + l * q  # w + (k + lim) q w + l q
             if _AXPY:
-                _blas.saxpy(src, dst, a=v)
+                _blas.saxpy(src, buf[start : start + src.size], a=v)
             else:  # pragma: no cover - a BLAS that copies y
-                dst += np.float32(v) * src
+                buf[start : start + src.size] += np.float32(v) * src
 
 
 def _trim(arr: np.ndarray, q: int, reach: int, rel: float = 5e-4) -> tuple[np.ndarray, int]:

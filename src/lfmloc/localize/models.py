@@ -177,15 +177,24 @@ def prepare(
     if dictionary is None and settings.kind == "point" and r_fit != 0:
         radii.append(0.0)  # point atoms beside a ball fit
     t = time.perf_counter()
-    if log is not None:
-        todo = max(dic_mod.missing_depths(optics, depths, r) for r in radii)
-        if todo:
-            log(
-                f"one-time build for this instrument: wave-optics models at {todo} of "
-                f"{len(depths)} depths ({depths[0]:g}..{depths[-1]:g} um), cached in "
-                f"{cache_dir()} for later runs"
-            )
-    stack = dic_mod.source_stack(optics, depths, r_fit, progress=progress)
+    missing = {r: dic_mod.missing_depths(optics, depths, r) for r in radii}
+    todo = max(missing.values())
+    if log is not None and todo:
+        log(
+            f"one-time build for this instrument: wave-optics models at {todo} of "
+            f"{len(depths)} depths ({depths[0]:g}..{depths[-1]:g} um), cached in "
+            f"{cache_dir()} for later runs"
+        )
+    points = None  # the point patterns every stack to build needs, computed (or loaded) once
+    balls = [r for r, n in missing.items() if n and r > 0]
+    if balls:
+        need = dic_mod.stack_depths(depths, max(balls), 1.0)
+        points = psf.PatternComputer(optics).stack(need, 5, level="pixel", progress=progress)
+
+    def source(r: float) -> psf.PatternStack:
+        return dic_mod.source_stack(optics, depths, r, points=points, progress=progress)
+
+    stack = source(r_fit)
     if dictionary is not None:
         dic = _checked_dictionary(dictionary, optics, settings)
     else:
@@ -196,13 +205,13 @@ def prepare(
         )  # fmt: skip
     small = None
     if settings.small_radius_um is not None:
-        small = dic_mod.source_stack(optics, depths, settings.small_radius_um, progress=progress)
+        small = source(settings.small_radius_um)
     built = {r_fit: stack} | ({} if small is None else {float(settings.small_radius_um): small})
     nodes = []
     for r in settings.radius_nodes_um:
         st = next((s for rr, s in built.items() if abs(rr - r) < 1e-9), None)
         if st is None:
-            st = dic_mod.source_stack(optics, depths, r, progress=progress)
+            st = source(r)
         nodes.append((float(r), st))
     return Models(
         optics, replace(settings), dic, stack, small, time.perf_counter() - t, tuple(nodes)
