@@ -408,7 +408,8 @@ class _BallSweep:
         self.points, self.n, self.step, self.radius = points, n_offsets, step_um, radius_um
         self.pairs = pairs
         # the discs are summed through the slices of all the balls being built, not only
-        # this sweep's: the same sums (to the bit) however the balls are split between threads
+        # this sweep's: the same sums (to the bit) however the balls are split into runs
+        # (source_stack now sweeps them in one run: two threads were slower than one)
         self.chain = np.asarray(chain_depths_um, dtype=float)
         self.q = points.samples_per_lenslet
         depths = points.depths_um
