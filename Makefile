@@ -2,18 +2,19 @@
 #   make demo   simulate a sample with the paper's optics and write raw/white/truth
 #   make test   run the test suite
 #   make experiments   regenerate docs/results.md (the paper's experiments, peers, CRLB)
+#   make docs   build the documentation site into docs/_build/html (warnings are errors)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO_OUT ?= demo_output
 
-.PHONY: install demo test test-all lint bench experiments experiments-quick clean
+.PHONY: install demo test test-all lint bench experiments experiments-quick docs clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(BIN)/python -m pip install --quiet -e ".[dev,docs]"
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -39,8 +40,14 @@ experiments: $(STAMP)
 experiments-quick: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python experiments/run_all.py --quick
 
+# the documentation site: the pages, the API, the command line and the gallery (run on
+# simulated data, seconds per example); any warning fails the build
+docs: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
+	@echo "docs/_build/html/index.html"
+
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_psf.py
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(DEMO_OUT) .pytest_cache .ruff_cache docs/_build docs/auto_examples
