@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import textwrap
 
 from docutils import nodes
 from docutils.statemachine import StringList
 from sphinx.util.docutils import SphinxDirective
+from sphinx.util.nodes import nested_parse_with_titles
 
 _NO_DEFAULT = (None, argparse.SUPPRESS, False)
 
@@ -66,7 +68,10 @@ def _rows(parser: argparse.ArgumentParser) -> list[tuple[str, str, str]]:
         if action.option_strings:
             name = ", ".join(action.option_strings)
             if action.nargs != 0:
-                metavar = action.metavar or action.dest.upper()
+                metavar = action.metavar
+                if metavar is None and action.choices is not None:
+                    metavar = "{" + ",".join(map(str, action.choices)) + "}"
+                metavar = metavar or action.dest.upper()
                 if isinstance(metavar, tuple):
                     metavar = " ".join(metavar)
                 name += f" {metavar}"
@@ -94,7 +99,8 @@ def render(parser: argparse.ArgumentParser) -> list[str]:
         usage = sub.format_usage().strip().removeprefix("usage: ")
         body += ["::", "", *("   " + u for u in usage.splitlines()), ""]
         if sub.description and sub.description.strip() != (short or "").strip():
-            body += [_escape(sub.description), ""]
+            # the commands' descriptions are their modules' docstrings: reST already
+            body += [*textwrap.dedent(sub.description).strip().splitlines(), ""]
         rows = _rows(sub)
         if rows:
             body += [".. list-table::", "   :header-rows: 1", "   :widths: 30 15 55", ""]
@@ -116,8 +122,9 @@ class CliReference(SphinxDirective):
     def run(self) -> list[nodes.Node]:
         module_name, func_name = self.arguments[0].split(":")
         parser = getattr(importlib.import_module(module_name), func_name)()
-        container = nodes.section() if False else nodes.container()
-        self.state.nested_parse(StringList(render(parser), "<lfmloc-cli>"), 0, container)
+        container = nodes.section()
+        container.document = self.state.document
+        nested_parse_with_titles(self.state, StringList(render(parser), "<lfmloc-cli>"), container)
         return container.children
 
 
