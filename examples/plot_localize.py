@@ -21,14 +21,16 @@ from lfmloc.localize.evaluate import evaluate
 shape = (256, 256)
 scope = Microscope.preset("song2020").replace(sensor_shape_px=shape)
 true_grid = LensletGrid.from_optics(scope, rotation_deg=1.5, offset_px=(0.2, -0.3))
-scene = Scene(x_um=[-14.0, 10.0, 3.0], y_um=[-9.0, 12.0, -20.0], z_um=[-6.0, 2.0, 7.0],
+scene = Scene(x_um=[-14.0, 10.0, 3.0], y_um=[-9.0, 12.0, -20.0], z_um=[-5.0, 1.0, 6.0],
               radius_um=[5.0, 5.0, 5.0], brightness=[5e4, 4e4, 6e4])
 camera = Camera()
 raw = simulate(scope, scene, 2, grid=true_grid, camera=camera).raw
 white = white_image(scope, true_grid, 2, sensor_shape_px=shape, camera=camera)
 
 grid, _ = calibrate_grid(white, scope)
-settings = lz.Settings(depth_min_um=-10.0, depth_max_um=10.0, radius_range_rel=None)
+# a narrow depth range and one ball radius (r* = 5 um, not fitted) keep the one-time build short
+settings = lz.Settings(depth_min_um=-8.0, depth_max_um=8.0, radius_range_rel=None,
+                       small_radius_um=None)
 models = lz.prepare(scope, settings)
 cells = lz.localize(raw, models, grid, camera)
 
@@ -45,7 +47,7 @@ print(evaluate(cells.positions, truth).table())
 fig, ax = plt.subplots(figsize=(4.5, 4))
 ax.scatter(truth[:, 0], truth[:, 1], s=160, facecolors="none", edgecolors="k", label="truth")
 sc = ax.scatter(cells.positions[:, 0], cells.positions[:, 1], c=cells.positions[:, 2],
-                cmap="turbo", vmin=-10, vmax=10, label="lfmloc")
+                cmap="turbo", vmin=-8, vmax=8, label="lfmloc")
 fig.colorbar(sc, ax=ax, label="z (um)")
 ax.set_xlabel("x (um)")
 ax.set_ylabel("y (um)")
