@@ -30,14 +30,35 @@ def test_a_page_of_another_size_fails_alone(tmp_path, rng):
     assert isinstance(blocks[0][1][2], InputError) and blocks[1][1][0].shape == (24, 32)
 
 
-def test_ome_tiff_planes_are_frames(tmp_path, rng):
+def test_ome_tiff_planes_along_one_axis_are_frames(tmp_path, rng):
     p = tmp_path / "r.ome.tif"
-    data = rng.integers(0, 999, (3, 2, 16, 20)).astype(np.uint16)  # T, Z, Y, X
+    data = rng.integers(0, 999, (3, 1, 16, 20)).astype(np.uint16)  # T, Z (one plane), Y, X
     tifffile.imwrite(p, data, ome=True, metadata={"axes": "TZYX", "PhysicalSizeX": 6.5})
     src = lio.FrameSource(p)
-    assert len(src) == 6 and src.info.shape == (16, 20)
+    assert len(src) == 3 and src.info.shape == (16, 20)
     assert src.info.pixel_size_um == pytest.approx(6.5)
-    assert np.array_equal(src[3], data[1, 1]) and np.array_equal(src[5], data[2, 1])
+    assert np.array_equal(src[2], data[2, 0]) and np.array_equal(src[0], data[0, 0])
+
+
+def test_a_tiff_with_two_axes_of_planes_or_channels_is_refused_naming_them(tmp_path, rng):
+    tzyx = rng.integers(0, 999, (3, 2, 16, 20)).astype(np.uint16)
+    ome = tmp_path / "tz.ome.tif"
+    tifffile.imwrite(ome, tzyx, ome=True, metadata={"axes": "TZYX"})
+    hyper = tmp_path / "tz_imagej.tif"  # an ImageJ hyperstack: one page per plane
+    tifffile.imwrite(hyper, tzyx, imagej=True, metadata={"axes": "TZYX"})
+    bare = tmp_path / "tz_bare.tif"  # no axis labels
+    tifffile.imwrite(bare, tzyx)
+    for p in (ome, hyper, bare):
+        with pytest.raises(InputError, match=r"3 .* x 2 .* planes.*one camera image per frame"):
+            lio.FrameSource(p)
+        with pytest.raises(InputError, match="T, Y, X stack"):
+            lio.image_info(p)
+    with pytest.raises(InputError, match=r"axes TZYX"):
+        lio.FrameSource(ome)
+    channels = tmp_path / "c.ome.tif"
+    tifffile.imwrite(channels, tzyx[0], ome=True, metadata={"axes": "CYX"})
+    with pytest.raises(InputError, match=r"2 channel \(C\) planes.*light-field channel alone"):
+        lio.FrameSource(channels)
 
 
 def test_a_folder_of_frames_in_natural_order(tmp_path, rng):
@@ -180,3 +201,37 @@ def test_a_corrupt_zarr_chunk_fails_its_frame_alone_and_a_missing_one_is_blank(t
         assert not np.any(block[3])  # a missing chunk is the fill value (0), as Zarr defines
     with pytest.raises(InputError, match="all zero"):
         check_frame(block[3], Camera())
+
+
+@pytest.mark.parametrize("sharded", [False, True])
+def test_a_zarr_frame_missing_part_of_its_chunks_fails_alone(tmp_path, sharded):
+    """A frame spanning 2 x 2 chunks (y, x), frames 2 and 3 in one chunk row along t: one
+    missing chunk makes both frames it covers fail (they would read as part fill value);
+    the frames around them read whole, and a frame missing every chunk stays blank."""
+    zarr = pytest.importorskip("zarr")
+    data = (np.arange(6, dtype=np.uint16)[:, None, None] + 1) * np.ones((8, 10), np.uint16)
+    path = tmp_path / "r.ome.zarr"
+    group = zarr.open_group(str(path), mode="w", zarr_format=3)
+    arr = group.create_array("0", shape=data.shape, chunks=(2, 4, 5), dtype=data.dtype,
+                             shards=(2, 8, 10) if sharded else None)  # fmt: skip
+    arr[...] = data
+    group.attrs["ome"] = {"version": "0.5", "multiscales": [{
+        "axes": [{"name": a, "type": "time" if a == "t" else "space"} for a in "tyx"],
+        "datasets": [{"path": "0"}]}]}  # fmt: skip
+    if sharded:  # the same part left out inside the shard: write it as all fill value
+        arr[2:4, 4:8, 0:5] = 0
+        assert (path / "0/c/1/0/0").is_file()
+        arr[4:6] = 0  # frames 4, 5 with no chunk at all: the shard is not written
+    else:
+        (path / "0/c/1/1/0").unlink()
+        for key in ("0/0", "0/1", "1/0", "1/1"):
+            (path / "0/c/2" / key).unlink()
+    with lio.FrameSource(path) as src:
+        assert np.array_equal(src[1], data[1]) and np.array_equal(src[0], data[0])
+        for i in (2, 3):
+            with pytest.raises(InputError, match=rf"frame {i} lacks 1 of the 4 Zarr chunks"):
+                src[i]
+        _, block = next(src.chunks(6))
+    assert [isinstance(b, InputError) for b in block] == [False, False, True, True, False, False]
+    assert not np.any(block[4]) and not np.any(block[5])  # no chunk at all: uniform, blank
+    assert lio.incomplete_frames(path, *lio.open_ome_zarr(path), 0, 6) == {2: (1, 4), 3: (1, 4)}

@@ -227,7 +227,7 @@ def _connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
                                    dashboard_address=None, silence_logs=logging.ERROR)  # fmt: skip
         except Exception as exc:
             raise LfmlocError(f"--dask local:{value}: could not start the local dask workers "
-                              f"({lio._short(exc)})") from None  # fmt: skip
+                              f"({lio.short_error(exc)})") from None  # fmt: skip
         stack.callback(cluster.close)
         client = Client(cluster)
     else:
@@ -236,7 +236,7 @@ def _connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
         except Exception as exc:  # distributed raises OSError, TimeoutError, ValueError ...
             raise LfmlocError(
                 f"--dask {value}: no dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
-                f"({lio._short(exc)}); start one (dask scheduler, or a dask-jobqueue cluster) "
+                f"({lio.short_error(exc)}); start one (dask scheduler, or a dask-jobqueue cluster) "
                 "and give its address"
             ) from None
     stack.callback(client.close)
@@ -297,9 +297,9 @@ def _dask_results(client, path: str, spans, demixer, camera, solver: str, log):
             if type(exc).__name__ != "KilledWorker":
                 raise
             raise LfmlocError(
-                f"a dask worker died demixing frames {s}..{e - 1} ({lio._short(exc)}); the rows "
-                "written are kept: give the workers more memory (or fewer --chunk-frames) and "
-                "run the same command with --resume"
+                f"a dask worker died demixing frames {s}..{e - 1} ({lio.short_error(exc)}); "
+                "the rows written are kept: give the workers more memory (or fewer "
+                "--chunk-frames) and run the same command with --resume"
             ) from None
         fut.release()
         top_up()

@@ -47,7 +47,7 @@ import numpy as np
 
 from .. import __version__
 from ..errors import InputError
-from ..io import _default_mode, check_writable, json_safe
+from ..io import check_writable, default_file_mode, json_safe
 
 __all__ = ["write_nwb", "check_nwb_output", "VOXEL_UM"]
 
@@ -316,7 +316,7 @@ def write_nwb(
     try:
         with pynwb.NWBHDF5IO(tmp, mode="w") as io:
             io.write(nwb)
-        os.chmod(tmp, _default_mode())
+        os.chmod(tmp, default_file_mode())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

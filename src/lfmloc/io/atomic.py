@@ -1,0 +1,109 @@
+"""Writing files atomically, and refusing outputs that cannot be written before work starts.
+
+A reader, or an interrupted run, sees the old file or the whole new one, never a part: every
+writer of :mod:`lfmloc.io` (and the pattern cache, :mod:`lfmloc.cache`) writes a temporary
+file beside its target and moves it into place.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from ..errors import InputError
+
+__all__ = [
+    "TEMP_PREFIX", "check_writable", "check_outputs", "default_file_mode", "write_atomically",
+    "write_bytes",
+]  # fmt: skip
+
+#: The name of every temporary file :func:`write_atomically` writes begins with this (a
+#: hidden file): readers of a folder, and the cache's eviction, pass over it.
+TEMP_PREFIX = ".lfmloc-tmp-"
+
+
+def check_writable(path: str | Path, overwrite: bool) -> Path:
+    """Refuse an output that cannot be written, before any work is done.
+
+    An existing file is refused unless ``overwrite``; a directory, a path
+    under a file, or a folder without write permission always are. Nothing
+    is created.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path} is a directory; give a file name for this output")
+    if path.exists() and not overwrite:
+        raise InputError(f"{path} exists; choose another output or pass --force to overwrite it")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InputError(f"cannot write {path}: {parent} is a file, not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise InputError(f"cannot write {path}: no write permission in {parent}")
+    return path
+
+
+def check_outputs(paths: Iterable[str | Path], overwrite: bool) -> list[Path]:
+    """:func:`check_writable` for every output of a command, and no name given twice."""
+    out = [check_writable(p, overwrite) for p in paths]
+    seen: set[Path] = set()
+    for p in out:
+        r = p.resolve()
+        if r in seen:
+            raise InputError(f"{p} is named for two outputs; give each output its own name")
+        seen.add(r)
+    return out
+
+
+def default_file_mode() -> int:
+    """The permission bits a new file gets under the process' umask (``0o666 & ~umask``):
+    what a file moved into place from a private temporary file is given."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
+def write_atomically(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> None:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then move it into place with
+    the usual permissions (:func:`default_file_mode`).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to write; its folder is created if needed.
+    write : callable
+        Writes the whole file to the path (str) it is given.
+    suffix : str
+        The temporary file's suffix (``".npz"`` for :func:`numpy.savez`, which adds it
+        otherwise; ``".tif.tmp"`` for a TIFF).
+
+    Raises
+    ------
+    OSError
+        When the folder cannot be created or the file written; the temporary file is
+        removed.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=TEMP_PREFIX, suffix=suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, default_file_mode())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically: a reader (or an interrupted run) sees the old
+    file or the whole new one, never a part. Refused (:func:`check_writable`) before
+    anything is written."""
+    path = check_writable(path, overwrite)
+    payload = bytes(data)
+    write_atomically(path, lambda tmp: Path(tmp).write_bytes(payload))
+    return path
