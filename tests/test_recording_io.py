@@ -55,9 +55,9 @@ def test_a_tiff_with_two_axes_of_planes_or_channels_is_refused_naming_them(tmp_p
             lio.image_info(p)
     with pytest.raises(InputError, match=r"axes TZYX"):
         lio.FrameSource(ome)
-    channels = tmp_path / "c.ome.tif"
-    tifffile.imwrite(channels, tzyx[0], ome=True, metadata={"axes": "CYX"})
-    with pytest.raises(InputError, match=r"2 channel \(C\) planes.*light-field channel alone"):
+    channels = tmp_path / "tc.ome.tif"
+    tifffile.imwrite(channels, tzyx, ome=True, metadata={"axes": "TCYX"})
+    with pytest.raises(InputError, match=r"3 time \(T\) x 2 channel \(C\) planes.*channel alone"):
         lio.FrameSource(channels)
 
 

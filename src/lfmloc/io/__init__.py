@@ -86,4 +86,4 @@ __all__ = [
     "read_table_blocks", "TableWriter",
     # jsonio
     "json_safe", "dumps", "write_json", "read_json",
-]  # fmt: skip
+]

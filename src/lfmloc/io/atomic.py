@@ -17,7 +17,7 @@ from ..errors import InputError
 __all__ = [
     "TEMP_PREFIX", "check_writable", "check_outputs", "default_file_mode", "write_atomically",
     "write_bytes",
-]  # fmt: skip
+]
 
 #: The name of every temporary file :func:`write_atomically` writes begins with this (a
 #: hidden file): readers of a folder, and the cache's eviction, pass over it.

@@ -18,7 +18,7 @@ from ..optics import MAX_SENSOR_PX
 __all__ = [
     "MAX_FRAME_PX", "ImageInfo", "short_error", "check_frame_size", "check_frame_array",
     "checked_frame",
-]  # fmt: skip
+]
 
 #: The largest frame lfmloc reads (pixels; :data:`lfmloc.optics.MAX_SENSOR_PX`). A file
 #: claiming more is refused before any pixel memory is allocated.

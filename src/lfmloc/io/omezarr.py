@@ -20,7 +20,7 @@ from .checks import ImageInfo, check_frame_size, short_error
 __all__ = [
     "ZARR_SUFFIX", "ZARR_BLOCK_BYTES", "ZarrLayout", "is_zarr", "open_ome_zarr", "zarr_info",
     "read_zarr_frames", "incomplete_frames",
-]  # fmt: skip
+]
 
 #: A folder read as OME-Zarr: its name ends with this (``.ome.zarr`` does too), or it holds
 #: Zarr metadata (``zarr.json`` for Zarr v3, ``.zattrs``/``.zgroup`` for v2).
@@ -313,8 +313,9 @@ def incomplete_frames(
     def counts(frame: int) -> tuple[int, int]:  # (chunks stored, chunks spanned) of a frame
         t = 0 if ax is None else frame
         stored = total = 0
-        shard_ranges = [range(-(-layout.shape[i] // outer[i])) if i in yx else range(1)
-                        for i in range(nd)]  # fmt: skip
+        shard_ranges = [
+            range(-(-layout.shape[i] // outer[i])) if i in yx else range(1) for i in range(nd)
+        ]
         if ax is not None:
             shard_ranges[ax] = range(t // outer[ax], t // outer[ax] + 1)
         for sc in product(*shard_ranges):

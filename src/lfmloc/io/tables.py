@@ -19,7 +19,7 @@ from .atomic import check_writable, write_atomically
 __all__ = [
     "RESUME_BLOCK_ROWS", "write_table", "format_row", "as_written", "read_table",
     "read_table_blocks", "TableWriter",
-]  # fmt: skip
+]
 
 #: Rows :meth:`TableWriter.resume` hands its ``sink`` at a time.
 RESUME_BLOCK_ROWS = 1024

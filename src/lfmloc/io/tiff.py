@@ -24,7 +24,7 @@ from .checks import ImageInfo, check_frame_size, short_error
 __all__ = [
     "TIFF_SUFFIXES", "TiffLayout", "open_tiff", "tiff_layout", "tiff_info", "write_tiff",
     "write_stack",
-]  # fmt: skip
+]
 
 #: File names a folder of single-frame TIFFs is read from (case-insensitive suffixes).
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -35,7 +35,7 @@ _AXIS_NAMES = {
     "T": "time", "Z": "z", "C": "channel", "S": "sample", "Q": "unlabelled", "I": "unlabelled",
     "R": "tile", "A": "angle", "P": "phase", "H": "lifetime", "E": "lambda", "L": "exposure",
     "V": "view", "M": "mosaic",
-}  # fmt: skip
+}
 
 
 class TiffLayout(NamedTuple):
@@ -83,23 +83,20 @@ def open_tiff(path: Path) -> tifffile.TiffFile:
 
 
 def _refuse_plane_axes(path: Path, axes: str, shape: tuple[int, ...]) -> None:
-    """Refuse a series with a channel axis of more than one entry, or with more than one
-    axis of planes (entries > 1) before y, x: which of them are the camera frames is not
-    for lfmloc to guess."""
+    """Refuse a series with more than one axis of planes (entries > 1) before y, x (T x Z,
+    T x C, ...): which planes are the camera frames is not for lfmloc to guess."""
     lead = [(a, int(n)) for a, n in zip(axes[:-2], shape[:-2], strict=True) if int(n) > 1]
-    channels = [(a, n) for a, n in lead if a in "CS"]
-    if len(lead) < 2 and not channels:
+    if len(lead) < 2:
         return
     found = " x ".join(f"{n} {_AXIS_NAMES.get(a, a)} ({a})" for a, n in lead)
-    if channels and len(lead) == 1:
-        raise InputError(
-            f"{path} holds {found} planes; lfmloc reads one camera channel: save the "
-            "light-field channel alone as a stack of frames (axes T, Y, X)"
-        )
+    fix = (
+        "save the light-field channel alone as a T, Y, X stack"
+        if any(a in "CS" for a, _ in lead)
+        else "save the raw light-field frames as a T, Y, X stack (one z plane)"
+    )
     raise InputError(
         f"{path} holds {found} planes of {shape[-2]} x {shape[-1]} px (axes {axes}); lfmloc "
-        "reads one camera image per frame along one axis: save the raw light-field frames "
-        "as a T, Y, X stack (one z plane, one channel)"
+        f"reads one camera image per frame along one axis: {fix}"
     )
 
 
@@ -177,6 +174,8 @@ def write_tiff(
         md["unit"] = "um"
     if data.dtype not in (np.uint8, np.uint16, np.float32):
         data = data.astype(np.float32)
+    if data.ndim in (2, 3):  # a stack's planes are frames (tifffile would label them C)
+        md["axes"] = "TYX"[-data.ndim :]
     if description:
         md["lfmloc"] = json.dumps(description)
     _write_tiff_atomically(
