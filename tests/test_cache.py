@@ -132,11 +132,13 @@ def test_a_cache_folder_that_is_a_file_or_lies_under_one_is_refused(
     assert f.read_text() == ""
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root writes any folder")
 def test_a_cache_folder_that_cannot_be_written_is_refused(tmp_path, monkeypatch):
     d = tmp_path / "ro"
     d.mkdir()
     d.chmod(0o555)
+    if os.geteuid() == 0:  # root may write any folder: answer as the kernel does for a user
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda p, m: real(p, m) and Path(p) != d)
     try:
         for where in (d, d / "lfmloc"):
             monkeypatch.setenv("LFMLOC_CACHE_DIR", str(where))

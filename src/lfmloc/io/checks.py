@@ -27,7 +27,21 @@ MAX_FRAME_PX = MAX_SENSOR_PX
 
 @dataclass(frozen=True)
 class ImageInfo:
-    """What a file holds: number of frames, frame shape, dtype, pixel size (um) if recorded."""
+    """What a recording holds, read from its header or metadata (no pixels).
+
+    Attributes
+    ----------
+    path : Path
+        The file (or folder) described.
+    n_frames : int
+        Camera frames.
+    shape : tuple of int
+        A frame's (rows, columns), pixels.
+    dtype : numpy.dtype
+        The pixels' type as stored (frames are read as float64).
+    pixel_size_um : float or None
+        The camera pixel size (um) the file records, None when it records none.
+    """
 
     path: Path
     n_frames: int
