@@ -11,6 +11,8 @@ from lfmloc.decode.effective import (
     MIN_TOLERANCE,
     EffectiveOptics,
     effective_optics,
+    flatten_transmission,
+    pupil_transmission,
 )
 from lfmloc.decode.grid import LensletGrid
 from lfmloc.errors import InputError
@@ -133,3 +135,36 @@ def test_bad_input_is_refused_in_one_line(nominal, grid):
         assert "\n" not in str(err.value)
     with pytest.raises(InputError, match="cannot pin 'magnification'"):
         effective_optics(white, grid, nominal, pin=["magnification"])
+
+
+def _offsets_from_nodes(grid, shape):
+    rr, cc = np.meshgrid(np.arange(shape[0], dtype=float), np.arange(shape[1], dtype=float),
+                         indexing="ij")
+    k, l = grid.sensor_to_lenslet(rr, cc)
+    nr, nc = grid.lenslet_to_sensor(np.round(k), np.round(l))
+    return rr - nr, cc - nc
+
+
+def test_pupil_transmission_recovers_a_tilted_pupil_and_flattens_it(nominal, grid):
+    """The model's own white image has a flat transmission (1 within 2 % over the support);
+    a white image whose pupil passes light along a tilt (0.7 to 1.3 across the disc) gives
+    that tilt back, and dividing the tilted white by it restores the model's micro-images."""
+    model = sim.white_image(nominal, grid, vignetting=0.0).astype(float)
+    flat = pupil_transmission(model + 100.0, grid, nominal, offset_adu=100.0)
+    assert np.abs(flat.ratio[flat.support] - 1.0).max() < 0.02
+    assert flat.n_lenslets >= 100
+    dr, dc = _offsets_from_nodes(grid, model.shape)
+    half = nominal.micro_image_fill * nominal.pixels_per_lenslet / 2
+    tilt = 1.0 + 0.3 * np.clip(dc / half, -1, 1)  # brighter towards +col
+    tilted = model * tilt + 100.0
+    t = pupil_transmission(tilted, grid, nominal, offset_adu=100.0)
+    want = t.at(np.zeros(5), np.linspace(-0.6, 0.6, 5) * half)
+    assert want == pytest.approx(1.0 + 0.3 * np.linspace(-0.6, 0.6, 5), abs=0.03)
+    assert t.at(np.linspace(-0.6, 0.6, 5) * half, np.zeros(5)) == pytest.approx(1.0, abs=0.03)
+    back = flatten_transmission(tilted, grid, t, 100.0) - 100.0
+    inside = model > 0.5 * model.max()
+    assert np.abs(back[inside] / model[inside] - 1.0).max() < 0.05
+    assert np.abs(tilted[inside] - 100.0 - model[inside]).max() / model.max() > 0.2
+    json.dumps(t.to_dict())
+    with pytest.raises(InputError, match="2-D"):
+        flatten_transmission(tilted[None], grid, t, 100.0)

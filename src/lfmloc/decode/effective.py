@@ -16,6 +16,13 @@ it, while the lenslets' distance to the sensor is an adjustment, so the lenslet
 focal length is the one changed, unless the caller pins it; then the NA is
 changed instead. With both pinned nothing changes and the record says that
 the micro-images disagree with the optics.
+
+:func:`pupil_transmission` goes one step further: the ratio of the white
+image to the white image the (effective) model predicts, per position inside
+the micro-image and averaged over the lenslets, is the instrument's pupil
+transmission as the model lacks it (a domed or tilted pupil, a softer disc
+edge); :func:`flatten_transmission` divides a raw frame by it, so that the
+frame's micro-images look like the model's.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 from scipy.optimize import brentq
 
 from ..errors import InputError, OpticsError
@@ -36,6 +44,9 @@ __all__ = [
     "ADJUSTABLE",
     "EffectiveOptics",
     "effective_optics",
+    "PupilTransmission",
+    "pupil_transmission",
+    "flatten_transmission",
 ]
 
 #: The optics parameters :func:`effective_optics` may change, in the order it prefers them:
@@ -364,3 +375,168 @@ def effective_optics(
         n_tiles=int(fills.size),
         pinned=pins,
     )
+
+
+#: Where the model's white micro-image is below this fraction of its peak, the transmission
+#: is not measured (ratios of two small numbers) and is set to 1.
+TRANSMISSION_SUPPORT = 0.2
+
+
+@dataclass(frozen=True)
+class PupilTransmission:
+    """The white image over the model's white image, per position inside a micro-image
+    (:func:`pupil_transmission`).
+
+    Attributes
+    ----------
+    ratio : ndarray, shape (S, S)
+        Measured over modelled micro-image (both offset-free, each scaled to unit mean over
+        the support), sampled every ``step_px`` from ``-half_px`` to ``+half_px`` around the
+        lenslet's node (row, col); 1 outside ``support``.
+    support : ndarray of bool, shape (S, S)
+        Where the model's micro-image exceeds :data:`TRANSMISSION_SUPPORT` of its peak.
+    step_px : float
+        Sample spacing (sensor px).
+    half_px : float
+        Half-width of the sampled square (sensor px).
+    n_lenslets : int
+        Lenslets averaged.
+    """
+
+    ratio: np.ndarray
+    support: np.ndarray
+    step_px: float
+    half_px: float
+    n_lenslets: int
+
+    def at(self, drow_px: np.ndarray, dcol_px: np.ndarray) -> np.ndarray:
+        """The transmission at offsets (px) from a lenslet's node, linearly interpolated;
+        1 outside the sampled square."""
+        i = (np.asarray(drow_px, float) + self.half_px) / self.step_px
+        j = (np.asarray(dcol_px, float) + self.half_px) / self.step_px
+        return ndimage.map_coordinates(self.ratio, [i, j], order=1, mode="constant", cval=1.0)
+
+    def to_dict(self) -> dict:
+        """JSON-safe numbers of the map (its range over the support)."""
+        r = self.ratio[self.support]
+        return {
+            "n_lenslets": int(self.n_lenslets),
+            "step_px": float(self.step_px),
+            "ratio_min": round(float(r.min()), 4),
+            "ratio_max": round(float(r.max()), 4),
+            "ratio_rms_deviation": round(float(np.sqrt(np.mean((r - 1.0) ** 2))), 4),
+        }
+
+
+def _mean_micro_image(
+    img: np.ndarray, grid: LensletGrid, offsets: np.ndarray, max_lenslets: int
+) -> tuple[np.ndarray, int]:
+    """The mean of ``img`` over whole lenslets at ``offsets`` (px, one axis) around each node."""
+    h = float(np.abs(offsets).max()) + 1.0
+    oy, ox = np.meshgrid(offsets, offsets, indexing="ij")
+    kr, lr = grid.lenslet_range(img.shape, whole=True)
+    kk, ll = np.meshgrid(np.array(kr), np.array(lr), indexing="ij")
+    rc, cc = grid.lenslet_to_sensor(kk, ll)
+    rows, cols = img.shape
+    ok = (rc - h > 0) & (rc + h < rows - 1) & (cc - h > 0) & (cc + h < cols - 1)
+    rc, cc = rc[ok], cc[ok]
+    if rc.size < 9:
+        raise InputError("fewer than 9 whole micro-images on this grid; check the grid")
+    if rc.size > max_lenslets:
+        pick = np.linspace(0, rc.size - 1, max_lenslets).round().astype(int)
+        rc, cc = rc[pick], cc[pick]
+    total = np.zeros(oy.shape)
+    for a in range(0, rc.size, 100):  # in chunks: memory
+        rr = rc[a : a + 100, None, None] + oy[None]
+        cs = cc[a : a + 100, None, None] + ox[None]
+        vals = ndimage.map_coordinates(img, [rr.ravel(), cs.ravel()], order=1)
+        total += vals.reshape(rr.shape).sum(axis=0)
+    return total / rc.size, int(rc.size)
+
+
+def pupil_transmission(
+    white: np.ndarray,
+    grid: LensletGrid,
+    optics: Microscope,
+    *,
+    offset_adu: float | None = None,
+    sub: int = 2,
+    max_lenslets: int = 1000,
+) -> PupilTransmission:
+    """The instrument's pupil transmission relative to the model: measured over modelled white.
+
+    Parameters
+    ----------
+    white : ndarray, shape (rows, cols)
+        The white image (camera counts), of ``optics.sensor_shape_px``.
+    grid : LensletGrid
+        Its lenslet grid.
+    optics : Microscope
+        The optics of the model (the effective ones: :func:`effective_optics`).
+    offset_adu : float, optional
+        The camera offset (ADU); default: the white image's darkest 1 %.
+    sub : int
+        Samples per pixel of the map.
+    max_lenslets : int
+        At most this many lenslets, spread over the field, are averaged.
+
+    Returns
+    -------
+    PupilTransmission
+        The ratio map; > 1 where the instrument passes more light than the model.
+    """
+    from ..forward.simulate import white_image
+
+    img = _check_white(white, grid, optics)
+    if isinstance(sub, bool) or not isinstance(sub, int) or sub < 1:
+        raise InputError(f"sub = {sub!r} must be a positive integer")
+    off = float(np.percentile(img, 1)) if offset_adu is None else float(offset_adu)
+    model = white_image(optics, grid, vignetting=0.0, camera=None).astype(np.float64)
+    pitch = float(np.mean(grid.pitch_px))
+    half = math.ceil(pitch / 2.0)
+    offsets = np.arange(-half * sub, half * sub + 1) / sub
+    meas, n = _mean_micro_image(img - off, grid, offsets, max_lenslets)
+    mod, _ = _mean_micro_image(model, grid, offsets, max_lenslets)
+    support = mod > TRANSMISSION_SUPPORT * mod.max()
+    if not meas[support].mean() > 0:
+        raise InputError("the white image has no light in the model's micro-images; check the grid")
+    ratio = np.ones_like(meas)
+    ratio[support] = (meas[support] / meas[support].mean()) / (mod[support] / mod[support].mean())
+    ratio = np.clip(ratio, 0.05, 20.0)
+    return PupilTransmission(ratio, support, 1.0 / sub, float(half), n)
+
+
+def flatten_transmission(
+    frame: np.ndarray,
+    grid: LensletGrid,
+    transmission: PupilTransmission,
+    offset_adu: float,
+) -> np.ndarray:
+    """A raw frame divided by the pupil transmission behind every lenslet.
+
+    Parameters
+    ----------
+    frame : ndarray, shape (rows, cols)
+        Camera counts.
+    grid : LensletGrid
+        The frame's lenslet grid (the white image's).
+    transmission : PupilTransmission
+        From :func:`pupil_transmission`.
+    offset_adu : float
+        The camera offset (ADU): ``offset + (frame - offset) / T`` is returned.
+
+    Returns
+    -------
+    ndarray, shape (rows, cols), float32
+        The flattened frame, in counts.
+    """
+    img = np.asarray(frame)
+    if img.ndim != 2 or not np.all(np.isfinite(img)):
+        raise InputError("the frame to flatten must be a finite 2-D image")
+    rows, cols = img.shape
+    rr, cc = np.meshgrid(np.arange(rows, dtype=float), np.arange(cols, dtype=float), indexing="ij")
+    k, l = grid.sensor_to_lenslet(rr, cc)
+    nr, nc = grid.lenslet_to_sensor(np.round(k), np.round(l))
+    t = transmission.at(rr - nr, cc - nc)
+    out = offset_adu + (img.astype(np.float64) - offset_adu) / t
+    return out.astype(np.float32)
