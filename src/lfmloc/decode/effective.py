@@ -174,7 +174,7 @@ def _fmt(name: str, value: float) -> str:
 
 def _check_pins(pin: Collection[str] | None, optics: Microscope) -> tuple[str, ...]:
     if pin is None:
-        pin = getattr(optics, "pinned", ())  # a Microscope field once optics files carry one
+        pin = getattr(optics, "pinned", ())  # the optics' own pins, where Microscope has the field
     if isinstance(pin, str):
         pin = (pin,)
     pins = tuple(pin)
