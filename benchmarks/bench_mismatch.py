@@ -43,6 +43,8 @@ from lfmloc import localize as lz  # noqa: E402
 from lfmloc.cache import cache_dir, entry_key, source_digest  # noqa: E402
 from lfmloc.decode.grid import LensletGrid  # noqa: E402
 from lfmloc.errors import InputError  # noqa: E402
+from lfmloc.forward.balls import BALL_MODULES  # noqa: E402
+from lfmloc.forward.build import PATTERN_MODULES  # noqa: E402
 from lfmloc.forward.simulate import Scene, random_scene, simulate  # noqa: E402
 from lfmloc.localize.evaluate import match  # noqa: E402
 
@@ -103,7 +105,8 @@ def _frame(c: Condition, seed: int):
     nominal = Microscope.preset().replace(sensor_shape_px=(SIDE, SIDE))
     grid = LensletGrid.from_optics(nominal, rotation_deg=-1.32, offset_px=(0.31, -0.17))
     key = entry_key({
-        "code": source_digest("forward/psf.py", "forward/simulate.py", "camera.py", "optics.py"),
+        "code": source_digest(*PATTERN_MODULES, *BALL_MODULES, "forward/simulate.py", "camera.py",
+                              "optics.py"),
         "condition": [c.name, repr(c.optics), c.radius_um, list(c.axes), repr(c.camera)],
         "seed": seed, "side": SIDE, "n": N_CELLS, "depths": list(DEPTHS),
     })  # fmt: skip

@@ -31,9 +31,8 @@ sys.path[:0] = [str(Path(__file__).parent), str(Path(__file__).parents[1] / "ref
 from _util import measure, print_table  # noqa: E402
 from pyolaf_setup import pyolaf_point_pattern  # noqa: E402
 
-from lfmloc import Microscope  # noqa: E402
+from lfmloc import Microscope, forward  # noqa: E402
 from lfmloc.decode.grid import LensletGrid  # noqa: E402
-from lfmloc.forward import psf  # noqa: E402
 from lfmloc.forward import simulate as sim  # noqa: E402
 
 
@@ -58,7 +57,7 @@ def main() -> None:
 
     # 1. our stack
     t, peak, stack = measure(
-        lambda: psf.pattern_stack(scope, depths, 5, cache=False), repeats=args.repeats
+        lambda: forward.pattern_stack(scope, depths, 5, cache=False), repeats=args.repeats
     )
     rows.append(
         [f"lfmloc stack, {len(depths)} depths x 5x5 offsets", f"{t:.1f}", f"{peak:.0f}", "", ""]
@@ -72,7 +71,7 @@ def main() -> None:
         except ImportError:
             print("pyolaf is not installed (pip install pyolaf==0.2.1); skipping it")
         else:
-            offsets = psf.lattice_offsets_um(scope, 5)
+            offsets = forward.lattice_offsets_um(scope, 5)
             for spacing in (19, 57):
                 # pyolaf's quarter symmetry: whole-pixel shifts for |offset| in 0, 1, 2 um
                 px_um = scope.lenslet_pitch_specimen_um / spacing
@@ -84,10 +83,10 @@ def main() -> None:
                     theirs = pyolaf_point_pattern(scope, z, spacing, 7, shifts_px=shifts)
                     times.append(time.perf_counter() - t0)
                     t0 = time.perf_counter()
-                    psf.pattern_stack(scope, np.array([z]), 5, cache=False)
+                    forward.pattern_stack(scope, np.array([z]), 5, cache=False)
                     ours_t.append(time.perf_counter() - t0)
                     nl = theirs.shape[0] // scope.rectified_pixels_per_lenslet
-                    a, _ = psf.point_pattern(scope, 0.0, 0.0, z, n_lenslets=nl, obliquity=True)
+                    a, _ = forward.point_pattern(scope, 0.0, 0.0, z, n_lenslets=nl, obliquity=True)
                     a = a / a.sum()
                     errs.append(np.linalg.norm(a - theirs) / np.linalg.norm(theirs))
                 per = float(np.mean(times))

@@ -27,6 +27,8 @@ from lfmloc import localize as lz  # noqa: E402
 from lfmloc.cache import cache_dir, source_digest  # noqa: E402
 from lfmloc.camera import Camera  # noqa: E402
 from lfmloc.decode.grid import LensletGrid  # noqa: E402
+from lfmloc.forward.balls import BALL_MODULES  # noqa: E402
+from lfmloc.forward.build import PATTERN_MODULES  # noqa: E402
 from lfmloc.forward.simulate import Scattering, Scene, simulate  # noqa: E402
 from lfmloc.localize.evaluate import Evaluation, evaluate  # noqa: E402
 from lfmloc.optics import Microscope  # noqa: E402
@@ -79,8 +81,8 @@ CAMERA = Camera()
 def forward_model_digest() -> str:
     """A hash of the code of everything that makes a simulated frame (the forward model,
     the camera, the optics, the grid): editing any of them invalidates the cached frames."""
-    return source_digest("forward/psf.py", "forward/simulate.py", "camera.py", "optics.py",
-                         "decode/grid.py")  # fmt: skip
+    return source_digest(*PATTERN_MODULES, *BALL_MODULES, "forward/simulate.py", "camera.py",
+                         "optics.py", "decode/grid.py")  # fmt: skip
 
 
 def _key(side, scene: Scene, seed, scattering, extra) -> str:

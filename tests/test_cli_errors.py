@@ -103,11 +103,11 @@ def test_simulate_refuses_what_it_cannot_do_before_computing(tmp_path, capsys, e
 
 
 def test_radius_bound_in_the_model():
-    from lfmloc.forward import psf
+    from lfmloc import forward
     from lfmloc.optics import Microscope
 
     with pytest.raises(InputError, match="larger than the balls"):
-        psf.ball_weights(Microscope.preset(), np.arange(-5.0, 6.0), 5, 0, 0, 0, 500.0)
+        forward.ball_weights(Microscope.preset(), np.arange(-5.0, 6.0), 5, 0, 0, 0, 500.0)
 
 
 @pytest.mark.parametrize(

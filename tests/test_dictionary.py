@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from lfmloc import forward
 from lfmloc.decode.grid import LensletGrid
 from lfmloc.decode.lightfield import rectify
 from lfmloc.errors import InputError
-from lfmloc.forward import psf
 from lfmloc.forward.simulate import Scene, _to_lenslet_frame, simulate
 from lfmloc.localize import dictionary as dc
 
@@ -14,13 +14,13 @@ from lfmloc.localize import dictionary as dc
 @pytest.fixture(scope="module")
 def points(session_cache, scope):
     """Pixel-level point patterns for balls of 5 um at 10 to 14 um."""
-    return psf.PatternComputer(scope).stack(np.arange(4.0, 21.0), 5, level="pixel")
+    return forward.PatternComputer(scope).stack(np.arange(4.0, 21.0), 5, level="pixel")
 
 
 @pytest.fixture(scope="module")
 def far_points(session_cache, scope):
     """Point patterns at -20 and 20 um."""
-    return psf.PatternComputer(scope).stack(np.array([-20.0, 20.0]), 5, level="pixel")
+    return forward.PatternComputer(scope).stack(np.array([-20.0, 20.0]), 5, level="pixel")
 
 
 def test_ball_light_field_matches_a_rectified_simulation(scope, points):

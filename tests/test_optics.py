@@ -185,9 +185,9 @@ def test_depth_uncertainty_round_trips_and_old_files_get_the_defaults(scope):
         DEPTH_SCALE_SIG_REL,
     )
     # the patterns do not depend on how well the depth is known: same cache keys
-    from lfmloc.forward import psf
+    from lfmloc import forward
 
-    assert psf.optics_key(known) == psf.optics_key(scope)
+    assert forward.optics_key(known) == forward.optics_key(scope)
 
 
 @pytest.mark.parametrize("changes, match", [

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from lfmloc.forward import psf
+from lfmloc import forward
 from lfmloc.optics import Microscope
 
 W_PX = 2.0  # half-width of the blob window, pixels
@@ -124,7 +124,7 @@ def parallax_depth(o: Microscope, z0: float, kl, meas, paraxial: bool = False) -
 )  # fmt: skip
 def test_defocused_point_has_the_parallax_of_ray_optics(which, z, scope):
     o = _twenty_x_air() if which == "20x" else scope
-    pattern, _ = psf.point_pattern(o, 0.0, 0.0, z)
+    pattern, _ = forward.point_pattern(o, 0.0, 0.0, z)
     kl, geo, meas = blob_centres(o, z, pattern)
     assert len(kl) >= 12
     px = o.lenslet_pitch_um / o.rectified_pixels_per_lenslet

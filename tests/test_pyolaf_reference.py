@@ -11,7 +11,7 @@ at 3x finer spacing (57 samples per lenslet) binned 3 x 3.
 import numpy as np
 import pytest
 
-from lfmloc.forward import psf
+from lfmloc import forward
 
 pyolaf = pytest.importorskip("pyolaf")
 yaml = pytest.importorskip("yaml")
@@ -37,11 +37,11 @@ def test_native_plane_field_matches_pyolaf(scope, tmp_path):
     r_obj = np.hypot(y, x) / scope.magnification
     for p3 in (-15.0, 0.0, 15.0):
         theirs = olaf_lf.LFM_calcPSF(0, 0, p3, camera, res)
-        ours = psf.debye_profile(scope, -p3, r_obj.ravel(), obliquity=True).reshape(r_obj.shape)
+        ours = forward.debye_profile(scope, -p3, r_obj.ravel(), obliquity=True).reshape(r_obj.shape)
         print(f"native field p3={p3}: residual {_fit_residual(ours, theirs):.2e}")
         assert _fit_residual(ours, theirs) < 1e-3
         if p3 != 0:  # and the depth sign is really opposite
-            flipped = psf.debye_profile(scope, p3, r_obj.ravel(), obliquity=True).reshape(
+            flipped = forward.debye_profile(scope, p3, r_obj.ravel(), obliquity=True).reshape(
                 r_obj.shape
             )
             assert _fit_residual(flipped, theirs) > 0.1
@@ -52,7 +52,7 @@ def test_sensor_pattern_matches_pyolaf_at_3x_spacing(scope):
     z = 12.0  # ours: deeper than the native plane; pyolaf depth -12
     m = 3  # compare a (2m + 1)-lenslet window around the source's lenslet
     theirs = pyolaf_point_pattern(scope, z, 57, 2 * m + 1)
-    ours, _ = psf.point_pattern(scope, 0.0, 0.0, z, n_lenslets=2 * m + 1, obliquity=True)
+    ours, _ = forward.point_pattern(scope, 0.0, 0.0, z, n_lenslets=2 * m + 1, obliquity=True)
     ours = ours / ours.sum()
     rel = np.linalg.norm(ours - theirs) / np.linalg.norm(theirs)
     print(f"relative L2 ours vs pyolaf (57 px, binned): {rel:.4f}")
@@ -69,7 +69,7 @@ def test_pyolaf_grid_holds_the_exact_cone(scope):
     from contextlib import redirect_stdout
 
     for z in (50.0, 70.0, 100.0):
-        cone = float(psf.footprint_radius_lenslets(scope, z))
+        cone = float(forward.footprint_radius_lenslets(scope, z))
         with redirect_stdout(io.StringIO()), pyolaf_fast_masks():
             camera, res, half = pyolaf_setup(scope, 19, [-z])
             own = float(olaf_lf.LFM_computePSFsize(-z, camera))

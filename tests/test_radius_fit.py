@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from lfmloc import forward
 from lfmloc.decode.lightfield import LightField, rectify
 from lfmloc.errors import InputError
 from lfmloc.localize import Settings
-from lfmloc.localize import dictionary as dic_mod
 from lfmloc.localize.fit import CellFitter
 from lfmloc.localize.refine import make_fitter
 
@@ -103,10 +103,8 @@ def test_fitted_radius_recovers_the_size_of_exact_balls(base, radius_um):
     beta = 3e5
     q = lf0.n_angular
     points = models.stack  # for the lattice geometry only
-    from lfmloc.forward import psf
-
-    pts = psf.PatternComputer(points.optics, points.sampling).stack(
-        dic_mod.stack_depths(np.array([theta[2]]), radius_um), len(points.offsets_um),
+    pts = forward.PatternComputer(points.optics, points.sampling).stack(
+        forward.stack_depths(np.array([theta[2]]), radius_um), len(points.offsets_um),
         level="pixel",
     )  # fmt: skip
     first = lf0.first_lenslet
@@ -116,7 +114,7 @@ def test_fitted_radius_recovers_the_size_of_exact_balls(base, radius_um):
         assert k1 - k0 == l1 - l0 and (k1 - k0) % 2 == 1
         n = k1 - k0
         centre = (k0 + first[0] + n // 2, l0 + first[1] + n // 2)
-        lfw, _ = dic_mod.ball_light_field(pts, theta[0], theta[1], theta[2], radius_um, n,
+        lfw, _ = forward.ball_light_field(pts, theta[0], theta[1], theta[2], radius_um, n,
                                           centre)  # fmt: skip
         return beta * lfw.transpose(2, 0, 3, 1).reshape(n * q, n * q)
 
@@ -162,7 +160,7 @@ def test_use_radii_refuses_stacks_that_do_not_share_a_lattice(base):
     (_, s2), (_, s5), _ = models.radius_stacks
     with pytest.raises(ValueError, match="increase"):
         fitter.use_radii([(5.0, s5), (2.0, s2)])
-    other = dic_mod.source_stack(lf0.optics, np.arange(-3.0, 4.0), 2.0)
+    other = forward.source_stack(lf0.optics, np.arange(-3.0, 4.0), 2.0)
     with pytest.raises(ValueError, match="lattice"):
         fitter.use_radii([(2.0, other), (5.0, s5)])
 

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from lfmloc import forward
 from lfmloc.decode.grid import LensletGrid, sensor_px_to_specimen
 from lfmloc.errors import InputError
-from lfmloc.forward import psf
 from lfmloc.forward import simulate as sim
 from lfmloc.optics import Microscope
 
@@ -34,7 +34,7 @@ def test_sensor_integration_matches_direct_binning():
     assert grid.origin_px == (104.0, 104.0)
     scene = sim.Scene([1.1], [0.7], [0.0], [0.0], [1e5])
     got = sim.simulate(o, scene, None, grid=grid).expected
-    pat, _ = psf.point_pattern(o, 1.1, 0.7, 0.0, n_lenslets=11, centre_lenslet=(0, 0))
+    pat, _ = forward.point_pattern(o, 1.1, 0.7, 0.0, n_lenslets=11, centre_lenslet=(0, 0))
     ref = np.zeros((209, 209))
     ref[104 - 104 : 104 + 105, 104 - 104 : 104 + 105] = pat[:209, :209]
     ref *= 1e5 / o.collection_efficiency
@@ -162,23 +162,23 @@ def test_ellipsoids_stretch_balls_along_their_axes(scope):
     """Axes (1, 1, 1) are the ball itself; an ellipsoid stretched along x is the one stretched
     along y transposed (a square lenslet, a source on a lenslet centre); both hold the ball's
     light, spread wider."""
-    from lfmloc.forward import psf
+    from lfmloc import forward
 
     depths = np.arange(-9.0, 10.0)
-    st = psf.pattern_stack(scope, depths, 5, cache=False)
+    st = forward.pattern_stack(scope, depths, 5, cache=False)
 
     def render(axes):
-        w = psf.ball_weights(scope, depths, 5, 0.0, 0.0, 0.0, 4.0, axes)
+        w = forward.ball_weights(scope, depths, 5, 0.0, 0.0, 0.0, 4.0, axes)
         img = np.zeros((15 * 19, 15 * 19))
-        psf.render_weights(st, w, img, (-7, -7))
+        forward.render_weights(st, w, img, (-7, -7))
         return img
 
     ball = render((1.0, 1.0, 1.0))
     assert np.array_equal(ball, render((1, 1, 1)))
     wx, wy = render((1.5, 1.0, 1.0)), render((1.0, 1.5, 1.0))
-    # the stack is computed in single precision (lfmloc.forward.psf._Propagator): a diagonal
-    # offset's pattern is its own transpose to about 1e-7 of the peak; swapped axes would be
-    # off by several per cent of it (the last assertion)
+    # the stack is computed in single precision (lfmloc.forward.propagate.Propagator): a
+    # diagonal offset's pattern is its own transpose to about 1e-7 of the peak; swapped axes
+    # would be off by several per cent of it (the last assertion)
     assert np.allclose(wx, wy.T, rtol=1e-6, atol=1e-6 * wx.max())
     assert wx.sum() == pytest.approx(ball.sum(), rel=1e-3)
     assert not np.allclose(wx, ball, atol=0.05 * ball.max())

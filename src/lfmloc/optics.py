@@ -402,7 +402,7 @@ class Microscope:
     def collection_efficiency(self) -> float:
         """Fraction of an isotropic emitter's photons inside the objective's cone.
 
-        ``(1 - cos alpha) / 2``; the wave-optics patterns of :mod:`lfmloc.forward.psf`
+        ``(1 - cos alpha) / 2``; the wave-optics patterns of :mod:`lfmloc.forward`
         sum to this number for a source whose light falls on the sensor.
         """
         return (1.0 - math.cos(self.aperture_half_angle_rad)) / 2.0

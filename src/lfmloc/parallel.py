@@ -11,7 +11,7 @@ The ball sweeps run on one thread: each of their pattern additions is a BLAS
 Threads rather than processes: nothing is copied or pickled, the caller's
 script needs no ``if __name__ == "__main__"`` guard, and the patterns stay
 in one process's memory. While threads run, each FFT uses its share of the
-cores (:data:`lfmloc.forward.psf.FFT_WORKERS`), not all of them; fewer threads
+cores (:func:`fft_workers`, which the forward model reads), not all of them; fewer threads
 run where their grids would not fit in half the free memory (:func:`memory_cap`).
 A failing task or Ctrl-C cancels the tasks not started, and running tasks stop
 at their next step (:func:`run`).
@@ -19,6 +19,11 @@ at their next step (:func:`run`).
 The number of threads is :func:`n_workers`: the ``LFMLOC_WORKERS``
 environment variable if set (``1`` turns this off), else the cores this
 process may run on, at most :data:`MAX_WORKERS`.
+
+The sparse coding and the fit run their many small matrix products with one
+BLAS thread (:func:`one_blas_thread`).
+
+A leaf module: it imports nothing else of lfmloc but :mod:`lfmloc.errors`.
 """
 
 from __future__ import annotations
@@ -31,7 +36,15 @@ from typing import Any
 
 from .errors import InputError
 
-__all__ = ["MAX_WORKERS", "memory_cap", "n_workers", "run", "split"]
+__all__ = [
+    "MAX_WORKERS",
+    "fft_workers",
+    "memory_cap",
+    "n_workers",
+    "one_blas_thread",
+    "run",
+    "split",
+]
 
 #: At most this many threads by default.
 MAX_WORKERS = 4
@@ -55,19 +68,27 @@ def n_workers() -> int:
     return max(1, min(_cores(), MAX_WORKERS))
 
 
+#: Threads of each FFT of the forward model (-1: all cores); while a build's threads run,
+#: their share of the cores (:func:`_shared_ffts`).
+_FFT_WORKERS = -1
 _SAVED = -1
+
+
+def fft_workers() -> int:
+    """Threads for each FFT of the wave-optics model (``scipy.fft``'s ``workers``): -1 (all
+    cores) outside :func:`run`, each thread's share of the cores while its tasks run."""
+    return _FFT_WORKERS
 
 
 @contextlib.contextmanager
 def _shared_ffts(workers: int) -> Iterator[None]:
     """While a build's threads run, each FFT gets its share of the cores (not all of them)."""
-    global _ACTIVE, _SAVED
-    from .forward import psf
+    global _ACTIVE, _SAVED, _FFT_WORKERS
 
     with _LOCK:
         if _ACTIVE == 0:
-            _SAVED = psf.FFT_WORKERS
-            psf.FFT_WORKERS = max(1, _cores() // max(1, workers))
+            _SAVED = _FFT_WORKERS
+            _FFT_WORKERS = max(1, _cores() // max(1, workers))
         _ACTIVE += 1
     try:
         yield
@@ -75,7 +96,7 @@ def _shared_ffts(workers: int) -> Iterator[None]:
         with _LOCK:
             _ACTIVE -= 1
             if _ACTIVE == 0:
-                psf.FFT_WORKERS = _SAVED
+                _FFT_WORKERS = _SAVED
 
 
 def _cores() -> int:
@@ -146,3 +167,18 @@ def run(
             for f in futures:
                 f.cancel()
             raise
+
+
+def one_blas_thread() -> contextlib.AbstractContextManager:
+    """Limit BLAS to one thread inside the block (``threadpoolctl``).
+
+    The CSC's per-frequency products and the fit's per-cell products are
+    thousands of small matrix products: BLAS threads only add
+    synchronisation, and on a loaded 2-core machine they made those products
+    20-100x slower than one thread (measured, docs/benchmarks.md).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - a declared dependency
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")

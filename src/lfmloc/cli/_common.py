@@ -309,7 +309,7 @@ def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings):
     before any work. Returns ``(frames, sized optics, grid, grid source, camera, camera
     source)``."""
     from .. import io as lio
-    from ..forward import psf
+    from ..forward import check_depths_in_model
 
     frames = lio.FrameSource(path)
     shape = tuple(frames.info.shape)
@@ -317,7 +317,7 @@ def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings):
         raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
     sized = scope.replace(sensor_shape_px=shape)
     reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.max_radius_um
-    psf.check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
+    check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
     if args.grid is not None:
         grid, grid_source = load_grid(args.grid, shape, scope), str(args.grid)
     else:

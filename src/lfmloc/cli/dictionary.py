@@ -25,7 +25,7 @@ def add(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..forward import psf
+    from .. import forward
     from ..localize.dictionary import build_dictionary
     from ..localize.settings import MAX_DEPTHS
 
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     if len(depths) > MAX_DEPTHS:
         raise LfmlocError(f"{len(depths)} depths is more than {MAX_DEPTHS}; use a larger step")
     reach = float(max(abs(depths[0]), abs(depths[-1])))
-    psf.check_depths_in_model(scope, [reach + (args.radius_um if args.kind == "ball" else 0)],
+    forward.check_depths_in_model(scope, [reach + (args.radius_um if args.kind == "ball" else 0)],
                               "--depths-um")  # fmt: skip
     print(c.optics_line(args, scope))
     t0 = time.perf_counter()

@@ -49,8 +49,8 @@ def add(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .. import forward
     from ..decode.lightfield import rectify
-    from ..forward import psf
     from ..localize import Settings, localize, prepare
     from ..localize.instrument import PARAMETERS, fit_psf, select_beads
     from ..localize.pipeline import check_frame, check_structure
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     sized = scope.replace(sensor_shape_px=shape)
     c.check_depth_grid(args.depths)
     lo, hi, step = args.depths
-    psf.check_depths_in_model(sized, [max(abs(lo), abs(hi))], "--depths-um")
+    forward.check_depths_in_model(sized, [max(abs(lo), abs(hi))], "--depths-um")
     grid = c.load_grid(args.grid, shape, scope)
     camera, camera_source = c.load_camera(args, frames.info.dtype)
     settings = Settings(kind="point", radius_um=0.0, small_radius_um=None, depth_min_um=lo,

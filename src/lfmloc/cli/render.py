@@ -39,7 +39,7 @@ def add(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..forward import psf
+    from .. import forward
     from ..forward.simulate import MAX_SIMULATED_SIDE_PX, Scene, simulate
 
     scope = c.load_optics(args)
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         if not np.all(np.isfinite(col)):
             raise LfmlocError(f"{args.cells}: column {name} has non-finite values")
     bright = np.clip(t["brightness"], 0.0, None)
-    psf.check_depths_in_model(sized, np.abs(t["z_um"]) + radius, f"{args.cells}'s depths")
+    forward.check_depths_in_model(sized, np.abs(t["z_um"]) + radius, f"{args.cells}'s depths")
     print(c.optics_line(args, scope))
     t0 = time.perf_counter()
     scene = Scene(t["x_um"], t["y_um"], t["z_um"], radius, bright)

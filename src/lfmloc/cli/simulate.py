@@ -116,9 +116,9 @@ def output_names(out: Path, recording: bool = False) -> dict[str, Path]:
 
 def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Path]:
     """Check everything, simulate, then write the outputs (nothing is written on a refusal)."""
+    from .. import forward
     from ..camera import Camera
     from ..decode.grid import LensletGrid
-    from ..forward import psf
     from ..forward.simulate import Scattering, random_scene, simulate, white_image
 
     out = Path(args.out)
@@ -154,7 +154,7 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
     if lo > hi:
         raise LfmlocError(f"--depth-range-um {lo:g} {hi:g}: need LOW <= HIGH")
     reach = max(abs(lo), abs(hi)) + (args.radius_um if args.n_cells else 0.0)
-    psf.check_depths_in_model(sized, [reach], "--depth-range-um (with the cells' radius)")
+    forward.check_depths_in_model(sized, [reach], "--depth-range-um (with the cells' radius)")
     if args.brightness[0] > args.brightness[1]:
         raise LfmlocError("--brightness-photons LOW HIGH: need LOW <= HIGH")
     rng = np.random.default_rng(args.seed)

@@ -8,7 +8,7 @@ Rectification resamples the raw image with one affine map per grid (the
 lenslet grid of :mod:`lfmloc.decode.grid`) so that every lenslet covers exactly
 ``N x N`` pixels. Values are scaled to photons per rectified pixel (the camera
 pixel is ``pitch / N`` times smaller or larger), the unit of the pixel-level
-patterns of :mod:`lfmloc.forward.psf`. Lenslets not wholly on the sensor are kept in
+patterns of :mod:`lfmloc.forward`. Lenslets not wholly on the sensor are kept in
 the array but flagged in :attr:`LightField.mask` (their values are zero, never
 extrapolated).
 """

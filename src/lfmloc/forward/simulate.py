@@ -3,7 +3,7 @@
 The raw image is built in two steps.
 
 1. The sources' light on a fine lenslet-aligned grid (the wave-optics
-   simulation grid of :mod:`lfmloc.forward.psf`, ``pixels_per_lenslet x oversampling``
+   simulation grid of :mod:`lfmloc.forward.propagate`, ``pixels_per_lenslet x oversampling``
    samples per lenslet): each ball-shaped cell is the incoherent sum of point
    sources filling it, placed on the pattern stack's lattice (1 um depth
    steps, 5 offsets per lenslet) with anti-aliased weights; each bead is a
@@ -29,16 +29,22 @@ from __future__ import annotations
 import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.ndimage import gaussian_filter, map_coordinates
 from scipy.signal import fftconvolve
 
+from .. import parallel
 from ..camera import Camera
 from ..decode.grid import LensletGrid, specimen_to_sensor_px
 from ..errors import InputError
 from ..optics import Microscope
-from . import psf
+from .balls import BallWeight, Canvas, ball_weights, render_weights
+from .build import PatternComputer, pattern_stack
+from .propagate import point_pattern
+from .sampling import Sampling, choose_sampling
+from .stacks import PatternStack
 
 #: Largest simulated sensor side (px): the wave-optics canvas holds 9x the sensor's pixels.
 MAX_SIMULATED_SIDE_PX = 8192
@@ -226,62 +232,79 @@ class Simulation:
 _GAUSS3 = (np.array([-math.sqrt(0.15), 0.0, math.sqrt(0.15)]), np.array([5.0, 8.0, 5.0]) / 18.0)
 
 
-class _Canvas:
-    """Lenslet-aligned image, ``q`` samples per lenslet, over every lenslet touching the sensor."""
-
-    def __init__(self, grid: LensletGrid, shape: tuple[int, int], q: int) -> None:
-        self.grid = grid
-        self.shape = tuple(shape)
-        self.kr, self.lr = grid.lenslet_range(self.shape, whole=False)
-        self.q = q
-        self.image = np.zeros((len(self.kr) * q, len(self.lr) * q), dtype=np.float32)
-
-    @property
-    def origin(self) -> tuple[int, int]:
-        return (self.kr.start, self.lr.start)
-
-    def integrate(self, chunk_rows: int = 128) -> np.ndarray:
-        """Integrate over the camera pixels (3 x 3 Gauss rule, bilinear samples).
-
-        The canvas holds photons per sample; sample centres are at
-        ``(k + (i - (q - 1) / 2) / q)`` lenslets.
-        """
-        rows, cols = self.shape
-        g, w = _GAUSS3
-        rp, cp = self.grid.pitch_px
-        scale = self.q**2 / (rp * cp)  # samples per camera pixel
-        out = np.zeros(self.shape, dtype=np.float64)
-        c = np.arange(cols, dtype=float)
-        for r0 in range(0, rows, chunk_rows):
-            r = np.arange(r0, min(r0 + chunk_rows, rows), dtype=float)
-            acc = np.zeros((len(r), cols))
-            for gi, wi in zip(g, w, strict=True):
-                for gj, wj in zip(g, w, strict=True):
-                    rr, cc = np.meshgrid(r + gi, c + gj, indexing="ij")
-                    k, l = self.grid.sensor_to_lenslet(rr, cc)
-                    fr = (k - self.kr.start) * self.q + (self.q - 1) / 2.0
-                    fc = (l - self.lr.start) * self.q + (self.q - 1) / 2.0
-                    vals = map_coordinates(self.image, [fr, fc], order=1, mode="constant", cval=0.0)
-                    acc += (wi * wj) * vals
-            out[int(r[0]) : int(r[-1]) + 1] = acc * scale
-        return out
+def _sensor_canvas(grid: LensletGrid, shape: tuple[int, int], q: int) -> Canvas:
+    """A canvas of ``q`` samples per lenslet over every lenslet touching the sensor."""
+    kr, lr = grid.lenslet_range(shape, whole=False)
+    return Canvas((len(kr), len(lr)), q, (kr.start, lr.start))
 
 
-def _render_threaded(stack: psf.PatternStack, weights: list, cv: _Canvas) -> None:
+def _integrate(
+    canvas: Canvas, grid: LensletGrid, shape: tuple[int, int], chunk_rows: int = 128
+) -> np.ndarray:
+    """The canvas integrated over the camera pixels (3 x 3 Gauss rule, bilinear samples).
+
+    The canvas holds photons per sample; sample centres are at
+    ``(k + (i - (q - 1) / 2) / q)`` lenslets. Returns float64 photons per pixel,
+    shape ``shape``.
+    """
+    rows, cols = shape
+    q = canvas.q
+    k0, l0 = canvas.origin
+    g, w = _GAUSS3
+    rp, cp = grid.pitch_px
+    scale = q**2 / (rp * cp)  # samples per camera pixel
+    out = np.zeros(shape, dtype=np.float64)
+    c = np.arange(cols, dtype=float)
+    for r0 in range(0, rows, chunk_rows):
+        r = np.arange(r0, min(r0 + chunk_rows, rows), dtype=float)
+        acc = np.zeros((len(r), cols))
+        for gi, wi in zip(g, w, strict=True):
+            for gj, wj in zip(g, w, strict=True):
+                rr, cc = np.meshgrid(r + gi, c + gj, indexing="ij")
+                k, l = grid.sensor_to_lenslet(rr, cc)
+                fr = (k - k0) * q + (q - 1) / 2.0
+                fc = (l - l0) * q + (q - 1) / 2.0
+                vals = map_coordinates(canvas.image, [fr, fc], order=1, mode="constant", cval=0.0)
+                acc += (wi * wj) * vals
+        out[int(r[0]) : int(r[-1]) + 1] = acc * scale
+    return out
+
+
+class _SensorCanvases:
+    """The sensor's canvases, one per level (``"pixel"``, ``"fine"``), each made when first
+    used; :meth:`integrate` sums them over the camera pixels in that order."""
+
+    def __init__(self, grid: LensletGrid, shape: tuple[int, int], sampling: Sampling) -> None:
+        self.grid, self.shape = grid, shape
+        self._q = {"pixel": sampling.pixels_per_lenslet, "fine": sampling.samples_per_lenslet}
+        self._made: dict[str, Canvas] = {}
+
+    def __call__(self, level: str) -> Canvas:
+        if level not in self._made:
+            self._made[level] = _sensor_canvas(self.grid, self.shape, self._q[level])
+        return self._made[level]
+
+    def integrate(self) -> np.ndarray:
+        """Expected photons per camera pixel (float64) of everything rendered."""
+        expected = np.zeros(self.shape)
+        for cv in self._made.values():
+            expected += _integrate(cv, self.grid, self.shape)
+        return expected
+
+
+def _render_threaded(stack: PatternStack, weights: list[BallWeight], cv: Canvas) -> None:
     """Render ``weights`` into ``cv`` on :func:`lfmloc.parallel.n_workers` threads (numpy
     frees the GIL; ``LFMLOC_WORKERS=1`` renders in this thread)."""
-    from .. import parallel
-
     n = parallel.n_workers()
     if n == 1 or len(weights) < 64:
-        psf.render_weights(stack, weights, cv.image, cv.origin)
+        cv.add(stack, weights)
         return
     parts = [weights[i::n] for i in range(n)]
     extra = [np.zeros_like(cv.image) for _ in range(n - 1)]
     targets = [cv.image, *extra]
     with ThreadPoolExecutor(max_workers=n) as pool:
         jobs = [
-            pool.submit(psf.render_weights, stack, p, t, cv.origin)
+            pool.submit(render_weights, stack, p, t, cv.origin)
             for p, t in zip(parts, targets, strict=True)
         ]
         for job in jobs:
@@ -305,7 +328,7 @@ def _depth_lattice(zmin: float, zmax: float, step: float) -> np.ndarray:
     return np.arange(lo, hi + 1) * step
 
 
-def _patch_pattern(stack: psf.PatternStack, m: int) -> np.ndarray:
+def _patch_pattern(stack: PatternStack, m: int) -> np.ndarray:
     """Light field of a uniform lenslet-sized patch at depth ``m`` (mean over offsets)."""
     n = len(stack.offsets_um)
     acc = np.zeros_like(stack.pattern(m, 0, 0), dtype=np.float64)
@@ -316,7 +339,7 @@ def _patch_pattern(stack: psf.PatternStack, m: int) -> np.ndarray:
 
 
 def _project_volume(
-    stack: psf.PatternStack, volume: np.ndarray, reach: int, out_shape_lenslets: tuple[int, int]
+    stack: PatternStack, volume: np.ndarray, reach: int, out_shape_lenslets: tuple[int, int]
 ) -> np.ndarray:
     """Pixel-level light field of emitters on the lenslet lattice.
 
@@ -375,7 +398,7 @@ def simulate(
     n_offsets: int = 5,
     depth_step_um: float = 1.0,
     cell_level: str = "fine",
-    sampling: psf.Sampling | None = None,
+    sampling: Sampling | None = None,
     cache: bool = True,
     progress: bool = False,
 ) -> Simulation:
@@ -406,8 +429,8 @@ def simulate(
         resampling from one pixel grid to another (6 to 16 % relative L2 for
         10 um cells on a rotated grid): for quick looks only. Beads always use
         the fine grid.
-    sampling : psf.Sampling, optional
-        Wave-optics discretisation; default :func:`lfmloc.forward.psf.choose_sampling`.
+    sampling : Sampling, optional
+        Wave-optics discretisation; default :func:`lfmloc.forward.choose_sampling`.
     cache, progress : bool
         Use the on-disk pattern cache; show progress bars.
 
@@ -419,6 +442,60 @@ def simulate(
     """
     rng = np.random.default_rng(rng)
     shape = tuple(optics.sensor_shape_px if sensor_shape_px is None else sensor_shape_px)
+    sized, grid = _checked_setup(optics, grid, shape, n_offsets, depth_step_um, cell_level)
+    x_l, y_l = _to_lenslet_frame(sized, grid, scene)
+    fb = np.ones(len(scene)) if scattering is None else scattering.ballistic_fraction(scene.z_um)
+    if sampling is None:
+        sampling = choose_sampling(optics)
+    computer = PatternComputer(optics, sampling)
+    canvases = _SensorCanvases(grid, shape, sampling)
+    sources = _Sources(x_l, y_l, fb)
+    _render_cells(computer, scene, sources, canvases(cell_level) if np.any(scene.radius_um > 0)
+                  else None, n_offsets, depth_step_um, cell_level, cache, progress)  # fmt: skip
+    _render_beads(optics, sampling, scene, sources, canvases)
+    params: dict = {}
+    if scattering is not None and (len(scene) or scattering.background_photons_per_px > 0):
+        slices = _render_scattering(computer, scattering, scene, sources, canvases("pixel"),
+                                    grid, shape, rng, n_offsets, cache, progress)  # fmt: skip
+        params["background_slices_um"] = slices.tolist()
+    expected = canvases.integrate().astype(np.float32)
+    raw = expected if camera is None else camera.record(expected, rng)
+    params.update(
+        {
+            "sensor_shape_px": list(shape),
+            "n_offsets": n_offsets,
+            "depth_step_um": depth_step_um,
+            "cell_level": cell_level,
+            "sampling": sampling.to_dict(),
+            "camera": None if camera is None else asdict(camera),
+            "scattering": None if scattering is None else asdict(scattering),
+        }
+    )
+    return Simulation(raw, expected, grid, scene, params)
+
+
+class _Sources(NamedTuple):
+    """Where the scene's sources are in the lenslet frame, and how much of their light is
+    ballistic."""
+
+    #: Lenslet-frame x of each source (um).
+    x_um: np.ndarray
+    #: Lenslet-frame y of each source (um).
+    y_um: np.ndarray
+    #: Ballistic fraction of each source's light (1 without scattering).
+    ballistic: np.ndarray
+
+
+def _checked_setup(
+    optics: Microscope,
+    grid: LensletGrid | None,
+    shape: tuple[int, ...],
+    n_offsets: int,
+    depth_step_um: float,
+    cell_level: str,
+) -> tuple[Microscope, LensletGrid]:
+    """Refuse bad :func:`simulate` arguments; the optics on the sensor of ``shape`` and the
+    lenslet grid (default :meth:`LensletGrid.from_optics`)."""
     if len(shape) != 2 or min(shape) < 8:
         raise InputError(f"sensor_shape_px = {shape} must be two integers >= 8")
     if not (np.isfinite(depth_step_um) and depth_step_um > 0):
@@ -437,59 +514,73 @@ def simulate(
         )
     if cell_level not in ("pixel", "fine"):
         raise InputError(f"cell_level = {cell_level!r} must be 'pixel' or 'fine'")
-    eff = optics.collection_efficiency
-    x_l, y_l = _to_lenslet_frame(sized, grid, scene)
+    return sized, grid
+
+
+def _render_cells(
+    computer: PatternComputer,
+    scene: Scene,
+    sources: _Sources,
+    cv: Canvas | None,
+    n_offsets: int,
+    depth_step_um: float,
+    level: str,
+    cache: bool,
+    progress: bool,
+) -> None:
+    """Add the cells (balls, radius > 0) to ``cv``: their weights on the source lattice,
+    rendered from the point patterns of ``level``, eight depths at a time at the fine level
+    (the patterns are streamed over depths)."""
     cells = np.nonzero(scene.radius_um > 0)[0]
-    beads = np.nonzero(scene.radius_um == 0)[0]
-    fb = np.ones(len(scene)) if scattering is None else scattering.ballistic_fraction(scene.z_um)
-    if sampling is None:
-        sampling = psf.choose_sampling(optics)
-    computer = psf.PatternComputer(optics, sampling)
-    q_pix, q_fine = sampling.pixels_per_lenslet, sampling.samples_per_lenslet
-    canvases: dict[str, _Canvas] = {}
+    if not len(cells):
+        return
+    optics = computer.optics
+    eff = optics.collection_efficiency
+    zc = scene.z_um[cells]
+    rc = scene.radius_um[cells] * scene.axes[cells, 2]
+    depths = _depth_lattice(float(np.min(zc - rc)), float(np.max(zc + rc)), depth_step_um)
+    by_depth: dict[int, list[BallWeight]] = {}
+    for i in cells:
+        for w in ball_weights(
+            optics, depths, n_offsets, sources.x_um[i], sources.y_um[i], scene.z_um[i],
+            scene.radius_um[i], tuple(scene.axes[i]),
+        ):  # fmt: skip
+            scaled = w._replace(weight=w.weight * scene.brightness[i] * sources.ballistic[i] / eff)
+            by_depth.setdefault(w.depth_index, []).append(scaled)
+    used = sorted(by_depth)
+    chunk = len(used) if level == "pixel" else 8  # fine patterns: stream over depths
+    bar = None
+    if progress:
+        from tqdm import tqdm
 
-    def canvas(level: str) -> _Canvas:
-        if level not in canvases:
-            canvases[level] = _Canvas(grid, shape, q_pix if level == "pixel" else q_fine)
-        return canvases[level]
-
-    # ---- cells: balls on the source lattice
-    if len(cells):
-        zc = scene.z_um[cells]
-        rc = scene.radius_um[cells] * scene.axes[cells, 2]
-        depths = _depth_lattice(float(np.min(zc - rc)), float(np.max(zc + rc)), depth_step_um)
-        by_depth: dict[int, list] = {}
-        for i in cells:
-            for w in psf.ball_weights(
-                optics, depths, n_offsets, x_l[i], y_l[i], scene.z_um[i], scene.radius_um[i],
-                tuple(scene.axes[i]),
-            ):
-                scale = w[5] * scene.brightness[i] * fb[i] / eff
-                by_depth.setdefault(w[0], []).append((w[0], w[1], w[2], w[3], w[4], scale))
-        used = sorted(by_depth)
-        cv = canvas(cell_level)
-        chunk = len(used) if cell_level == "pixel" else 8  # fine patterns: stream over depths
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=len(used), desc="cells (patterns and rendering)", unit="depth")
-        for c0 in range(0, len(used), chunk):
-            ms = used[c0 : c0 + chunk]
-            st = computer.stack(depths[ms], n_offsets, level=cell_level, cache=cache)
-            local = {m: j for j, m in enumerate(ms)}
-            weights = [(local[m],) + w[1:] for m in ms for w in by_depth[m]]
-            _render_threaded(st, weights, cv)
-            if bar is not None:
-                bar.update(len(ms))
+        bar = tqdm(total=len(used), desc="cells (patterns and rendering)", unit="depth")
+    for c0 in range(0, len(used), chunk):
+        ms = used[c0 : c0 + chunk]
+        st = computer.stack(depths[ms], n_offsets, level=level, cache=cache)
+        local = {m: j for j, m in enumerate(ms)}
+        weights = [w._replace(depth_index=local[m]) for m in ms for w in by_depth[m]]
+        _render_threaded(st, weights, cv)
         if bar is not None:
-            bar.close()
+            bar.update(len(ms))
+    if bar is not None:
+        bar.close()
 
-    # ---- beads: exact point patterns on the fine grid
-    for i in beads:
-        pat, kl = psf.point_pattern(optics, x_l[i], y_l[i], scene.z_um[i], sampling, level="fine")
+
+def _render_beads(
+    optics: Microscope,
+    sampling: Sampling,
+    scene: Scene,
+    sources: _Sources,
+    canvases: _SensorCanvases,
+) -> None:
+    """Add the beads (radius 0) to the fine canvas: each one's exact point pattern."""
+    eff = optics.collection_efficiency
+    q_fine = sampling.samples_per_lenslet
+    for i in np.nonzero(scene.radius_um == 0)[0]:
+        pat, kl = point_pattern(optics, sources.x_um[i], sources.y_um[i], scene.z_um[i],
+                                sampling, level="fine")  # fmt: skip
         nl = pat.shape[0] // q_fine
-        one = psf.PatternStack(
+        one = PatternStack(
             optics,
             sampling,
             "fine",
@@ -498,73 +589,69 @@ def simulate(
             np.array([nl // 2]),
             [pat[None].astype(np.float32)],
         )
-        w = [(0, 0, 0, kl[0], kl[1], scene.brightness[i] * fb[i] / eff)]
-        psf.render_weights(one, w, canvas("fine").image, canvas("fine").origin)
+        photons = scene.brightness[i] * sources.ballistic[i] / eff
+        canvases("fine").add(one, [BallWeight(0, 0, 0, kl[0], kl[1], photons)])
 
-    # ---- scattering: scattered light of the sources and a random background
-    params: dict = {}
-    if scattering is not None and (len(scene) or scattering.background_photons_per_px > 0):
-        slab = scattering.slab_um
-        if slab is None:
-            slab = (
-                (float(np.min(scene.z_um)) - 20.0, float(np.max(scene.z_um)) + 20.0)
-                if len(scene)
-                else (-40.0, 40.0)
-            )
-        step = scattering.slice_step_um
-        slices = np.arange(math.floor(slab[0] / step), math.ceil(slab[1] / step) + 1) * step
-        bstack = computer.stack(slices, n_offsets, level="pixel", cache=cache, progress=progress)
-        cv = canvas("pixel")
-        reach = int(bstack.radius_lenslets.max())
-        nk, nlen = len(cv.kr), len(cv.lr)
-        vol = _background_volume(
-            optics, scattering, rng, len(slices), nk + 2 * reach, nlen + 2 * reach
-        )
-        # scale: mean background per camera pixel over the sensor's own lenslets
-        inner = vol[:, reach : reach + nk, reach : reach + nlen]
-        n_px = shape[0] * shape[1]
-        n_lens_sensor = n_px / (grid.pitch_px[0] * grid.pitch_px[1])
-        vol *= (
-            scattering.background_photons_per_px
-            * n_px
-            / (inner.sum() / (nk * nlen) * n_lens_sensor)
-        )
-        p = optics.lenslet_pitch_specimen_um
-        kc = np.arange(nk + 2 * reach) + cv.kr.start - reach
-        lc = np.arange(nlen + 2 * reach) + cv.lr.start - reach
-        for i in range(len(scene)):
-            lost = scene.brightness[i] * (1.0 - fb[i])
-            if lost <= 0:
-                continue
-            depth = max(scene.z_um[i] - scattering.surface_um, 0.0)
-            sig = max(scattering.halo_spread * depth, scene.radius_um[i], p)
-            g = (
-                np.exp(-0.5 * ((slices - scene.z_um[i]) / sig) ** 2)[:, None, None]
-                * np.exp(-0.5 * ((kc * p - y_l[i]) / sig) ** 2)[None, :, None]
-                * np.exp(-0.5 * ((lc * p - x_l[i]) / sig) ** 2)[None, None, :]
-            )
-            if g.sum() > 0:
-                vol += lost * g / g.sum()
-        cv.image += _project_volume(bstack, vol, reach, (nk, nlen)).astype(np.float32)
-        params["background_slices_um"] = slices.tolist()
 
-    expected = np.zeros(shape)
-    for cv in canvases.values():
-        expected += cv.integrate()
-    expected = expected.astype(np.float32)
-    raw = expected if camera is None else camera.record(expected, rng)
-    params.update(
-        {
-            "sensor_shape_px": list(shape),
-            "n_offsets": n_offsets,
-            "depth_step_um": depth_step_um,
-            "cell_level": cell_level,
-            "sampling": sampling.to_dict(),
-            "camera": None if camera is None else asdict(camera),
-            "scattering": None if scattering is None else asdict(scattering),
-        }
+def _render_scattering(
+    computer: PatternComputer,
+    scattering: Scattering,
+    scene: Scene,
+    sources: _Sources,
+    cv: Canvas,
+    grid: LensletGrid,
+    shape: tuple[int, int],
+    rng: np.random.Generator,
+    n_offsets: int,
+    cache: bool,
+    progress: bool,
+) -> np.ndarray:
+    """Add the scattered light of the sources and the random background to the pixel-level
+    canvas ``cv``, projected through the patterns of lenslet-sized patches on depth slices;
+    returns the slices' depths (um)."""
+    optics = computer.optics
+    slab = scattering.slab_um
+    if slab is None:
+        slab = (
+            (float(np.min(scene.z_um)) - 20.0, float(np.max(scene.z_um)) + 20.0)
+            if len(scene)
+            else (-40.0, 40.0)
+        )
+    step = scattering.slice_step_um
+    slices = np.arange(math.floor(slab[0] / step), math.ceil(slab[1] / step) + 1) * step
+    bstack = computer.stack(slices, n_offsets, level="pixel", cache=cache, progress=progress)
+    reach = int(bstack.radius_lenslets.max())
+    nk, nlen = cv.shape_lenslets
+    vol = _background_volume(
+        optics, scattering, rng, len(slices), nk + 2 * reach, nlen + 2 * reach
     )
-    return Simulation(raw, expected, grid, scene, params)
+    # scale: mean background per camera pixel over the sensor's own lenslets
+    inner = vol[:, reach : reach + nk, reach : reach + nlen]
+    n_px = shape[0] * shape[1]
+    n_lens_sensor = n_px / (grid.pitch_px[0] * grid.pitch_px[1])
+    vol *= (
+        scattering.background_photons_per_px
+        * n_px
+        / (inner.sum() / (nk * nlen) * n_lens_sensor)
+    )
+    p = optics.lenslet_pitch_specimen_um
+    kc = np.arange(nk + 2 * reach) + cv.origin[0] - reach
+    lc = np.arange(nlen + 2 * reach) + cv.origin[1] - reach
+    for i in range(len(scene)):
+        lost = scene.brightness[i] * (1.0 - sources.ballistic[i])
+        if lost <= 0:
+            continue
+        depth = max(scene.z_um[i] - scattering.surface_um, 0.0)
+        sig = max(scattering.halo_spread * depth, scene.radius_um[i], p)
+        g = (
+            np.exp(-0.5 * ((slices - scene.z_um[i]) / sig) ** 2)[:, None, None]
+            * np.exp(-0.5 * ((kc * p - sources.y_um[i]) / sig) ** 2)[None, :, None]
+            * np.exp(-0.5 * ((lc * p - sources.x_um[i]) / sig) ** 2)[None, None, :]
+        )
+        if g.sum() > 0:
+            vol += lost * g / g.sum()
+    cv.image += _project_volume(bstack, vol, reach, (nk, nlen)).astype(np.float32)
+    return slices
 
 
 def white_image(
@@ -577,7 +664,7 @@ def white_image(
     vignetting: float = 0.2,
     camera: Camera | None = None,
     n_offsets: int = 5,
-    sampling: psf.Sampling | None = None,
+    sampling: Sampling | None = None,
     cache: bool = True,
 ) -> np.ndarray:
     """Flat-field image of the lenslet grid: a uniform fluorescent sheet at the native plane.
@@ -593,15 +680,15 @@ def white_image(
     if not (np.isfinite(mean_photons) and mean_photons > 0):
         raise InputError(f"mean_photons = {mean_photons} must be > 0")
     if sampling is None:
-        sampling = psf.choose_sampling(optics)
-    st = psf.pattern_stack(optics, np.array([0.0]), n_offsets, sampling, level="fine", cache=cache)
+        sampling = choose_sampling(optics)
+    st = pattern_stack(optics, np.array([0.0]), n_offsets, sampling, level="fine", cache=cache)
     patch = _patch_pattern(st, 0)
     q = st.samples_per_lenslet
     nl = patch.shape[0] // q
     tile = patch.reshape(nl, q, nl, q).sum(axis=(0, 2))
-    cv = _Canvas(grid, shape, q)
-    cv.image[:] = np.tile(tile, (len(cv.kr), len(cv.lr))).astype(np.float32)
-    img = cv.integrate()
+    cv = _sensor_canvas(grid, shape, q)
+    cv.image[:] = np.tile(tile, cv.shape_lenslets).astype(np.float32)
+    img = _integrate(cv, grid, shape)
     rows, cols = shape
     rr, cc = np.meshgrid(
         np.arange(rows) - (rows - 1) / 2, np.arange(cols) - (cols - 1) / 2, indexing="ij"
@@ -623,7 +710,7 @@ def cell_footprints(
     sensor_shape_px: tuple[int, int] | None = None,
     scattering: Scattering | None = None,
     cell_level: str = "fine",
-    sampling: psf.Sampling | None = None,
+    sampling: Sampling | None = None,
     cache: bool = True,
     progress: bool = False,
 ) -> np.ndarray:
@@ -684,7 +771,7 @@ def background_image(
     *,
     grid: LensletGrid | None = None,
     sensor_shape_px: tuple[int, int] | None = None,
-    sampling: psf.Sampling | None = None,
+    sampling: Sampling | None = None,
     cache: bool = True,
 ) -> np.ndarray:
     """The scattering background alone (expected photons per pixel, float32): the random

@@ -60,8 +60,8 @@ from typing import Any
 
 import array_api_compat
 
-from .._threads import one_blas_thread
 from ..errors import InputError
+from ..parallel import one_blas_thread
 
 __all__ = ["CSCResult", "reconstruct", "objective", "lambda_max", "cbpdn"]
 
@@ -198,7 +198,7 @@ def _fft_module(xp: Any) -> _FFT:
 
 
 def _blas_one_thread(xp: Any) -> contextlib.AbstractContextManager[Any]:
-    """One BLAS thread for NumPy-backed arrays (:func:`lfmloc._threads.one_blas_thread`)."""
+    """One BLAS thread for NumPy-backed arrays (:func:`lfmloc.parallel.one_blas_thread`)."""
     if not (
         array_api_compat.is_numpy_namespace(xp)
         or array_api_compat.is_array_api_strict_namespace(xp)

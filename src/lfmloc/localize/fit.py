@@ -18,7 +18,7 @@ every ``theta`` (variable projection), so the problem handed to
 :func:`scipy.optimize.least_squares` (trust-region reflective, with bounds)
 has three unknowns; its Jacobian is Kaufman's variable-projection Jacobian,
 from the analytic derivatives of the trilinear interpolation of ``s`` on the
-source stack's lattice (:func:`lfmloc.localize.dictionary.source_stack`).
+source stack's lattice (:func:`lfmloc.forward.source_stack`).
 
 With a fitted radius (:meth:`CellFitter.use_radii`) ``theta = (x, y, z, r)``
 and ``s(theta)`` is interpolated linearly in ``r`` between the ball stacks
@@ -57,8 +57,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from .. import forward
 from ..decode.lightfield import LightField
-from ..forward import psf
 
 __all__ = ["CellFit", "CellFitter", "WindowProblem", "explained_fraction"]
 
@@ -147,7 +147,7 @@ class CellFitter:
     """
 
     def __init__(
-        self, lf: LightField, stack: psf.PatternStack, read_variance: float, radius_um: float
+        self, lf: LightField, stack: forward.PatternStack, read_variance: float, radius_um: float
     ) -> None:
         self.lf = lf
         n = lf.n_angular
@@ -166,12 +166,14 @@ class CellFitter:
         self.model = np.zeros_like(self.data)
         self.use(stack, radius_um)
 
-    def use(self, stack: psf.PatternStack, radius_um: float) -> None:
+    def use(self, stack: forward.PatternStack, radius_um: float) -> None:
         """Fit with another source stack from now on (e.g. the small ball), radius fixed."""
         self.use_radii([(float(radius_um), stack)])
 
     def use_radii(
-        self, stacks: list[tuple[float, psf.PatternStack]] | tuple, start_um: float | None = None
+        self,
+        stacks: list[tuple[float, forward.PatternStack]] | tuple,
+        start_um: float | None = None,
     ) -> None:
         """Fit the radius too, between the radii of these ``(radius_um, stack)`` pairs
         (increasing radii, stacks on the same lattice); one pair fixes the radius.
@@ -253,7 +255,7 @@ class CellFitter:
         return w, dw
 
     def _nodes_one(
-        self, st: psf.PatternStack, theta: np.ndarray, box, out: np.ndarray,
+        self, st: forward.PatternStack, theta: np.ndarray, box, out: np.ndarray,
         memo: dict | None = None, slot: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """The 8 trilinear nodes of one stack: patterns into ``out`` (8, n) unless ``memo``

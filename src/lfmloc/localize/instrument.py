@@ -12,7 +12,7 @@ likelihood, jointly with every bead's position and brightness::
 
 with the weights, background and variable projection of the per-cell fit
 (:mod:`lfmloc.localize.fit`), ``s`` the exact wave-optics pattern of a point
-(:func:`lfmloc.forward.psf.point_pattern`, blurred as rectification does),
+(:func:`lfmloc.forward.point_pattern`, blurred as rectification does),
 and ``theta`` the chosen instrument parameters (:data:`PARAMETERS`). The
 Jacobian is taken by finite differences; a bead's residuals depend only on
 its own position and on ``theta`` (a sparse Jacobian), so one step costs a few
@@ -35,11 +35,10 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
+from .. import forward
 from ..decode.lightfield import LightField
 from ..errors import InputError
-from ..forward import psf
 from ..optics import Microscope
-from . import dictionary as _dictionary
 from .fit import CellFit
 
 __all__ = ["PARAMETERS", "PSFFit", "select_beads", "fit_psf"]
@@ -199,12 +198,13 @@ class _Bead:
         self.start = np.array([fit.x_lenslet_um, fit.y_lenslet_um, fit.z_um])
         self.q = q
 
-    def source(self, optics: Microscope, xyz: np.ndarray, sampling: psf.Sampling) -> np.ndarray:
+    def source(self, optics: Microscope, xyz: np.ndarray, sampling: forward.Sampling) -> np.ndarray:
         """The unit point's light field in the window (weighted), flat."""
         half = self.half
-        pat, _ = psf.point_pattern(optics, float(xyz[0]), float(xyz[1]), float(xyz[2]), sampling,
-                                   n_lenslets=2 * half + 1, centre_lenslet=self.centre)
-        pat = _dictionary._blur(pat)
+        pat, _ = forward.point_pattern(optics, float(xyz[0]), float(xyz[1]), float(xyz[2]),
+                                       sampling, n_lenslets=2 * half + 1,
+                                       centre_lenslet=self.centre)
+        pat = forward.blur_as_rectified(pat)
         k0, k1, l0, l1 = self.box
         kc, lc = self.kl
         q = self.q
@@ -279,9 +279,9 @@ def fit_psf(
         lo if n == "lenslet_focal_length_um" else hi for n, (lo, hi) in zip(names, lo_hi,
                                                                              strict=True)
     ])  # fmt: skip
-    fine = psf.choose_sampling(_with(optics, names, extreme), pixels_per_lenslet=q)
-    base = psf.choose_sampling(optics, pixels_per_lenslet=q)
-    sampling = psf.Sampling(q, max(fine.oversampling, base.oversampling),
+    fine = forward.choose_sampling(_with(optics, names, extreme), pixels_per_lenslet=q)
+    base = forward.choose_sampling(optics, pixels_per_lenslet=q)
+    sampling = forward.Sampling(q, max(fine.oversampling, base.oversampling),
                             max(fine.theta_order, base.theta_order))  # fmt: skip
     theta0 = np.array([_nominal_value(optics, n) for n in names])
     nb = len(windows)

@@ -16,9 +16,9 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+from .. import forward
 from ..cache import cache_dir
 from ..errors import InputError
-from ..forward import psf
 from ..optics import Microscope
 from . import dictionary as dic_mod
 from .settings import MODEL_FIELDS, Settings
@@ -41,7 +41,7 @@ class Models:
         EPI atoms over the settings' depths.
     stack : PatternStack
         Light fields of the fit's model (a ball of ``radius_um``; a point for
-        0) on the source lattice (:func:`~lfmloc.localize.dictionary.source_stack`).
+        0) on the source lattice (:func:`~lfmloc.forward.source_stack`).
         The ball atoms are taken from it.
     small_stack : PatternStack or None
         The same for balls of ``small_radius_um`` (None when that is None).
@@ -57,16 +57,16 @@ class Models:
     optics: Microscope
     settings: Settings
     dictionary: dic_mod.Dictionary
-    stack: psf.PatternStack
-    small_stack: psf.PatternStack | None
+    stack: forward.PatternStack
+    small_stack: forward.PatternStack | None
     seconds: float
-    radius_stacks: tuple[tuple[float, psf.PatternStack], ...] = ()
+    radius_stacks: tuple[tuple[float, forward.PatternStack], ...] = ()
 
     def check(self, optics: Microscope | None = None, settings: Settings | None = None) -> None:
         """Refuse optics or settings these models were not built for (one-line InputError)."""
         if optics is not None:
             diff = [
-                f for f in psf.PSF_FIELDS if getattr(optics, f) != getattr(self.optics, f)
+                f for f in forward.PSF_FIELDS if getattr(optics, f) != getattr(self.optics, f)
             ]
             if diff:
                 raise InputError(
@@ -97,7 +97,7 @@ class Models:
             "radius_nodes_um": [r for r, _ in self.radius_stacks],
         }
 
-    def stack_for(self, radius_um: float) -> psf.PatternStack | None:
+    def stack_for(self, radius_um: float) -> forward.PatternStack | None:
         """The source stack of exactly this radius, if one was built."""
         r = float(radius_um)
         if abs(r - self.settings.fit_radius_um) < 1e-9:
@@ -114,7 +114,7 @@ def _checked_dictionary(
     dic: dic_mod.Dictionary, optics: Microscope, settings: Settings
 ) -> dic_mod.Dictionary:
     """A user's dictionary: the same optics, covering the depths; its atoms in that range."""
-    diff = [f for f in psf.PSF_FIELDS if getattr(dic.optics, f) != getattr(optics, f)]
+    diff = [f for f in forward.PSF_FIELDS if getattr(dic.optics, f) != getattr(optics, f)]
     if diff:
         raise InputError(
             f"the dictionary was built for other optics ({', '.join(diff)} differ); "
@@ -177,7 +177,7 @@ def prepare(
     if dictionary is None and settings.kind == "point" and r_fit != 0:
         radii.append(0.0)  # point atoms beside a ball fit
     t = time.perf_counter()
-    missing = {r: dic_mod.missing_depths(optics, depths, r) for r in radii}
+    missing = {r: forward.missing_depths(optics, depths, r) for r in radii}
     todo = max(missing.values())
     if log is not None and todo:
         log(
@@ -188,11 +188,11 @@ def prepare(
     points = None  # the point patterns every stack to build needs, computed (or loaded) once
     balls = [r for r, n in missing.items() if n and r > 0]
     if balls:
-        need = dic_mod.stack_depths(depths, max(balls), 1.0)
-        points = psf.PatternComputer(optics).stack(need, 5, level="pixel", progress=progress)
+        need = forward.stack_depths(depths, max(balls), 1.0)
+        points = forward.PatternComputer(optics).stack(need, 5, level="pixel", progress=progress)
 
-    def source(r: float) -> psf.PatternStack:
-        return dic_mod.source_stack(optics, depths, r, points=points, progress=progress)
+    def source(r: float) -> forward.PatternStack:
+        return forward.source_stack(optics, depths, r, points=points, progress=progress)
 
     stack = source(r_fit)
     if dictionary is not None:

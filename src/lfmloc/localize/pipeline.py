@@ -30,12 +30,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._threads import one_blas_thread
 from ..camera import Camera
 from ..decode import purify
 from ..decode.grid import LensletGrid, sensor_px_to_specimen
 from ..decode.lightfield import LightField, rectify
 from ..errors import InputError
+from ..parallel import one_blas_thread
 from .accept import accept
 from .detect import Candidates, code_epis, detect, epi_noise, epi_signals
 from .dictionary import Dictionary

@@ -154,7 +154,7 @@ def localize_frames(
     cannot be localized raises :class:`~lfmloc.errors.InputError`.
     """
     from ..cli._common import check_grid_pitch
-    from ..forward import psf
+    from ..forward import check_depths_in_model
     from ..localize import localize, prepare
 
     stack = np.asarray(frames)
@@ -168,7 +168,7 @@ def localize_frames(
     check_grid_pitch(grid, sized, "the lattice")
     grid = grid.recentred(shape)
     reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.radius_um
-    psf.check_depths_in_model(sized, [reach], "the depths (with the cells' radius)")
+    check_depths_in_model(sized, [reach], "the depths (with the cells' radius)")
     n = len(stack)
     yield ("models", 0, n)
     models = prepare(sized, settings, log=log)

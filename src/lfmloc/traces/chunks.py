@@ -104,14 +104,14 @@ def demix_chunk(
 
     Notes
     -----
-    Runs with one BLAS thread (:func:`lfmloc._threads.one_blas_thread`), as a
+    Runs with one BLAS thread (:func:`lfmloc.parallel.one_blas_thread`), as a
     dask worker does anyway: the products are small (a frame times the
     background's few bumps, Cholesky solves of ~100 unknowns), and on this
     2-core machine under load the default two threads made the demixing of a
     512 x 512 px, 400-frame recording take 0.57 to 3.45 s against 0.52 to 0.54 s
     with one.
     """
-    from .._threads import one_blas_thread
+    from ..parallel import one_blas_thread
 
     with one_blas_thread():
         return _demix_chunk(frames, start, demixer, camera, solver)
