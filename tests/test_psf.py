@@ -236,11 +236,11 @@ def test_ball_weights_invariants(scope):
     p = scope.lenslet_pitch_specimen_um
     for x, y, z, r in [(0.3, -1.7, 9.6, 5.0), (2.49, 0.0, 10.0, 3.0), (-7.2, 4.4, 11.1, 4.5)]:
         w = forward.ball_weights(scope, depths, 5, x, y, z, r)
-        wt = np.array([t[5] for t in w])
+        wt = np.array([t.weight for t in w])
         assert wt.sum() == pytest.approx(1.0) and wt.min() > 0
-        px = np.array([t[4] * p + offs[t[2]] for t in w])
-        py = np.array([t[3] * p + offs[t[1]] for t in w])
-        pz = np.array([depths[t[0]] for t in w])
+        px = np.array([t.lenslet_col * p + offs[t.offset_col] for t in w])
+        py = np.array([t.lenslet_row * p + offs[t.offset_row] for t in w])
+        pz = np.array([depths[t.depth_index] for t in w])
         # the weights' centroid is the ball's centre; their spread is a ball's (r^2 / 5)
         assert np.allclose([wt @ px, wt @ py, wt @ pz], [x, y, z], atol=0.02)
         assert wt @ (px - x) ** 2 == pytest.approx(r**2 / 5, rel=0.1)

@@ -1,4 +1,11 @@
-"""Wave-optics light-field point-spread function (Broxton et al. 2013; Song et al. 2020, suppl. A).
+"""Point patterns: the light of a point source through the lenslets to the sensor.
+
+The wave-optics light-field point-spread function (Broxton et al. 2013; Song
+et al. 2020, suppl. A). This module holds steps 2 to 5 of the chain
+(:class:`Propagator`: lenslet phase, Fresnel propagation, pixel integration;
+the 2-D pupil path of the native-plane field) and :func:`point_pattern`;
+step 1 is :mod:`lfmloc.forward.debye`, the pupil phase
+:mod:`lfmloc.forward.pupil`, the grids' sizes :mod:`lfmloc.forward.sampling`.
 
 The chain, for a point source at ``(x, y, z)`` in the specimen:
 
