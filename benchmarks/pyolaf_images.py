@@ -26,7 +26,7 @@ made with pyolaf 0.2.1 (Broxton et al. 2013 wave-optics model) instead:
    same linear map, minutes instead of hours (``--validate`` compares it with
    ``pyolaf.project.LFM_forwardProject`` on one cell and one plane).
 4. Resampling onto the camera: the lenslet-aligned image (photons per
-   rectified pixel) is put on an :class:`lfmloc.forward.simulate._Canvas` of the
+   rectified pixel) is put on a sensor canvas (:mod:`lfmloc.forward.simulate`) of the
    rotated, non-integer (19.23 px per lenslet) grid with a sub-pixel offset
    and integrated over every camera pixel (3 x 3 Gauss rule, bilinear
    interpolation; photons conserved). The patterns sum to one and the voxels
@@ -371,7 +371,7 @@ def make_pyolaf_image(
     abs_depths = np.unique(np.abs(np.round(depths_pyolaf, 9)))
 
     # canvas of the lenslets touching the sensor, padded by the patterns' reach
-    cv = sim._Canvas(grid, shape, sized.rectified_pixels_per_lenslet)
+    cv = sim._sensor_canvas(grid, shape, sized.rectified_pixels_per_lenslet)
     q = cv.q
     timings: dict = {"patterns_s": {}}
     rect = None
@@ -403,8 +403,8 @@ def make_pyolaf_image(
                     if j != jplane[0]:
                         continue
                     # rectified pixel of voxel r: 19 (n - kr.start) + 9 + a = r + 19 kr0 + 9
-                    ok = rk - q * cv.kr.start + (q - 1) // 2 + pad - c
-                    ol = rl - q * cv.lr.start + (q - 1) // 2 + pad - c
+                    ok = rk - q * cv.origin[0] + (q - 1) // 2 + pad - c
+                    ol = rl - q * cv.origin[1] + (q - 1) // 2 + pad - c
                     target = cell_canvases.get(i)
                     for t in range(len(w)):
                         a = int((rk[t] + hv) % nv)  # sub-lenslet voxel 0..18 (9 = centre)
@@ -418,7 +418,7 @@ def make_pyolaf_image(
 
     def to_camera(img: np.ndarray) -> np.ndarray:
         cv.image[:] = img[pad:-pad, pad:-pad].astype(np.float32)
-        return cv.integrate()
+        return sim._integrate(cv, grid, shape)
 
     expected = to_camera(rect).astype(np.float32)
     cam = sim.Camera() if camera is None else camera
