@@ -34,7 +34,7 @@ def test_ball_light_field_matches_a_rectified_simulation(scope, points):
     xl, yl = _to_lenslet_frame(sized, grid, scene)
     errs = {}
     for blur in (False, True):
-        model, kl = dc.ball_light_field(
+        model, kl = forward.ball_light_field(
             points, xl[0], yl[0], 12.0, 5.0, 11, rectification_blur=blur
         )
         model *= 1e5 / scope.collection_efficiency
@@ -48,14 +48,14 @@ def test_ball_light_field_matches_a_rectified_simulation(scope, points):
 
 
 def test_source_stack_interpolates_balls(scope, points):
-    st = dc.source_stack(scope, np.arange(10.0, 15.0), 5.0, points=points)
+    st = forward.source_stack(scope, np.arange(10.0, 15.0), 5.0, points=points)
     # on a lattice node: exactly the stored ball
-    node = dc.source_light_field(st, 1.0, -2.0, 12.0, 11, (0, 0))
-    direct, _ = dc.ball_light_field(points, 1.0, -2.0, 12.0, 5.0, 11, (0, 0))
+    node = forward.source_light_field(st, 1.0, -2.0, 12.0, 11, (0, 0))
+    direct, _ = forward.ball_light_field(points, 1.0, -2.0, 12.0, 5.0, 11, (0, 0))
     assert np.linalg.norm(node - direct) / np.linalg.norm(direct) < 5e-3  # trimmed tails only
     # between nodes: trilinear interpolation of balls, close to the ball rendered there
-    mid = dc.source_light_field(st, 1.37, -0.61, 12.45, 11, (0, 0))
-    ref, _ = dc.ball_light_field(points, 1.37, -0.61, 12.45, 5.0, 11, (0, 0))
+    mid = forward.source_light_field(st, 1.37, -0.61, 12.45, 11, (0, 0))
+    ref, _ = forward.ball_light_field(points, 1.37, -0.61, 12.45, 5.0, 11, (0, 0))
     assert np.linalg.norm(mid - ref) / np.linalg.norm(ref) < 0.03
     # energy: the collection efficiency, whatever the position
     assert abs(mid.sum() / scope.collection_efficiency - 1) < 0.02
@@ -64,7 +64,7 @@ def test_source_stack_interpolates_balls(scope, points):
 def test_ray_atoms_follow_the_wave_optics_parallax(scope, far_points):
     """Geometric ray shifts vs the centroid per angular sample of the point-source atoms."""
     pts = dc.build_dictionary(scope, np.array([-20.0, 20.0]), kind="point",
-                              stack=dc.source_stack(scope, np.array([-20.0, 20.0]), 0.0,
+                              stack=forward.source_stack(scope, np.array([-20.0, 20.0]), 0.0,
                                                     points=far_points))  # fmt: skip
     for m, z in enumerate(pts.depths_um):
         a = pts.atoms[m].astype(float)
@@ -78,7 +78,7 @@ def test_ray_atoms_follow_the_wave_optics_parallax(scope, far_points):
 
 
 def test_atoms_are_unit_norm_and_hold_the_blur(scope, far_points):
-    st = dc.source_stack(scope, np.array([-20.0, 20.0]), 0.0, points=far_points)
+    st = forward.source_stack(scope, np.array([-20.0, 20.0]), 0.0, points=far_points)
     d = dc.build_dictionary(scope, np.array([-20.0, 20.0]), kind="point", stack=st)
     assert np.allclose(np.linalg.norm(d.atoms.reshape(2, -1), axis=1), 1.0, atol=1e-5)
     # light within the atom's width: the first and last lenslet columns are nearly dark

@@ -450,8 +450,8 @@ def simulate(
     computer = PatternComputer(optics, sampling)
     canvases = _SensorCanvases(grid, shape, sampling)
     sources = _Sources(x_l, y_l, fb)
-    _render_cells(computer, scene, sources, canvases(cell_level) if np.any(scene.radius_um > 0)
-                  else None, n_offsets, depth_step_um, cell_level, cache, progress)  # fmt: skip
+    _render_cells(computer, scene, sources, canvases, cell_level, n_offsets, depth_step_um,
+                  cache, progress)  # fmt: skip
     _render_beads(optics, sampling, scene, sources, canvases)
     params: dict = {}
     if scattering is not None and (len(scene) or scattering.background_photons_per_px > 0):
@@ -521,16 +521,16 @@ def _render_cells(
     computer: PatternComputer,
     scene: Scene,
     sources: _Sources,
-    cv: Canvas | None,
+    canvases: _SensorCanvases,
+    level: str,
     n_offsets: int,
     depth_step_um: float,
-    level: str,
     cache: bool,
     progress: bool,
 ) -> None:
-    """Add the cells (balls, radius > 0) to ``cv``: their weights on the source lattice,
-    rendered from the point patterns of ``level``, eight depths at a time at the fine level
-    (the patterns are streamed over depths)."""
+    """Add the cells (balls, radius > 0) to the canvas of ``level``: their weights on the
+    source lattice, rendered from the point patterns of ``level``, eight depths at a time at
+    the fine level (the patterns are streamed over depths)."""
     cells = np.nonzero(scene.radius_um > 0)[0]
     if not len(cells):
         return
@@ -548,6 +548,7 @@ def _render_cells(
             scaled = w._replace(weight=w.weight * scene.brightness[i] * sources.ballistic[i] / eff)
             by_depth.setdefault(w.depth_index, []).append(scaled)
     used = sorted(by_depth)
+    cv = canvases(level)
     chunk = len(used) if level == "pixel" else 8  # fine patterns: stream over depths
     bar = None
     if progress:
