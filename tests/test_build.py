@@ -10,7 +10,6 @@ import pytest
 
 from lfmloc import forward, parallel
 from lfmloc.errors import InputError
-from lfmloc.localize import dictionary as dic
 
 
 def _rel(a, b):
@@ -100,7 +99,7 @@ def test_swept_balls_with_strides_give_each_ball_rendered_alone(scope, monkeypat
     def strides(optics, depths_um, n_offsets):
         return np.where(np.round(np.asarray(depths_um)) % 2 == 0, 2, 1)
 
-    monkeypatch.setattr(dic, "ball_strides", strides)
+    monkeypatch.setattr(forward.balls.sweep, "ball_strides", strides)
     depths = np.arange(-2.0, 2.5, 1.0)
     stack = forward.source_stack(scope, depths, r, n, cache=False)
     points = forward.pattern_stack(scope, forward.stack_depths(depths, r, 1.0), n, cache=False)
