@@ -3,7 +3,7 @@
 Everything lfmloc computes once per instrument (light-field patterns per
 depth, ball source stacks, EPI dictionaries) is kept in :func:`cache_dir`,
 one ``.npz`` file per entry, named by a hash of everything it depends on
-(the optics fields of :data:`lfmloc.forward.psf.PSF_FIELDS`, the sampling,
+(the optics fields of :data:`lfmloc.forward.build.PSF_FIELDS`, the sampling,
 the depth, and a digest of the source code that computes it,
 :func:`source_digest`). An unreadable or mismatched entry is
 recomputed; a full disk only costs speed. A cache folder that is a file or
@@ -148,7 +148,7 @@ def cache_dir(*, writable: bool = True) -> Path:
 @functools.lru_cache(maxsize=8)
 def source_digest(*modules: str) -> str:
     """A hash of the code of lfmloc ``modules`` (paths relative to the package, e.g.
-    ``"forward/psf.py"``): part of every cache key, so that any change to the code that
+    ``"forward/build.py"``): part of every cache key, so that any change to the code that
     computes an entry invalidates it, without a version number to remember. Docstrings and
     comments do not count (the hash is of the syntax tree without them)."""
     root = Path(__file__).parent
