@@ -6,47 +6,58 @@
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
+# one stamp per set of extras: `make demo` installs only lfmloc and what it runs
+CORE   := $(VENV)/.installed-core
+DEV    := $(VENV)/.installed-dev
+DOCS   := $(VENV)/.installed-docs
 DEMO_OUT ?= demo_output
 
 .PHONY: install demo test test-all lint bench experiments experiments-quick docs clean
 
-$(STAMP): pyproject.toml
-	$(PYTHON) -m venv $(VENV)
+$(CORE): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e .
+	touch $(CORE)
+
+$(DEV): $(CORE)
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(DEV)
+
+$(DOCS): $(DEV)
 	$(BIN)/python -m pip install --quiet -e ".[dev,docs]"
-	touch $(STAMP)
+	touch $(DOCS)
 
-install: $(STAMP)
+install: $(CORE)
 
-demo: $(STAMP)
+demo: $(CORE)
 	$(BIN)/lfmloc demo --out $(DEMO_OUT) --force
 
-test: $(STAMP)
+test: $(DEV)
 	$(BIN)/ruff check src tests benchmarks experiments
 	$(BIN)/python -m pytest -q
 
-test-all: $(STAMP)
+test-all: $(DEV)
 	$(BIN)/python -m pytest -q -m "slow or not slow"
 
-lint: $(STAMP)
+lint: $(DEV)
 	$(BIN)/ruff check src tests benchmarks experiments
 
 # the paper's experiments, the peers and the Cramer-Rao bound: docs/results.md, docs/img/
-experiments: $(STAMP)
+experiments: $(DEV)
 	MPLBACKEND=Agg $(BIN)/python experiments/run_all.py
 
 # a reduced run (under 5 minutes) into experiments/out-quick/; CI runs it
-experiments-quick: $(STAMP)
+experiments-quick: $(DEV)
 	MPLBACKEND=Agg $(BIN)/python experiments/run_all.py --quick
 
 # the documentation site: the pages, the API, the command line and the gallery (run on
 # simulated data, seconds per example); any warning fails the build
-docs: $(STAMP)
+docs: $(DOCS)
 	MPLBACKEND=Agg $(BIN)/sphinx-build -W --keep-going -q -b html docs docs/_build/html
 	@echo "docs/_build/html/index.html"
 
-bench: $(STAMP)
+bench: $(DEV)
 	$(BIN)/python benchmarks/bench_psf.py
 
 clean:
