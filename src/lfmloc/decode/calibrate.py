@@ -25,6 +25,20 @@ the sensor is split into tiles, the mean micro-image of each tile is sampled
 pupil's disc, above half its plateau, which the diffuse light fills whatever
 the cells do) gives the tile's offset, and an affine lattice through the tile
 offsets updates the grid (three rounds).
+
+A clear frame of a few cells lights only the lenslets behind them; the rest
+hold camera noise, and the lit micro-images hold spots, not discs. The spots
+of a cell out of focus repeat with a depth-dependent period, not the lenslet
+pitch, so the spectrum gives the lattice's orientation but not its pitch, and
+the centroids of step 2 are as far off as the spots. Data are therefore also
+calibrated from their lit *footprints*: the grid starts at the optics' pitch,
+the spectrum's orientation and the origin given by the phase of the light at
+the lattice frequencies; the lit lenslets are grouped into connected
+footprints, and the centroid of each footprint's summed micro-image, whose
+spots sweep the pupil's disc symmetrically about the lattice node, gives the
+footprint's offset; an affine lattice through the footprints' offsets updates
+the grid (four rounds). Of the two grids, the one that puts more of the light
+above the camera noise inside the pupil's discs is kept.
 """
 
 from __future__ import annotations
@@ -48,6 +62,10 @@ __all__ = ["calibrate_grid", "CalibrationReport", "PitchMismatchWarning"]
 MAX_RESIDUAL_PITCH = 0.1
 #: A measured pitch this far (relative) from the optics' is refused; 2 % warns.
 MAX_PITCH_ERROR = 0.05
+#: The footprints' lattice is refused above this rms residual (in pitches): one footprint's
+#: offset scatters by about 0.1 pitch (cells overlap or are cut by the sensor's edge), their
+#: lattice fits a simulated clear 2048 x 2048 frame of 20 cells to 0.05 px.
+MAX_FOOTPRINT_RESIDUAL_PITCH = 0.25
 
 
 class PitchMismatchWarning(UserWarning):
@@ -73,8 +91,16 @@ def _flat_field(image: np.ndarray, pitch: float) -> np.ndarray:
     return img / np.maximum(smooth, floor)
 
 
-def _spectral_lattice(flat: np.ndarray, pitch: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Two lattice vectors (row, col) in pixels from the spectrum's fundamental peaks."""
+def _spectral_lattice(
+    flat: np.ndarray, pitch: float, blob: bool = False
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Two lattice vectors (row, col) in pixels from the spectrum's fundamental peaks.
+
+    With ``blob`` each peak is the power-weighted centroid of the spectrum above its
+    background within 0.15 of the fundamental's radius (a sparse frame's peaks are
+    blobs as wide as the inverse of its lit footprints), else the brightest bin
+    refined by parabolas.
+    """
     rows, cols = flat.shape
     n = 1 << int(math.ceil(math.log2(max(rows, cols))))
     win = np.outer(np.hanning(rows), np.hanning(cols))
@@ -102,6 +128,11 @@ def _spectral_lattice(flat: np.ndarray, pitch: float) -> tuple[np.ndarray, np.nd
     def peak(sel):
         idx = np.argmax(np.where(sel, spec, -np.inf))
         py, px = np.unravel_index(idx, spec.shape)
+        if blob:
+            near = np.hypot(yy - (py - c), xx - (px - c)) <= max(2.0, 0.15 * f0)
+            wts = np.clip(spec[near] - background, 0.0, None)
+            gy, gx = (wts * yy[near]).sum() / wts.sum(), (wts * xx[near]).sum() / wts.sum()
+            return np.array([gy, gx]) / n, spec[py, px], math.atan2(py - c, px - c)
         dy = refine(spec[py - 1, px], spec[py + 1, px], spec[py, px])
         dx = refine(spec[py, px - 1], spec[py, px + 1], spec[py, px])
         return np.array([py - c + dy, px - c + dx]) / n, spec[py, px], math.atan2(py - c, px - c)
@@ -202,6 +233,168 @@ def _refine_with_templates(
     return g
 
 
+def _noise_clipped(image: np.ndarray) -> np.ndarray:
+    """The image above its dark level plus three standard deviations of the camera noise
+    (estimated from neighbouring-pixel differences), zero elsewhere; hot pixels removed."""
+    d = np.diff(image, axis=1)
+    sigma = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / math.sqrt(2.0)
+    img = ndimage.median_filter(image, size=3)
+    return np.clip(img - np.percentile(img, 1.0) - 3.0 * sigma, 0.0, None)
+
+
+def _disc_score(clipped: np.ndarray, grid: LensletGrid, fill: float = 0.8) -> float:
+    """Fraction of the light above the noise that falls inside the pupil's discs of
+    ``grid`` (diameter ``fill`` pitches about each node): near 1 for the right lattice,
+    about the discs' share of the area for a wrong one."""
+    rows, cols = clipped.shape
+    step = 2 if clipped.size > 1 << 20 else 1
+    rr, cc = np.mgrid[0:rows:step, 0:cols:step]
+    w = clipped[::step, ::step]
+    k, l = grid.sensor_to_lenslet(rr, cc)
+    dr, dc = grid.lenslet_to_sensor(k - np.round(k), l - np.round(l))
+    dist = np.hypot(dr - grid.origin_px[0], dc - grid.origin_px[1])
+    total = float(w.sum())
+    inside = dist < 0.5 * fill * float(np.mean(grid.pitch_px))
+    return float(w[inside].sum()) / total if total > 0 else 0.0
+
+
+def _refine_with_footprints(
+    flat: np.ndarray, grid: LensletGrid, n_iter: int = 4, sub: int = 2
+) -> tuple[LensletGrid, int, float]:
+    """Refine ``grid`` from the lit footprints of a sparse frame (see module doc).
+
+    Returns the grid, the number of lit lenslets used and the rms residual (px) of
+    the footprints' offsets about the fitted lattice.
+    """
+    rows, cols = flat.shape
+    g = grid
+    n_used, rms = 0, math.inf
+    for _ in range(n_iter):
+        kr, lr = g.lenslet_range(flat.shape, whole=True)
+        kk, ll = np.meshgrid(np.array(kr), np.array(lr), indexing="ij")
+        pitch = float(np.mean(g.pitch_px))
+        h = int(math.ceil(0.5 * pitch))
+        off = np.arange(-h * sub, h * sub + 1) / sub
+        oy, ox = np.meshgrid(off, off, indexing="ij")
+        own = (np.abs(oy) <= 0.5 * pitch) & (np.abs(ox) <= 0.5 * pitch)
+        rc, cc = g.lenslet_to_sensor(kk, ll)
+        ok = (rc - h > 0) & (rc + h < rows - 1) & (cc - h > 0) & (cc + h < cols - 1)
+        rr = np.clip(rc[..., None, None] + oy, 0, rows - 1)
+        cs = np.clip(cc[..., None, None] + ox, 0, cols - 1)
+        vals = ndimage.map_coordinates(flat, [rr.ravel(), cs.ravel()], order=1)
+        vals = vals.reshape(rr.shape) * own
+        mass = vals.sum(axis=(2, 3)) * ok
+        top = float(np.percentile(mass[ok], 99)) if ok.any() else 0.0
+        if top <= 0:
+            break
+        for level in (0.1, 0.2, 0.4):  # split merged footprints until three are apart
+            lab, n = ndimage.label(mass > level * top)
+            groups = [lab == i for i in range(1, n + 1)]
+            groups = [sel for sel in groups if sel.sum() >= 4]
+            if len(groups) >= 3:
+                break
+        if not groups:
+            break
+        idx, obs, wts = [], [], []
+        for sel in groups:
+            t = vals[sel].sum(axis=0)
+            m = float(t.sum())
+            km, lm = float(kk[sel].mean()), float(ll[sel].mean())
+            r0, c0 = g.lenslet_to_sensor(km, lm)
+            idx.append((km, lm))
+            obs.append((float(r0) + (t * oy).sum() / m, float(c0) + (t * ox).sum() / m))
+            wts.append(math.sqrt(float(sel.sum())))
+        n_used = int(sum(sel.sum() for sel in groups))
+        obs_a, w = np.array(obs), np.array(wts)[:, None]
+        if len(obs) < 3:  # too few footprints for a lattice: shift the origin only
+            pred = np.array([g.lenslet_to_sensor(k, l) for k, l in idx], float)
+            shift = np.sum((obs_a - pred) * w, axis=0) / w.sum()
+            g = LensletGrid(
+                g.pitch_px, g.rotation_deg, (g.origin_px[0] + shift[0], g.origin_px[1] + shift[1])
+            ).recentred(flat.shape)
+            rms = float(np.sqrt(np.mean(np.sum((obs_a - pred - shift) ** 2, axis=1))))
+            continue
+        design = np.c_[np.ones(len(obs)), np.array(idx)]
+        keep = np.ones(len(obs), bool)
+        for _ in range(3):  # footprints of overlapping or clipped cells are lopsided: reject
+            coef, *_ = np.linalg.lstsq(design[keep] * w[keep], obs_a[keep] * w[keep], rcond=None)
+            d = np.hypot(*(obs_a - design @ coef).T)
+            new = d < max(3.0 * 1.4826 * float(np.median(d[keep])), 0.02 * pitch)
+            if new.sum() < 3 or np.array_equal(new, keep):
+                break
+            keep = new
+        rms = float(np.sqrt(np.mean(d[keep] ** 2)))
+        n_used = int(sum(sel.sum() for sel, k in zip(groups, keep, strict=True) if k))
+        g = _grid_from_affine(coef[0], coef[1], coef[2]).recentred(flat.shape)
+    return g, n_used, rms
+
+
+def _calibrate_sparse(
+    clipped: np.ndarray, pitch0: float
+) -> tuple[LensletGrid, CalibrationReport]:
+    """The grid of a clear frame that lights only some lenslets (see module doc)."""
+    rows, cols = clipped.shape
+    smooth = ndimage.uniform_filter(clipped, size=int(round(3 * pitch0)) | 1)
+    floor = max(0.1 * float(np.percentile(smooth, 99)), 1e-12)
+    flat = clipped / np.maximum(smooth, floor)  # every lit region weighs alike, the dark ones 0
+    u, v, contrast = _spectral_lattice(flat, pitch0, blob=True)
+    if contrast < 20.0:
+        raise InputError(
+            f"no lenslet pattern found (spectral peak only {contrast:.1f}x the background "
+            "at the expected pitch); is this a light-field image of this microscope?"
+        )
+    if abs(u[0]) < abs(u[1]):
+        u, v = v, u
+    if u[0] < 0:
+        u = -u
+    if v[1] < 0:
+        v = -v
+    # orientation only: the spots' period depends on the cells' depths, not the pitch
+    r1, r2 = math.atan2(u[1], u[0]), math.atan2(-v[0], v[1])
+    rot = math.atan2(math.sin(r1) + math.sin(r2), math.cos(r1) + math.cos(r2))
+    centre = ((rows - 1) / 2.0, (cols - 1) / 2.0)
+    g0 = LensletGrid((pitch0, pitch0), math.degrees(rot), centre)
+    recip = np.linalg.inv(g0.basis)  # rows: the reciprocal vectors (cycles per px)
+    yy = np.arange(rows, dtype=float)[:, None] - centre[0]
+    xx = np.arange(cols, dtype=float)[None, :] - centre[1]
+    phase = []
+    for gr, gc in recip:
+        z = np.sum(flat * np.exp(-2j * np.pi * gr * yy) * np.exp(-2j * np.pi * gc * xx))
+        phase.append(-np.angle(z) / (2.0 * np.pi))
+    o = np.array(centre) + g0.basis @ np.array(phase)
+    start = LensletGrid((pitch0, pitch0), g0.rotation_deg, (float(o[0]), float(o[1])))
+    grid, n_used, rms = _refine_with_footprints(flat, start.recentred(clipped.shape))
+    if n_used == 0:
+        raise InputError("no lit micro-images found; is the frame lit above the camera noise?")
+    if rms > MAX_FOOTPRINT_RESIDUAL_PITCH * pitch0:
+        raise InputError(
+            f"the lenslet lattice does not fit this image (residual {rms:.2f} px rms over "
+            f"{n_used} lit lenslets); check that the optics' {pitch0:.3f} pixels per lenslet "
+            "(pixel size, relay, binning) match the camera"
+        )
+    return grid, CalibrationReport(n_used, 0, rms, contrast)
+
+
+def _check_pitch(grid: LensletGrid, pitch0: float) -> None:
+    """Refuse a measured pitch more than 5 % from the optics'; warn beyond 2 %."""
+    for p in grid.pitch_px:
+        if abs(p - pitch0) > MAX_PITCH_ERROR * pitch0:
+            raise InputError(
+                f"the measured lenslet pitch {p:.3f} px is {abs(p / pitch0 - 1):.0%} from the "
+                f"optics' {pitch0:.3f} pixels per lenslet; correct the optics file (pixel size, "
+                "lenslet pitch, relay magnification) or check the image"
+            )
+    for p in grid.pitch_px:
+        if abs(p - pitch0) > 0.02 * pitch0:
+            warnings.warn(
+                f"measured lenslet pitch {p:.3f} px differs from the optics' "
+                f"{pitch0:.3f} pixels per lenslet by more than 2 %; check the optics file",
+                PitchMismatchWarning,
+                stacklevel=4,
+            )
+            break
+
+
 def _grid_from_affine(o: np.ndarray, u: np.ndarray, v: np.ndarray) -> LensletGrid:
     """LensletGrid of the lattice ``o + k u + l v`` (rotation: mean of both axes')."""
     r1 = math.atan2(u[1], u[0])
@@ -265,6 +458,39 @@ def calibrate_grid(
         )
     if float(img.max() - img.min()) <= 0:
         raise InputError("image is uniform: no lenslet pattern to calibrate from")
+    fill = min(optics.micro_image_fill, 1.0)
+    if not from_data:
+        return _calibrate_lattice(img, pitch0, False, reject_sigma)
+    # data: the centroid lattice and the footprints' lattice; the one whose discs hold
+    # more of the light is kept, with its warnings
+    clipped = _noise_clipped(img)
+    tries: list[tuple[float, LensletGrid, CalibrationReport, list]] = []
+    errors: list[InputError] = []
+    for attempt in ("lattice", "footprints"):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                if attempt == "lattice":
+                    grid, report = _calibrate_lattice(img, pitch0, True, reject_sigma)
+                else:
+                    grid, report = _calibrate_sparse(clipped, pitch0)
+                    _check_pitch(grid, pitch0)
+            except InputError as exc:
+                errors.append(exc)
+                continue
+        tries.append((_disc_score(clipped, grid, fill), grid, report, list(caught)))
+    if not tries:
+        raise errors[0]
+    _, grid, report, caught = max(tries, key=lambda t: t[0])
+    for w in caught:
+        warnings.warn(w.message, w.category, stacklevel=2)
+    return grid, report
+
+
+def _calibrate_lattice(
+    img: np.ndarray, pitch0: float, from_data: bool, reject_sigma: float
+) -> tuple[LensletGrid, CalibrationReport]:
+    """Steps 1 to 3 of the module docstring, and the templates for data."""
     flat = _flat_field(img, pitch0)
     u, v, contrast = _spectral_lattice(flat, pitch0)
     if contrast < 20.0:
@@ -352,20 +578,5 @@ def calibrate_grid(
     grid = _grid_from_affine(coef[0], coef[1], coef[2]).recentred(img.shape)
     if from_data:
         grid = _refine_with_templates(flat, grid)
-    for p in grid.pitch_px:
-        if abs(p - pitch0) > MAX_PITCH_ERROR * pitch0:
-            raise InputError(
-                f"the measured lenslet pitch {p:.3f} px is {abs(p / pitch0 - 1):.0%} from the "
-                f"optics' {pitch0:.3f} pixels per lenslet; correct the optics file (pixel size, "
-                "lenslet pitch, relay magnification) or check the image"
-            )
-    for p in grid.pitch_px:
-        if abs(p - pitch0) > 0.02 * pitch0:
-            warnings.warn(
-                f"measured lenslet pitch {p:.3f} px differs from the optics' "
-                f"{pitch0:.3f} pixels per lenslet by more than 2 %; check the optics file",
-                PitchMismatchWarning,
-                stacklevel=2,
-            )
-            break
+    _check_pitch(grid, pitch0)
     return grid, CalibrationReport(int(keep.sum()), n_rejected, rms, contrast)
