@@ -20,13 +20,24 @@ for a camera they were not measured on.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Camera"]
+__all__ = ["Camera", "CameraWarning", "check_offset"]
+
+
+#: A frame with more of its pixels below the camera offset is refused ...
+MAX_BELOW_OFFSET = 0.5
+#: ... and one with more than this fraction warns.
+WARN_BELOW_OFFSET = 0.05
+
+
+class CameraWarning(UserWarning):
+    """The camera's values do not look right for a frame."""
 
 
 @dataclass(frozen=True)
@@ -112,3 +123,43 @@ class Camera:
             f"offset {self.offset_adu:g} ADU, gain {self.gain_e_per_adu:g} e/ADU, "
             f"read noise {self.read_noise_e:g} e, saturation {self.max_adu} ADU"
         )
+
+
+def check_offset(raw: np.ndarray, camera: Camera) -> float:
+    """Check a frame (ADU) against the camera's offset; return the fraction below it.
+
+    A pixel counts as below the offset when it is more than three read-noise
+    standard deviations (at least 1 e) under ``camera.offset_adu``. With a
+    right offset that is about 0.1 % of the pixels of a dark region.
+
+    Raises
+    ------
+    InputError
+        When more than :data:`MAX_BELOW_OFFSET` (half) of the pixels are below
+        the offset: the offset is wrong (too high, or the frames are already
+        offset-corrected), and photons would be negative.
+
+    Warns
+    -----
+    CameraWarning
+        When more than :data:`WARN_BELOW_OFFSET` of them are.
+    """
+    raw = np.asarray(raw)
+    margin = 3.0 * max(camera.read_noise_e, 1.0) / camera.gain_e_per_adu
+    below = float(np.mean(raw < camera.offset_adu - margin))
+    if below > MAX_BELOW_OFFSET:
+        raise InputError(
+            f"{100 * below:.0f} % of the pixels are below the camera offset of "
+            f"{camera.offset_adu:g} ADU (the frame's median is {float(np.median(raw)):g} ADU); "
+            "give the camera's offset (--offset-adu, or --dark), 0 for offset-corrected frames"
+        )
+    if below > WARN_BELOW_OFFSET:
+        warnings.warn(
+            f"{100 * below:.0f} % of the pixels are below the camera offset of "
+            f"{camera.offset_adu:g} ADU (median {float(np.median(raw)):g}): the offset looks too "
+            "high; the fit's background absorbs a small error, but give the camera's offset",
+            CameraWarning,
+            stacklevel=2,
+        )
+    return below
+

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from .._checks import require_array, require_type
 from ..errors import InputError
 from ..optics import Microscope
 from .grid import LensletGrid
@@ -438,11 +439,19 @@ def calibrate_grid(
     Raises
     ------
     InputError
-        For a non-2-D or non-finite image, one too small for a few lenslets,
-        one without a lenslet pattern (uniform, pure noise, all zero), a
-        lattice that does not fit it (residual above 0.1 pitch) or a pitch
-        more than 5 % from the optics'.
+        For an ``image`` that is not an array (a path: read it first) or an
+        ``optics`` that is not a :class:`Microscope`, a non-2-D or non-finite
+        image, one too small for a few lenslets, one without a lenslet
+        pattern (uniform, pure noise, all zero), a lattice that does not fit
+        it (residual above 0.1 pitch) or a pitch more than 5 % from the optics'.
     """
+    require_array(image, "image", ndim=2, hint="read a TIFF with lfmloc.io.read_image(path)")
+    require_type(
+        optics,
+        Microscope,
+        "optics",
+        "give Microscope.preset('song2020') or Microscope.from_toml(path)",
+    )
     img = np.asarray(image)
     if not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
         raise InputError(f"image has dtype {img.dtype}; expected integer or real pixels")

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
+from .._checks import require_type
 from ..cache import cache_dir
 from ..errors import InputError
 from ..forward import psf
@@ -169,6 +170,26 @@ def prepare(
     >>> models.dictionary.atoms.shape
     (5, 19, 9)
     """
+    require_type(
+        optics,
+        Microscope,
+        "optics",
+        "give Microscope.preset('song2020') or Microscope.from_toml(path)",
+    )
+    if settings is not None:
+        require_type(
+            settings,
+            Settings,
+            "settings",
+            "give a Settings (Settings(**options) for a dict of options) or None",
+        )
+    if dictionary is not None:
+        require_type(
+            dictionary,
+            dic_mod.Dictionary,
+            "dictionary",
+            "give one from build_dictionary() or Dictionary.load(path), or None",
+        )
     settings = Settings() if settings is None else settings
     depths = settings.depths_um
     r_fit = settings.fit_radius_um
