@@ -39,6 +39,8 @@ import json
 import os
 import tempfile
 import uuid
+import warnings
+from dataclasses import dataclass, fields
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -49,7 +51,15 @@ from .. import __version__
 from ..errors import InputError
 from ..io import _default_mode, check_writable, json_safe
 
-__all__ = ["write_nwb", "check_nwb_output", "VOXEL_UM"]
+__all__ = [
+    "write_nwb",
+    "check_nwb_output",
+    "VOXEL_UM",
+    "SessionMetadata",
+    "SubjectMetadata",
+    "session_metadata",
+    "read_session_metadata",
+]
 
 #: Spacing of the voxel grid of the cells' masks (um): fine enough to show a cell of radius
 #: 5 um as a ball of some 65 voxels, coarse enough to keep the masks small.
@@ -73,6 +83,122 @@ COLUMN_DOCS = {
     "model_radius_um": "radius of the cell's model (um); the voxel mask is the ball of it",
     "on_sensor": "fraction of the cell's light that falls on the sensor",
 }
+
+
+#: The session description NWB requires, when none is given.
+PLACEHOLDER_DESCRIPTION = "lfmloc traces (placeholder: no session description was given)"
+
+
+@dataclass(frozen=True)
+class SubjectMetadata:
+    """The animal of an NWB session (``pynwb.file.Subject``; DANDI requires one).
+
+    ``age`` is ISO 8601 duration text (``"P90D"``: 90 days), ``sex`` one of
+    ``"M"``, ``"F"``, ``"U"``, ``"O"``, ``species`` a Latin binomial
+    (``"Danio rerio"``) or an NCBI taxonomy link.
+    """
+
+    subject_id: str
+    species: str | None = None
+    sex: str | None = None
+    age: str | None = None
+    description: str | None = None
+    genotype: str | None = None
+    strain: str | None = None
+    weight: str | None = None
+
+
+@dataclass(frozen=True)
+class SessionMetadata:
+    """What an archive wants to know of a session, beside the data (NWB's file fields)."""
+
+    session_description: str | None = None
+    experimenter: tuple[str, ...] = ()
+    institution: str | None = None
+    lab: str | None = None
+    keywords: tuple[str, ...] = ()
+    experiment_description: str | None = None
+    session_id: str | None = None
+    subject: SubjectMetadata | None = None
+
+
+def _text_fields(d: dict, cls: type, what: str) -> dict:
+    """``d``'s keys checked against ``cls``'s fields (one-line errors)."""
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+        raise InputError(
+            f"{what}: unknown key(s) {', '.join(unknown)}; the keys are {', '.join(names)}"
+        )
+    out = {}
+    for k, v in d.items():
+        if k in ("experimenter", "keywords"):
+            v = [v] if isinstance(v, str) else v
+            if not isinstance(v, list | tuple) or not all(isinstance(x, str) for x in v):
+                raise InputError(f"{what}: {k} must be text or a list of text (got {v!r})")
+            out[k] = tuple(v)
+        elif k == "subject":
+            continue
+        elif v is not None and not isinstance(v, str):
+            raise InputError(f"{what}: {k} must be text (got {type(v).__name__} {v!r})")
+        else:
+            out[k] = v
+    return out
+
+
+def session_metadata(
+    value: SessionMetadata | dict[str, Any] | None, what: str = "session metadata"
+) -> SessionMetadata | None:
+    """A :class:`SessionMetadata` from itself, a dict in NWB conversion tools' layout
+    (``session_description``, ``experimenter``, ..., ``subject: {subject_id, species,
+    sex, age, ...}``) or None; unknown keys and wrong types are refused in one line."""
+    if value is None or isinstance(value, SessionMetadata):
+        return value
+    if not isinstance(value, dict):
+        raise InputError(
+            f"{what} must be a dict or a SessionMetadata (got {type(value).__name__}); "
+            "read a file with read_session_metadata(path)"
+        )
+    d = dict(value.get("NWBFile", value)) if isinstance(value.get("NWBFile"), dict) else dict(value)
+    subject = value.get("Subject", d.get("subject"))
+    d.pop("Subject", None)
+    kw = _text_fields(d, SessionMetadata, what)
+    if subject is not None:
+        if not isinstance(subject, dict):
+            raise InputError(f"{what}: subject must be a mapping (got {subject!r})")
+        sub = _text_fields(dict(subject), SubjectMetadata, f"{what}, subject")
+        if not sub.get("subject_id"):
+            raise InputError(f"{what}: the subject needs a subject_id")
+        kw["subject"] = SubjectMetadata(**sub)
+    return SessionMetadata(**kw)
+
+
+def read_session_metadata(path: str | Path) -> SessionMetadata:
+    """:func:`session_metadata` of a JSON or YAML file (``.yaml``/``.yml``: needs PyYAML)."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise InputError(f"cannot read the session metadata {p}: {exc.strerror}") from None
+    if p.suffix.lower() in (".yaml", ".yml"):
+        try:
+            import yaml
+        except ImportError:
+            raise InputError(
+                f"{p} is YAML but PyYAML is not installed; pip install pyyaml, or give JSON"
+            ) from None
+        try:
+            d = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise InputError(f"{p} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    else:
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{p} is not valid JSON: {exc}") from None
+    out = session_metadata(d if d is not None else {}, str(p))
+    assert out is not None
+    return out
 
 
 def _pynwb():
@@ -147,6 +273,7 @@ def write_nwb(
     frame_rate_hz: float,
     metadata: dict[str, Any] | None = None,
     *,
+    session: SessionMetadata | dict[str, Any] | None = None,
     spikes: np.ndarray | None = None,
     overwrite: bool = False,
     voxel_um: float = VOXEL_UM,
@@ -176,6 +303,12 @@ def write_nwb(
         ``indicator``, ``location``, ``excitation_lambda_nm`` (default "unknown",
         "unknown", NaN: lfmloc does not know them); every other key is kept, as JSON,
         in the file's ``notes`` (``lfmloc traces`` puts its ``traces.json`` there).
+    session : SessionMetadata or dict, optional
+        The session's description, experimenters, institution, lab, keywords and
+        subject (:func:`session_metadata`; a file: :func:`read_session_metadata`).
+        Its ``session_description`` wins over ``metadata``'s. Without a subject the
+        file is valid NWB but DANDI refuses it: a warning says so; without a
+        description NWB's required one is a labelled placeholder.
     spikes : ndarray, shape (n_frames, n_cells), optional
         Each frame's inferred spike (photons; :func:`lfmloc.traces.spikes.infer_spikes`),
         written as ``processing/ophys/Deconvolved/spikes``.
@@ -191,6 +324,7 @@ def write_nwb(
     pynwb = _pynwb()
     from pynwb.ophys import DfOverF, Fluorescence, ImageSegmentation, OpticalChannel
 
+    sess = session_metadata(session) or SessionMetadata()
     path = check_writable(path, overwrite)
     md = dict(metadata or {})
     traces = np.asarray(traces, dtype=np.float64)
@@ -226,7 +360,10 @@ def write_nwb(
     if start is None:
         start = datetime.now().astimezone()
     optics = md.pop("optics", None) or {}
-    description = str(md.pop("session_description", "lfmloc traces"))
+    description = str(
+        sess.session_description or md.pop("session_description", None) or PLACEHOLDER_DESCRIPTION
+    )
+    md.pop("session_description", None)
     identifier = str(md.pop("identifier", None) or uuid.uuid4())
     excitation_nm = float(md.pop("excitation_lambda_nm", float("nan")))
     indicator = str(md.pop("indicator", "unknown"))
@@ -238,7 +375,25 @@ def write_nwb(
         source_script=f"lfmloc {__version__} (lfmloc traces)",
         source_script_file_name="lfmloc",
         notes=json.dumps(json_safe(md), allow_nan=False) if md else None,
+        experimenter=list(sess.experimenter) or None,
+        institution=sess.institution,
+        lab=sess.lab,
+        keywords=list(sess.keywords) or None,
+        experiment_description=sess.experiment_description,
+        session_id=sess.session_id,
     )
+    if sess.subject is not None:
+        from pynwb.file import Subject
+
+        sub = {f.name: getattr(sess.subject, f.name) for f in fields(SubjectMetadata)}
+        nwb.subject = Subject(**{k: v for k, v in sub.items() if v is not None})
+    else:
+        warnings.warn(
+            f"{path.name} has no subject: valid NWB, but the DANDI archive needs one; give the "
+            "session's metadata with a subject (subject_id, species, sex, age)",
+            UserWarning,
+            stacklevel=2,
+        )
     device = nwb.create_device(name="light-field microscope", description=_optics_text(optics))
     wavelength = optics.get("wavelength_um")
     channel = OpticalChannel(
