@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     from ..decode.lightfield import rectify
     from ..forward import psf
     from ..localize import Settings, localize, prepare
-    from ..localize.instrument import PARAMETERS, fit_psf, select_beads
+    from ..localize.instrument import PARAMETERS, fit_psf, select_beads, too_few_beads
     from ..localize.pipeline import check_frame, check_structure
 
     scope = c.load_optics(args)
@@ -102,10 +102,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{len(res)} beads localized with the given optics; {len(beads)} isolated and "
           f"significant enough to fit to")  # fmt: skip
     if len(beads) < 3:
-        raise LfmlocError(
-            f"only {len(beads)} isolated beads with a brightness of at least --min-snr "
-            f"{args.min_snr:g} standard errors; need 3 (a sparser bead frame, or a lower --min-snr)"
-        )
+        raise LfmlocError(too_few_beads(res.fits or [], res.lightfield, args.min_snr))
     fit = fit_psf(res.lightfield, res.fits or [], beads, parameters=names,
                   read_variance=camera.read_variance_photons,
                   max_nfev=args.max_evaluations)  # fmt: skip

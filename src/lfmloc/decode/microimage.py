@@ -268,15 +268,15 @@ def check_fill(measured: float, optics: Microscope, what: str = "the white image
     want = optics.micro_image_fill
     if abs(measured / want - 1.0) <= FILL_TOLERANCE:
         return True
-    na = measured * optics.magnification * optics.lenslet_pitch_um / (
-        2.0 * optics.lenslet_focal_length_um
-    )
+    # the pupil's image behind a lenslet is f_ML * 2 NA / M wide: the fill grows with f_ML
+    f_ml = optics.lenslet_focal_length_um * measured / want
     warnings.warn(
         f"the micro-images of {what} fill {measured:.3f} of the lenslet pitch but the optics "
         f"predict {want:.3f} (NA {optics.numerical_aperture:g}, lenslets f/"
-        f"{optics.lenslet_f_number:.3g}, {optics.magnification:g}x); the data do not look like "
-        f"these optics: an effective NA of {na:.3f} (or another lenslet focal length or "
-        "magnification) would explain them",
+        f"{optics.lenslet_f_number:.3g}, {optics.magnification:g}x); the NA is engraved on "
+        f"the objective but the lenslet-to-sensor distance is set by hand: a lenslet focal "
+        f"length of {f_ml:.0f} um (not {optics.lenslet_focal_length_um:g}) explains them; fit "
+        "it first (lfmloc fit-psf --parameters lenslet_focal_length_um)",
         FillMismatchWarning,
         stacklevel=2,
     )

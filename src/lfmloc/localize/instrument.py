@@ -42,7 +42,7 @@ from ..optics import Microscope
 from . import dictionary as _dictionary
 from .fit import CellFit
 
-__all__ = ["PARAMETERS", "PSFFit", "select_beads", "fit_psf"]
+__all__ = ["PARAMETERS", "PSFFit", "select_beads", "too_few_beads", "fit_psf"]
 
 #: Fittable instrument parameters: (Microscope field, or a Zernike term), and the bounds as
 #: factors of the nominal value (fields) or in radians (Zernike terms).
@@ -135,6 +135,30 @@ def select_beads(
                 picked.append(members[0])
         keep = picked
     return keep
+
+
+def too_few_beads(fits: list[CellFit], lf: LightField, min_snr: float, need: int = 3) -> str:
+    """One line on why fewer than ``need`` beads can be fitted to, for an error.
+
+    It gives what was measured (the beads found at all, their best SNR, how many
+    reach ``min_snr``, how many have no bright neighbour) and what helps: a
+    larger field of view (more beads) or a lower ``min_snr`` (half the best
+    SNR, or of ``min_snr`` if lower).
+    """
+    snrs = np.array([f.snr for f in fits], float)
+    best = float(snrs.max()) if snrs.size else 0.0
+    n_bright = int(np.sum(snrs >= min_snr))
+    n_all = max(len(fits), 1)
+    n_fit = len(select_beads(fits, lf, n_max=n_all, min_snr=min_snr)) if fits else 0
+    n_isolated = len(select_beads(fits, lf, n_max=n_all, min_snr=-np.inf)) if fits else 0
+    lower = max(0.5 * min(best, min_snr), 1.0)
+    return (
+        f"only {n_fit} isolated beads with a brightness of at least --min-snr {min_snr:g} "
+        f"standard errors; need {need}: of the {len(fits)} beads found, {n_bright} reach that "
+        f"SNR (the best {best:.0f}), {n_isolated} without a bright neighbour; give a larger "
+        "field of view (a bigger crop or the whole frame) for more beads, or a lower "
+        f"--min-snr (e.g. {lower:.0f})"
+    )
 
 
 def _with(optics: Microscope, names: tuple[str, ...], theta: np.ndarray) -> Microscope:
