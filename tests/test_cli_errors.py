@@ -214,16 +214,25 @@ def test_views_and_localize_check_the_grid_against_the_optics(simulated, tmp_pat
     assert "pixels per lenslet" in _one_error_line(capsys)
 
 
-def test_calibrate_from_sparse_data_refuses_a_wrong_lattice(tmp_path, capsys):
-    """A frame of a few in-focus cells holds almost no lattice: the white-image rules apply."""
+def test_calibrate_from_sparse_in_focus_data_finds_the_true_lattice(tmp_path, capsys):
+    """A frame of a few in-focus cells lights a few lenslets fully: their footprints give
+    the lattice (the centroid lattice of the white-image rules does not fit it)."""
+    from lfmloc.decode.grid import LensletGrid
+
     out = tmp_path / "s"
     assert main(["simulate", "--out", str(out), "--sensor-px", "448", "--n-cells", "6",
                  "--depth-range-um", "-2", "2", "--seed", "3", "--quiet"]) == 0  # fmt: skip
     capsys.readouterr()
     g = tmp_path / "g.json"
-    assert main(["calibrate", "--from-data", str(out / "raw.tif"), "--out", str(g)]) == 2
-    assert "lattice does not fit" in _one_error_line(capsys)  # 3.1 px rms, 0.16 pitch
-    assert not g.exists()
+    assert main(["calibrate", "--from-data", str(out / "raw.tif"), "--out", str(g)]) == 0
+    truth = LensletGrid.from_dict(json.loads((out / "grid.json").read_text()))
+    est = LensletGrid.from_dict(json.loads(g.read_text()))
+    kr, lr = truth.lenslet_range((448, 448))
+    kk, ll = np.meshgrid(np.array(kr), np.array(lr), indexing="ij")
+    r, c = truth.lenslet_to_sensor(kk, ll)
+    k2, l2 = est.sensor_to_lenslet(r, c)
+    r2, c2 = est.lenslet_to_sensor(np.round(k2), np.round(l2))
+    assert np.hypot(r2 - r, c2 - c).max() < 0.5  # every lenslet centre (0.22 px measured)
 
 
 def test_evaluate_json_is_valid_when_nothing_matches(tmp_path, capsys):
