@@ -419,9 +419,11 @@ def calibrate_grid(
         White (flat-field) image, camera counts (offset, vignetting, hot
         pixels are handled); with ``from_data`` a frame or the mean of a stack.
     from_data : bool
-        No white image: refine with tile templates (module docstring). Less
-        precise than a white image (simulated frames: centres within 0.25 px
-        on 1024 x 1024, 0.55 px on 448 x 448).
+        No white image: refine with tile templates, and for a clear frame of
+        a few cells from their lit footprints (module docstring). Less
+        precise than a white image (simulated frames with scattering: centres
+        within 0.25 px on 1024 x 1024, 0.55 px on 448 x 448; clear frames:
+        0.05 px on the 2048 x 2048 frame of 20 cells, 0.2-0.6 px on 448 x 448).
     optics : Microscope
         Gives the expected pixels per lenslet (used as a starting point and
         checked: a measured pitch more than 2 % away warns, more than 5 %
