@@ -82,6 +82,7 @@ import numpy as np
 import scipy.fft
 from scipy.interpolate import CubicSpline
 
+from .._checks import require_real, require_type
 from ..errors import InputError
 from ..optics import Microscope
 from ..parallel import fft_workers
@@ -447,6 +448,12 @@ def point_pattern(
     centre_lenslet : (int, int)
         Lenslet (k, l) of the window's middle lenslet.
     """
+    require_type(
+        optics, Microscope, "optics", "give Microscope.preset('song2020') or Microscope.from_toml(path)"
+    )
+    x_um = require_real(x_um, "x_um", "give the source's position in um")
+    y_um = require_real(y_um, "y_um", "give the source's position in um")
+    z_um = require_real(z_um, "z_um", "give the source's depth in um")
     for name, v in (("x_um", x_um), ("y_um", y_um), ("z_um", z_um)):
         if not np.isfinite(v):
             raise InputError(f"{name} = {v} must be finite")
