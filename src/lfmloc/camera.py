@@ -112,3 +112,47 @@ class Camera:
             f"offset {self.offset_adu:g} ADU, gain {self.gain_e_per_adu:g} e/ADU, "
             f"read noise {self.read_noise_e:g} e, saturation {self.max_adu} ADU"
         )
+
+
+@dataclass(frozen=True)
+class DarkStatistics:
+    """What a dark frame (or stack) says about the camera.
+
+    Attributes
+    ----------
+    offset_adu : float
+        The median over pixels of the frames' mean (ADU).
+    spread_adu : float
+        The noise (ADU rms): with two frames or more the median over pixels of each pixel's
+        spread over time (the read noise); with one the robust spread over the pixels (which
+        adds the pixels' fixed pattern: an upper bound).
+    n_frames : int
+        The frames used (at most 100).
+    """
+
+    offset_adu: float
+    spread_adu: float
+    n_frames: int
+
+
+def dark_statistics(path: str) -> DarkStatistics:
+    """Offset, noise and frame count of a dark frame or stack (a path, str or
+    :class:`pathlib.Path`, that :class:`lfmloc.io.FrameSource` reads; its first 100
+    frames)."""
+    from . import io as lio
+
+    src = lio.FrameSource(path)
+    n = min(len(src), 100)
+    acc = sq = None
+    for i in range(n):
+        f = src[i]
+        acc = f.copy() if acc is None else acc + f
+        sq = f**2 if sq is None else sq + f**2
+    mean = acc / n
+    offset = float(np.median(mean))
+    if n > 1:
+        var = np.clip(sq / n - mean**2, 0, None) * n / (n - 1)
+        spread = float(np.sqrt(np.median(var)))
+    else:
+        spread = 1.4826 * float(np.median(np.abs(mean - offset)))
+    return DarkStatistics(offset, spread, n)

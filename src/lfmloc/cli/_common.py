@@ -5,18 +5,22 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
 
-from .. import io as lio
+from .. import data
 from ..camera import Camera
-from ..errors import InputError, LfmlocError
+from ..data import (  # noqa: F401  (the commands' names for them)
+    CameraChoice,
+    OpenedData,
+    calibrated_grid,
+    camera_from,
+    check_grid_pitch,
+    load_grid,
+)
+from ..errors import LfmlocError
 from ..optics import PRESETS, Microscope
-
-#: A grid whose pitch is this far (relative) from the optics' pixels per lenslet is refused.
-PITCH_TOLERANCE = 0.05
 
 
 class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
@@ -110,80 +114,21 @@ def add_camera(p: argparse.ArgumentParser) -> None:
                    help="saturation level (ADU; default the file's integer maximum)")
 
 
+def camera_options(args: argparse.Namespace) -> dict:
+    """:func:`lfmloc.data.camera_from`'s keyword arguments from the camera flags."""
+    return {k: getattr(args, k) for k in ("offset_adu", "dark", "gain_e_per_adu",
+                                          "read_noise_e", "saturation_adu")}  # fmt: skip
+
+
 def load_camera(args: argparse.Namespace, dtype: np.dtype | None = None) -> tuple[Camera, dict]:
     """The camera from the flags (and a dark frame), and a record of where each value came
     from, for the sidecar; what is assumed is listed under ``"assumed"``."""
-    default = Camera()
-    source: dict = {"assumed": []}
-    offset, read = args.offset_adu, args.read_noise_e
-    if args.dark is not None:
-        if offset is not None:
-            raise LfmlocError("give either --dark or --offset-adu, not both")
-        offset, spread_adu, n_dark = dark_statistics(args.dark)
-        source["offset_adu"] = f"dark frame {args.dark} (median of {n_dark} frame(s))"
-        if read is None:
-            read = spread_adu * (args.gain_e_per_adu or default.gain_e_per_adu)
-            source["read_noise_e"] = (
-                f"dark frames {args.dark} (median temporal spread)" if n_dark > 1
-                else f"dark frame {args.dark} (spatial spread: an upper bound)"
-            )  # fmt: skip
-    elif offset is not None:
-        source["offset_adu"] = "--offset-adu"
-    gain = args.gain_e_per_adu
-    if gain is not None:
-        source["gain_e_per_adu"] = "--gain-e-per-adu"
-    if read is not None and "read_noise_e" not in source:
-        source["read_noise_e"] = "--read-noise-e"
-    for name, v in (("offset_adu", offset), ("gain_e_per_adu", gain), ("read_noise_e", read)):
-        if v is None:
-            source["assumed"].append(name)
-    max_adu = args.saturation_adu
-    if max_adu is None:
-        max_adu = 65535
-        if dtype is not None and np.issubdtype(dtype, np.integer):
-            max_adu = int(min(np.iinfo(dtype).max, 65535))
-        source["max_adu"] = "the file's data type"
-    cam = Camera(
-        offset_adu=default.offset_adu if offset is None else offset,
-        gain_e_per_adu=default.gain_e_per_adu if gain is None else gain,
-        read_noise_e=default.read_noise_e if read is None else read,
-        max_adu=max_adu,
-    )
-    return cam, source
+    choice = camera_from(dtype, **camera_options(args))
+    return choice.camera, choice.source
 
 
 def camera_lines(cam: Camera, source: dict) -> list[str]:
-    lines = [f"camera: {cam.describe()}"]
-    if source["assumed"]:
-        lines.append(
-            "warning: assumed the simulator's camera for " + ", ".join(source["assumed"])
-            + "; give --offset-adu (or --dark), --gain-e-per-adu and --read-noise-e for real data"
-        )
-    return lines
-
-
-def dark_statistics(path: str) -> tuple[float, float, int]:
-    """Offset (median ADU), noise (ADU rms) and frame count of a dark frame or stack.
-
-    With two frames or more the noise is the median over pixels of each
-    pixel's spread over time (the read noise); with one it is the robust
-    spread over the pixels (which adds the pixels' fixed pattern).
-    """
-    src = lio.FrameSource(path)
-    n = min(len(src), 100)
-    acc = sq = None
-    for i in range(n):
-        f = src[i]
-        acc = f.copy() if acc is None else acc + f
-        sq = f**2 if sq is None else sq + f**2
-    mean = acc / n
-    offset = float(np.median(mean))
-    if n > 1:
-        var = np.clip(sq / n - mean**2, 0, None) * n / (n - 1)
-        spread = float(np.sqrt(np.median(var)))
-    else:
-        spread = 1.4826 * float(np.median(np.abs(mean - offset)))
-    return offset, spread, n
+    return CameraChoice(cam, source).lines()
 
 
 # ----------------------------------------------------------------------------- depths
@@ -240,55 +185,6 @@ def check_depth_grid(depths: list[float]) -> np.ndarray:
     return lo + np.arange(int(round(n)) + 1) * step
 
 
-# ----------------------------------------------------------------------------- the grid
-def load_grid(path: str, shape: tuple[int, int], scope: Microscope, what: str = "the data"):
-    """A grid.json, checked against the frame size and the optics' pitch (one-line errors
-    naming the file)."""
-    from ..decode.grid import LensletGrid
-
-    try:
-        grid = LensletGrid.from_dict(lio.read_json(path))
-    except InputError as exc:
-        msg = str(exc)
-        raise LfmlocError(msg if str(path) in msg else f"{path}: {msg}") from None
-    check_grid_pitch(grid, scope, str(path))
-    expected = grid.recentred(tuple(shape)).lenslets
-    if grid.lenslets != (0, 0) and tuple(grid.lenslets) != tuple(expected):
-        raise LfmlocError(
-            f"{path} describes {grid.lenslets[0]} x {grid.lenslets[1]} lenslets but {what} "
-            f"({shape[0]} x {shape[1]} px) holds {expected[0]} x {expected[1]}; was the grid "
-            "made for another camera or binning?"
-        )
-    return grid
-
-
-def check_grid_pitch(grid, scope: Microscope, source: str) -> None:
-    want = scope.pixels_per_lenslet
-    for p in grid.pitch_px:
-        if abs(p - want) > PITCH_TOLERANCE * want:
-            raise LfmlocError(
-                f"{source}: lenslet pitch {p:.3f} px is not the optics' {want:.3f} pixels per "
-                "lenslet; check the optics (pixel size, lenslet pitch, relay) or the grid"
-            )
-
-
-def calibrated_grid(white_path: str, shape: tuple[int, int], scope: Microscope):
-    """The grid from a white image of the same size (for ``--white``)."""
-    from ..decode.calibrate import calibrate_grid
-
-    white, _ = lio.read_image(white_path)
-    if white.shape != tuple(shape):
-        raise LfmlocError(
-            f"the white image is {white.shape[0]} x {white.shape[1]} px but the data "
-            f"{shape[0]} x {shape[1]}; use a white image from the same camera set-up"
-        )
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        grid, _ = calibrate_grid(white, scope.replace(sensor_shape_px=tuple(shape)))
-    check_grid_pitch(grid, scope, str(white_path))
-    return grid
-
-
 # ----------------------------------------------------------------------------- outputs
 def report_names(directory: str | Path, names: tuple[str, ...]) -> list[Path]:
     d = Path(directory)
@@ -303,30 +199,7 @@ def warn(message: str) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
 
-def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings):
-    """The frames of ``path`` (lazily), checked against the lenslet grid (``--grid`` or
-    ``--white``, one of the two), the depths (with the cells' radius) and the camera flags,
-    before any work. Returns ``(frames, sized optics, grid, grid source, camera, camera
-    source)``."""
-    from .. import io as lio
-    from ..forward import psf
-
-    frames = lio.FrameSource(path)
-    shape = tuple(frames.info.shape)
-    if (args.white is None) == (args.grid is None):
-        raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
-    sized = scope.replace(sensor_shape_px=shape)
-    reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.max_radius_um
-    psf.check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
-    if args.grid is not None:
-        grid, grid_source = load_grid(args.grid, shape, scope), str(args.grid)
-    else:
-        grid, grid_source = calibrated_grid(args.white, shape, scope), str(args.white)
-    camera, camera_source = load_camera(args, frames.info.dtype)
-    return frames, sized, grid, grid_source, camera, camera_source
-
-
-def data_record(sized: Microscope, grid, grid_source: str, camera, camera_source: dict) -> dict:
-    """The sidecar's record of what a run's data were read with: grid, optics, camera."""
-    return {"grid_source": grid_source, "grid": grid.to_dict(), "optics": sized.to_dict(),
-            "camera": camera.to_dict(), "camera_source": camera_source}  # fmt: skip
+def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings) -> OpenedData:
+    """:func:`lfmloc.data.open_data` with the flags ``--grid``, ``--white`` and the camera's."""
+    return data.open_data(path, scope, settings, grid=args.grid, white=args.white,
+                          camera=camera_options(args))  # fmt: skip

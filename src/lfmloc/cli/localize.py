@@ -85,48 +85,38 @@ def add(sub) -> None:
 
 
 def settings_from(args: argparse.Namespace):
-    """The :class:`~lfmloc.localize.Settings` the flags ask for."""
-    from ..localize import Settings, paper_settings
+    """The :class:`~lfmloc.localize.Settings` the flags ask for (what a flag leaves None
+    takes the Settings' default)."""
+    from ..localize.settings import settings_from_options
 
-    depths = args.depths if args.depths is not None else [-60.0, 60.0, 1.0]
-    c.check_depth_grid(depths)
-    lo, hi, step = depths
-    radius = args.radius_um
-    if radius is None:
-        radius = 0.0 if args.kind == "point" else 5.0
-    if radius == 0 and args.kind == "ball":
+    if args.depths is not None:
+        c.check_depth_grid(args.depths)
+    if args.radius_um == 0 and args.kind == "ball":
         raise LfmlocError("--radius-um 0 fits points: use --kind point (or ray) with it")
-    small = Settings().small_radius_um
-    changes = dict(
-        kind=args.kind, radius_um=radius, depth_min_um=lo, depth_max_um=hi, depth_step_um=step,
-        small_radius_um=small if radius > small else None,
-    )  # fmt: skip
-    if radius > 0:
+    points = args.radius_um == 0 or (args.radius_um is None and args.kind == "point")
+    changes: dict = {}
+    if not points:
         changes.update(c.radius_fit_changes(args))
     elif getattr(args, "radius_range_rel", None) is not None:
         raise LfmlocError("--radius-range-rel with points (--radius-um 0): points have no radius")
-    if args.paper:
-        return paper_settings(**changes)
-    if args.purify is not None:
-        changes["purify"] = args.purify
-    if args.horizontal_only:
-        changes["epis"] = "horizontal"
-    if args.no_refine:
-        changes["refine"] = False
-    for name in ("threshold", "lam_sigma", "detect_sigma", "detect_rounds", "min_snr",
-                 "min_explained", "min_blob_delta"):
-        if getattr(args, name) is not None:
-            changes[name] = getattr(args, name)
-    return Settings(**changes)
+    fixed = "radius_range_rel" in changes and changes.pop("radius_range_rel") is None
+    if not args.paper:
+        changes.update(
+            purify=args.purify, epis="horizontal" if args.horizontal_only else None,
+            refine=False if args.no_refine else None,
+            **{name: getattr(args, name) for name in (
+                "threshold", "lam_sigma", "detect_sigma", "detect_rounds", "min_snr",
+                "min_explained", "min_blob_delta")},
+        )  # fmt: skip
+    return settings_from_options(kind=args.kind, radius_um=args.radius_um, depths_um=args.depths,
+                                 paper=args.paper, fixed_radius=fixed, **changes)  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from ..figures import REPORT_FIGURES, report_figures
 
     report_files = REPORT_FIGURES + ("model.tif", "residual.tif")
-    from ..localize import localize, prepare
+    from ..localize import localize_stack, prepare
 
     scope = c.load_optics(args)
     settings = settings_from(args)
@@ -149,8 +139,9 @@ def run(args: argparse.Namespace) -> int:
     lio.check_outputs(outputs, args.force)
     if out.suffix.lower() != ".csv":
         raise LfmlocError(f"--out {out}: cells are written as CSV; name the file *.csv")
-    frames, sized, grid, grid_source, camera, camera_source = c.open_data(
-        args, args.raw, scope, settings)
+    data = c.open_data(args, args.raw, scope, settings)
+    frames, sized, grid, camera = data.frames, data.optics, data.grid, data.camera
+    camera_source = data.camera_source
     shape = tuple(frames.info.shape)
     mismatch = []
     if len(frames) == 1:  # a frame that cannot be localized is refused before the models
@@ -205,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
         "complete": False,
         "frames_done": 0,
         "failed_frames": [],
-        **c.data_record(sized, grid, grid_source, camera, camera_source),
+        **data.record(),
         "settings": settings.to_dict(),
         "dictionary": {**models.summary(), "file": args.dictionary},
         "dictionary_s": round(t_models, 3),
@@ -215,39 +206,35 @@ def run(args: argparse.Namespace) -> int:
     timings = []
     correlations: list[dict] = []
     n_cells = 0
-    index = range(n_frames)
-    if n_frames > 1 and not args.quiet:
-        index = tqdm(index, total=n_frames, desc="frames", unit="frame")
+    results = localize_stack(frames, models, grid, camera, progress=not args.quiet,
+                             keep_first=bool(args.report), split=split,
+                             skip_failed=n_frames > 1)  # fmt: skip
     with lio.TableWriter(out, cols, overwrite=True) as table:
-        for f in index:
-            try:
-                frame = frames[f]
-                res = localize(
-                    frame, models, grid, camera, progress=not args.quiet and n_frames == 1,
-                    keep_intermediate=first is None and bool(args.report), split=split,
-                )  # fmt: skip
-            except InputError as exc:
-                if n_frames == 1:  # a refused frame leaves nothing behind
-                    table.close()
-                    out.unlink(missing_ok=True)
-                    side.unlink(missing_ok=True)
-                    raise
-                sidecar["failed_frames"].append({"frame": f, "error": str(exc)})
-                c.warn(f"frame {f} skipped: {exc}")
-                continue
-            if first is None:
-                first, first_index = res, f
-            timings.append({k: round(v, 3) for k, v in res.timings_s.items()})
-            if res.correlation:
-                correlations.append({"frame": f, **res.correlation})
-            rows = res.table()
-            if n_frames > 1:
-                rows = {"frame": [f] * len(res), **rows}
-            table.append(rows)
-            n_cells += len(res)
-            sidecar["frames_done"] += 1
-            if f % 20 == 19:
-                lio.write_json(side, sidecar, overwrite=True)
+        try:
+            for r in results:
+                f, res = r.index, r.localization
+                if res is None:
+                    sidecar["failed_frames"].append({"frame": f, "error": r.error})
+                    c.warn(f"frame {f} skipped: {r.error}")
+                    continue
+                if first is None:
+                    first, first_index = res, f
+                timings.append({k: round(v, 3) for k, v in res.timings_s.items()})
+                if res.correlation:
+                    correlations.append({"frame": f, **res.correlation})
+                rows = res.table()
+                if n_frames > 1:
+                    rows = {"frame": [f] * len(res), **rows}
+                table.append(rows)
+                n_cells += len(res)
+                sidecar["frames_done"] += 1
+                if f % 20 == 19:
+                    lio.write_json(side, sidecar, overwrite=True)
+        except InputError:  # a refused frame (of one) leaves nothing behind
+            table.close()
+            out.unlink(missing_ok=True)
+            side.unlink(missing_ok=True)
+            raise
     elapsed = time.perf_counter() - t0
     sidecar.update(
         complete=True, solver=first.csc_info if first is not None else {},

@@ -600,11 +600,12 @@ def run(args: argparse.Namespace) -> int:
         raise LfmlocError(f"--nwb {nwb} is one of the run's other outputs; give it its own name")
     if args.baseline_percentile > 100:
         raise LfmlocError(f"--baseline-percentile {args.baseline_percentile:g}: at most 100")
-    frames, sized, grid, grid_source, camera, camera_source = c.open_data(
-        args, args.stack, scope, settings)
+    opened = c.open_data(args, args.stack, scope, settings)
+    frames, sized, grid, camera = opened.frames, opened.optics, opened.grid, opened.camera
+    camera_source = opened.camera_source
     shape = tuple(frames.info.shape)
     n_frames = len(frames)
-    data = c.data_record(sized, grid, grid_source, camera, camera_source)
+    data = opened.record()
     user_settings = run_settings(args, settings)
     if prev is not None:
         _check_same_run(prev, args, n_frames, user_settings, data, names["traces.json"])

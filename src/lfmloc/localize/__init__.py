@@ -23,16 +23,19 @@ The flow, one module each:
 from .detect import Candidates
 from .fit import CellFit
 from .models import Models, prepare
-from .pipeline import Localization, localize, localize_lightfield
-from .settings import Settings, paper_settings
+from .pipeline import FrameResult, Localization, localize, localize_lightfield, localize_stack
+from .settings import Settings, paper_settings, settings_from_options
 
 __all__ = [
     "Settings",
     "paper_settings",
+    "settings_from_options",
     "Models",
     "prepare",
     "localize",
     "localize_lightfield",
+    "localize_stack",
+    "FrameResult",
     "Localization",
     "Candidates",
     "CellFit",

@@ -514,3 +514,93 @@ def localize(
     res.timings_s = {"rectify": t_rect, **res.timings_s}
     res.timings_s["total"] = time.perf_counter() - t0
     return res
+
+
+@dataclass(eq=False)
+class FrameResult:
+    """One frame of a stack: its cells, or why it could not be localized.
+
+    Attributes
+    ----------
+    index : int
+        The frame's index in the stack.
+    localization : Localization or None
+        The cells (None when the frame failed).
+    error : str or None
+        The one-line reason a frame was skipped (unreadable, another size, blank,
+        saturated, ...); None when it was localized.
+    """
+
+    index: int
+    localization: Localization | None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.localization is not None
+
+    def table(self) -> dict[str, np.ndarray]:
+        """``cells.csv``'s rows of this frame with a first ``frame`` column (none for a
+        failed frame)."""
+        if self.localization is None:
+            return {"frame": np.zeros(0, dtype=int)}
+        rows = self.localization.table()
+        return {"frame": np.full(len(self.localization), self.index), **rows}
+
+
+def localize_stack(
+    frames,
+    models: Models,
+    grid: LensletGrid,
+    camera: Camera,
+    *,
+    settings: Settings | None = None,
+    progress: bool = False,
+    keep_first: bool = False,
+    split: bool = False,
+    skip_failed: bool = True,
+):
+    """Localize every frame of a stack, one at a time, yielding each as it finishes.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (frames, rows, cols), or a frame source
+        Anything with ``len()`` whose ``[i]`` is a raw frame in ADU, e.g. an
+        :class:`lfmloc.io.FrameSource` (read one frame at a time).
+    models, grid, camera, settings, split
+        As for :func:`localize`.
+    progress : bool
+        A progress bar over the frames (over the steps of the frame for a stack of one).
+    keep_first : bool
+        Keep the intermediate results (light field, fits, frame model) of the first frame
+        localized (``keep_intermediate`` of :func:`localize`), for figures.
+    skip_failed : bool
+        A frame that cannot be read or localized (an :class:`~lfmloc.errors.InputError`) is
+        yielded with its ``error`` and skipped (default); False raises it.
+
+    Yields
+    ------
+    FrameResult
+        In frame order. The consumer stops the run by not asking for more (``break``, or
+        closing the generator).
+    """
+    n = len(frames)
+    index = range(n)
+    if progress and n > 1:
+        from tqdm import tqdm
+
+        index = tqdm(index, total=n, desc="frames", unit="frame")
+    kept = not keep_first
+    for f in index:
+        try:
+            res = localize(
+                np.asarray(frames[f]), models, grid, camera, settings=settings,
+                progress=progress and n == 1, keep_intermediate=not kept, split=split,
+            )  # fmt: skip
+        except InputError as exc:
+            if not skip_failed:
+                raise
+            yield FrameResult(f, None, str(exc))
+            continue
+        kept = True
+        yield FrameResult(f, res)

@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
 from ..errors import InputError
 from . import dictionary
 
-__all__ = ["Settings", "paper_settings", "PURIFY", "EPIS", "MODEL_FIELDS", "DETECT_SIGMA_FIT",
-           "DETECT_SIGMA_NO_FIT"]
+__all__ = ["Settings", "paper_settings", "settings_from_options", "PURIFY", "EPIS",
+           "MODEL_FIELDS", "DETECT_SIGMA_FIT", "DETECT_SIGMA_NO_FIT", "SMALL_RADIUS_UM"]
 
 #: Purification choices (see :mod:`lfmloc.decode.purify`).
 PURIFY = ("svd", "rpca", "highpass", "svd+highpass", "none")
@@ -23,6 +23,9 @@ MODEL_FIELDS = (
     "kind", "radius_um", "depth_min_um", "depth_max_um", "depth_step_um", "small_radius_um",
     "radius_range_rel", "radius_step_rel",
 )  # fmt: skip
+#: The small ball's radius (um) that ``small_radius_um="auto"`` resolves to where it is below
+#: ``radius_um``.
+SMALL_RADIUS_UM = 2.0
 #: The largest number of depth planes a dictionary may have (a sanity bound, 20x the default).
 MAX_DEPTHS = 2500
 #: Default ``detect_sigma`` with the fit (the fit's tests decide what is a cell) ...
@@ -37,160 +40,88 @@ class Settings:
 
     The defaults are lfmloc's pipeline; :func:`paper_settings` gives Song et
     al. 2020's. Lengths are in micrometres at the specimen, brightness in
-    detected photons. Where a default was tuned, the frames it was tuned on
-    are named: "the 1024 px frames" are the 1024 x 1024 simulated frames of
-    the paper's optics (10 um cells at -40..40 um, 2e4-1e5 photons, with and
-    without scattering; docs/results.md), "the 2048 px frames" those of
-    ``benchmarks/bench_localize.py``.
+    detected photons. One line of why per option here; the measurements
+    behind each default are in ``docs/explanation/defaults.md``.
 
     Attributes
     ----------
     kind : {"ball", "point", "ray"}
         Atoms of the depth dictionary (:mod:`lfmloc.localize.dictionary`).
-        Default ``"ball"``: the paper's; the sparsest codes of the three on
-        the 1024 px frames (62 non-zeros per cell against 71 for rays and 86
-        for points).
+        Default ``"ball"``, the paper's: the sparsest codes of the three.
     radius_um : float
-        ``r*``, the radius of the ball in the atoms and in the fit's model
-        (um). Default 5, a 10 um cell body (the paper's). ``0`` fits point
-        sources (beads), with point atoms.
+        ``r*``, the radius of the ball in the atoms and the fit (um). Default
+        5, a 10 um cell body; ``0`` fits point sources (beads, with point or
+        ray atoms).
     depth_min_um, depth_max_um, depth_step_um : float
-        The depth grid of the atoms and of the fit's source lattice (um,
-        ``z > 0`` deeper). Default -60 to 60 um in 1 um steps, the paper's
-        range. Cells are found only inside it; the fit is continuous in
-        depth, so the step sets the coding's depth resolution, not the
-        precision.
+        Depth grid of the atoms and of the fit's source lattice (um, ``z >
+        0`` deeper). Default -60 to 60 um every 1 um, the paper's range; the
+        fit is continuous in depth, so the step is not the precision.
     purify : {"highpass", "svd", "rpca", "svd+highpass", "none"}
         Background removal before the coding (:mod:`lfmloc.decode.purify`).
-        Default ``"highpass"``: each view minus its Gaussian smoothing; the
-        paper's rank-1 SVD removes cells within a few um of focus along with
-        the background (docs/localization.md, section 2).
+        Default ``"highpass"``: the paper's rank-1 SVD also removes cells
+        near focus.
     purify_rank : int
-        Rank of the SVD background (``"svd"``). Default 1 (the paper's).
+        Rank of the SVD background (``"svd"``). Default 1, the paper's.
     highpass_sigma_um : float
-        Width of the smoothing of ``"highpass"`` (um). Default 10: twice a
-        cell's radius, so a cell survives and a background varying over
-        25 um or more is removed.
+        Width of ``"highpass"``'s smoothing (um). Default 10, twice a cell's
+        radius: the cell survives, a background over 25 um or more goes.
     epis : {"both", "horizontal"}
-        Code horizontal and vertical EPIs (default: the score is the
-        geometric mean of both, so a candidate must respond in both
-        directions, and the row position is measured, not the strongest
-        row's) or horizontal only (the paper).
+        Code horizontal and vertical EPIs (default: a candidate must respond
+        in both, and its row is measured) or horizontal only (the paper).
     lam_sigma : float
-        Sparsity weight of the coding in units of the frame's noise: ``lam =
-        lam_sigma * sigma_EPI``, the standard deviation of an atom's
-        correlation with the EPIs' photon and read noise
-        (:func:`lfmloc.localize.detect.epi_noise`). Default 10. A weight
-        tied to the noise, not to the frame's brightest response, lets a
-        bright cell not hide dim ones: on the HyLFM bead image (real, beads
-        from 1e4 to 1e7 photons) ``0.02 lambda_max`` was 170 sigma. On the
-        1024 px scattering frame (25 cells, 2e4-1e5 photons) 10 sigma with
-        ``detect_sigma`` 10 found every cell from 44 candidates in 20 s; 6
-        and 3 gave 122 candidates, 14 of them accepted background blobs,
-        in 67 s.
+        Sparsity weight in units of the frame's noise, ``lam = lam_sigma *
+        sigma_EPI`` (:func:`lfmloc.localize.detect.epi_noise`). Default 10:
+        tied to the noise, so a bright cell does not hide dim ones.
     lam_rel : float or None
-        Instead, the weight relative to ``lambda_max`` (the largest weight
-        that still gives a non-zero code): the paper's choice and lfmloc
-        0.1's (0.02). Default None (use ``lam_sigma``).
+        Instead, the weight relative to ``lambda_max`` (the paper's choice).
+        Default None (use ``lam_sigma``).
     csc_tol, csc_max_iter : float, int
-        Stopping rule of the ADMM solver (:func:`lfmloc.localize.csc.cbpdn`):
-        relative residuals below ``csc_tol`` or ``csc_max_iter`` iterations.
-        Defaults 1e-3 and 300: the objective is within 1e-3 of its optimum
-        after 100-250 iterations on EPIs of the paper's optics.
+        Stopping rule of the ADMM solver (:func:`lfmloc.localize.csc.cbpdn`).
+        Defaults 1e-3 and 300: the objective is within 1e-3 of its optimum.
     detect_sigma : float or None
-        A candidate needs at least ``detect_sigma * sigma_EPI / median(norms)``
-        photons in its coefficients (the noise-equivalent photons of one
-        atom). Default None: 4 with the fit (``refine``), chosen for dim
-        cells, where the fit's significance (``min_snr``) and the blob test of
-        :mod:`lfmloc.localize.accept` decide what is a cell; 10 without it,
-        where the detection is the result. Measured on experiment 8's clear
-        1024 px frame (9 cells of 3e3 detected photons, fitted ``score``
-        32-35): 10 found none, 5 found 8, 4 and 3 all 9 in each of 3 noise
-        draws, at the Cramer-Rao bound (0.10 / 0.10 / 0.21 um against 0.11 /
-        0.11 / 0.18). On the headline's two 1024 px scattering frames (50
-        cells): recall 1.00 and precision 1.00 with 4, 0.96 and 1.00 with 10,
-        at 42 against 28 s per frame; clear frames take the same time either
-        way. Lower values let background blobs become candidates; the blob
-        test rejects them (none accepted over 30 noise seeds of the small
-        scattering frame of tests/test_localize.py, with 3 or 4). Without the
-        fit, 4 lowered the precision of detection alone on experiment 3's
-        frames (ball atoms 0.79 -> 0.71), hence 10 there.
+        A candidate's photons over one atom's noise-equivalent photons.
+        Default None: :data:`DETECT_SIGMA_FIT` (4) with the fit, which then
+        decides what is a cell; :data:`DETECT_SIGMA_NO_FIT` (10) without it.
     threshold : float or None
-        Also a relative threshold: candidates' scores above this fraction of
-        the strongest (the paper's configuration, 0.25). Default None.
+        Also a threshold relative to the strongest candidate's score (the
+        paper's configuration, 0.25). Default None.
     detect_rounds : int
-        Detection rounds: each later round codes the residual of the cells
-        accepted so far (what they did not explain) and fits every cell again
-        with the new candidates; it stops early when a round adds no cell.
-        Default 1. In a dense field (HyLFM beads, real) 1 -> 3 rounds found
-        290 -> 427 beads; on a scattering frame the later rounds fit the
-        background's structure (163 accepted for 25 cells before
-        ``min_blob_delta``), at five times the time.
+        Detection rounds, each coding the residual of the cells accepted so
+        far. Default 1: more find more in dense bead fields, and fit the
+        background's structure on scattering frames.
     refine : bool
         Fit every candidate's (x, y, z) continuously with the forward model
-        (default). False reports the paper's positions on the lenslet and
-        depth grids (5 um laterally for the paper's optics).
+        (default); False reports the positions on the lenslet and depth grids.
     refine_passes : int
-        Passes over the cells, brightest first, each with the others' fitted
-        light subtracted; passes after the first refit only the plausible
-        cells whose windows overlap another's. Default 2.
+        Passes over the cells, brightest first, each with the others' light
+        subtracted. Default 2.
     min_snr : float
-        A fitted cell is kept when its brightness is at least ``min_snr``
-        standard errors (the ``score`` column). Default 25, chosen with
-        ``min_explained`` on the 1024 and 2048 px frames (clear and
-        scattering) to keep every cell and drop background blobs.
+        A fit is kept when its brightness is at least this many standard
+        errors (the ``score`` column). Default 25: keeps cells, drops blobs.
     min_explained : float
-        ... and when it explains at least this fraction of the weighted
-        variation of the light around it (beyond the noise; see
-        :mod:`lfmloc.localize.accept`). Default 0.75: background blobs gave
-        0.5-0.66, cells at any depth 0.77-0.99 on the frames examined.
+        ... and when it explains at least this fraction of the light around
+        it (:mod:`lfmloc.localize.accept`). Default 0.75: blobs gave 0.5-0.66.
     min_blob_delta : float or None
-        ... and, if given, when it explains its window better than a diffuse
-        blob of light would (:attr:`lfmloc.localize.fit.CellFit.blob_delta`,
-        the difference of the two chi-squares in units of the reduced
-        chi-square, must be above this; 0: the cell must beat the blob).
-        Default None (not applied). With ``lam_sigma`` 6, ``detect_sigma`` 3
-        on the scattering frame every accepted background blob was below
-        -3800 and 24 of 25 cells above +3800 (one at -140); but cells larger
-        than r* look like blobs to an r* ball (radius-10 um cells: 5 of 16
-        below 0), and at the defaults the scattering frame has no accepted
-        blob to remove. Use 0 with point sources (beads) and several
-        ``detect_rounds``.
-    small_radius_um : float or None
-        A significant fit that the r* ball explains poorly is tried again
-        as a ball of this radius (um) and the better explained kept. Default
-        2: a 5 um ball explains only 28 % of an in-focus cell of radius
-        1 um; radius-1 and 3 um cells are then found within 0.15 um
-        (experiment 6). None fits r* only; it must be below ``radius_um``.
-        With a fitted radius (``radius_range_rel``) the second try is made
-        only when ``small_radius_um`` is below the range (by default it is
-        the range's lower end, so the radius fit covers it).
+        ... and, if given, when it beats a diffuse blob by this chi-square
+        margin (:attr:`lfmloc.localize.fit.CellFit.blob_delta`). Default None:
+        cells larger than r* look like blobs; 0 suits beads.
+    small_radius_um : float, None or "auto"
+        A significant fit the r* ball explains poorly is tried again as a
+        ball of this radius (um), below ``radius_um``: small cells are found.
+        Default ``"auto"``: :data:`SMALL_RADIUS_UM` where that is below
+        ``radius_um``, else None (fit r* only); the attribute holds the
+        resolved value.
     radius_range_rel : (float, float) or None
-        The cell's radius is a fourth fitted parameter, bounded to this range
-        relative to ``r*`` (default 0.4 to 1.6: 2 to 8 um for r* = 5). The
-        source is interpolated linearly in the radius between ball stacks at
-        ``r*`` and evenly spaced radii out to the bounds (at most
-        ``radius_step_rel * r*`` apart; 2, 5 and 8 um by default). A cell
-        whose size differs from r* otherwise biases the fit: on
-        benchmarks/bench_mismatch.py's frames (docs/benchmarks.md) cells of
-        radius 8 um had a lateral RMSE of 0.4 um and radius-10 um cells
-        split into two fits (precision 0.84) with a fixed 5 um ball. The
-        fitted radius is the ``model_radius_um`` column; it is a size
-        estimate good to about 0.5 um for cells well above the noise, not a
-        segmentation. One more ball stack to build for a new instrument
-        (8 um: about a third of the one-time build). None fits the fixed
-        ``r*`` (and the small ball); point sources (``radius_um`` 0) are
-        never given a radius.
+        The cell's radius is fitted in this range relative to ``r*`` (default
+        0.4 to 1.6), interpolated between ball stacks: a cell of another
+        size otherwise biases the fit. None holds it at ``r*``; points have
+        no radius.
     radius_step_rel : float
-        The largest spacing of the radius stacks, relative to ``r*``.
-        Default 0.6 (3 um for r* = 5): a ball of any radius between two
-        stacks 3 um apart is their mixture to within 5-8 % relative L2 of
-        its light field, against 15-60 % for the nearer stack alone (paper's
-        optics, 15 um deep).
+        Largest spacing of those ball stacks relative to ``r*``. Default 0.6:
+        a ball between two stacks is their mixture to within 5-8 %.
     merge_um : float
-        A fit that lands within this distance (um, 3D) of a brighter one is
-        the same cell and is dropped. Default 6, a little over a cell's
-        radius.
+        A fit within this distance (um, 3D) of a brighter one is the same
+        cell and is dropped. Default 6, a little over a cell's radius.
     """
 
     kind: str = "ball"
@@ -214,12 +145,21 @@ class Settings:
     min_snr: float = 25.0
     min_explained: float = 0.75
     min_blob_delta: float | None = None
-    small_radius_um: float | None = 2.0
+    small_radius_um: float | str | None = "auto"
     radius_range_rel: tuple[float, float] | None = (0.4, 1.6)
     radius_step_rel: float = 0.6
     merge_um: float = 6.0
 
     def __post_init__(self) -> None:
+        if isinstance(self.small_radius_um, str):
+            if self.small_radius_um != "auto":
+                raise InputError(f"small_radius_um = {self.small_radius_um!r} must be a number, "
+                                 "None or 'auto'")  # fmt: skip
+            try:
+                above = float(self.radius_um) > SMALL_RADIUS_UM
+            except (TypeError, ValueError):
+                above = False  # refused below
+            object.__setattr__(self, "small_radius_um", SMALL_RADIUS_UM if above else None)
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name in ("kind", "purify", "epis", "refine", "radius_range_rel"):
@@ -375,7 +315,46 @@ def paper_settings(**changes) -> Settings:
 
     >>> paper_settings().purify, paper_settings().refine
     ('svd', False)
+    >>> paper_settings(radius_um=1.5).small_radius_um is None
+    True
     """
-    base = Settings(kind="ball", purify="svd", epis="horizontal", refine=False, threshold=0.25,
-                    lam_rel=0.02, detect_sigma=0.0, detect_rounds=1)  # fmt: skip
-    return replace(base, **changes)
+    base = dict(kind="ball", purify="svd", epis="horizontal", refine=False, threshold=0.25,
+                lam_rel=0.02, detect_sigma=0.0, detect_rounds=1)  # fmt: skip
+    return Settings(**{**base, **changes})
+
+
+def settings_from_options(
+    *,
+    kind: str | None = None,
+    radius_um: float | None = None,
+    depths_um: tuple[float, float, float] | None = None,
+    paper: bool = False,
+    fixed_radius: bool = False,
+    **changes,
+) -> Settings:
+    """The :class:`Settings` of a form or a command line, where what is not given (None)
+    takes its default: ``radius_um`` 0 for ``kind="point"`` (points fit points), else
+    :class:`Settings`'s; ``depths_um`` as ``(low, high, step)``; ``paper`` starts from
+    :func:`paper_settings`; ``fixed_radius`` holds the radius at ``r*``
+    (``radius_range_rel`` None). ``changes``: any other field; a None value is not given.
+
+    >>> s = settings_from_options(kind="point", depths_um=(-10.0, 10.0, 1.0))
+    >>> s.radius_um, s.small_radius_um, s.radius_nodes_um, s.depth_max_um
+    (0.0, None, (), 10.0)
+    """
+    given = {k: v for k, v in changes.items() if v is not None}
+    unknown = sorted(set(given) - {f.name for f in fields(Settings)})
+    if unknown:
+        raise InputError(f"unknown localization setting {unknown[0]!r}; the settings are "
+                         f"{', '.join(f.name for f in fields(Settings))}")  # fmt: skip
+    if kind is not None:
+        given["kind"] = kind
+    if radius_um is None:
+        radius_um = 0.0 if kind == "point" else Settings.radius_um
+    given["radius_um"] = float(radius_um)
+    if fixed_radius:
+        given["radius_range_rel"] = None
+    if depths_um is not None:
+        lo, hi, step = (float(v) for v in depths_um)
+        given.update(depth_min_um=lo, depth_max_um=hi, depth_step_um=step)
+    return paper_settings(**given) if paper else Settings(**given)
