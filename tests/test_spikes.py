@@ -3,7 +3,6 @@ recovered from a synthetic AR(1) trace at a stated noise, none come from noise a
 outputs scale with the trace, NaN frames carry no data, and (where the GPL reference package
 oasis-deconv is installed, the dev extra) the pooling agrees with OASIS's own."""
 
-import argparse
 import math
 
 import numpy as np
@@ -15,11 +14,11 @@ from lfmloc.errors import InputError
 from lfmloc.forward.activity import Activity
 from lfmloc.traces.spikes import (
     DECAY_S,
-    decay_arg,
     deconvolve,
     estimate_decay_s,
     infer_spikes,
     noise_level,
+    parse_decay,
     score_spikes,
 )
 
@@ -186,10 +185,10 @@ def test_bad_input_is_refused_in_one_line():
         deconvolve(np.r_[np.zeros(5), np.full(20, np.nan)], FPS)
     with pytest.raises(InputError, match="n_frames, n_cells"):
         infer_spikes(np.zeros(10), FPS)
-    assert decay_arg("estimate") == "estimate" and decay_arg("1.5") == 1.5
+    assert parse_decay("estimate") == "estimate" and parse_decay("1.5") == 1.5
     for bad in ("0", "-2", "nan", "fast"):
-        with pytest.raises(argparse.ArgumentTypeError):
-            decay_arg(bad)
+        with pytest.raises(InputError, match="decay time"):
+            parse_decay(bad)
 
 
 def test_the_pooling_agrees_with_the_oasis_reference():

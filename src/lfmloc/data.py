@@ -206,6 +206,8 @@ class OpenedData:
     camera : Camera
     camera_source : dict
         Where each camera value came from (:class:`CameraChoice`).
+    path : str
+        The recording's path as given.
     """
 
     frames: lio.FrameSource
@@ -214,6 +216,7 @@ class OpenedData:
     grid_source: str
     camera: Camera
     camera_source: dict
+    path: str = ""
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -286,4 +289,5 @@ def open_data(
     except BaseException:
         frames.close()
         raise
-    return OpenedData(frames, sized, lattice, grid_source, camera.camera, camera.source)
+    return OpenedData(frames, sized, lattice, grid_source, camera.camera, camera.source,
+                      str(path))  # fmt: skip

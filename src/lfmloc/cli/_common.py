@@ -65,6 +65,18 @@ positive_int = _number(int, lambda v: v >= 1, ">= 1")
 fraction = _number(float, lambda v: 0 < v < 1, "between 0 and 1")
 
 
+def decay_time(text: str) -> float | str:
+    """``--spikes``'s value: a decay time in seconds, > 0, or ``estimate``
+    (:func:`lfmloc.traces.spikes.parse_decay`)."""
+    from ..errors import InputError
+    from ..traces.spikes import parse_decay
+
+    try:
+        return parse_decay(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def subcommand(sub, name: str, help: str, description: str | None = None):
     """A command's parser: its help line, its description, every default shown."""
     return sub.add_parser(name, help=help, description=description or help,

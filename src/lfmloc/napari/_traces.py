@@ -8,7 +8,6 @@ and the Traces widget plots those of the selected cells. Plain NumPy.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,21 +15,9 @@ import numpy as np
 
 from .. import io as lio
 from ..errors import InputError
+from ..traces.table import cell_ids, is_traces_table
 
 __all__ = ["Traces", "is_traces_table", "read_traces", "traces_beside"]
-
-_CELL = re.compile(r"^cell_(\d+)$")
-
-
-def is_traces_table(columns) -> bool:
-    """Whether a header is a traces table: ``frame``, then ``cell_<id>`` columns.
-
-    >>> is_traces_table(["frame", "cell_0", "cell_3"]), is_traces_table(["frame", "x_um"])
-    (True, False)
-    """
-    cols = list(columns)
-    return len(cols) >= 2 and cols[0] == "frame" and all(_CELL.match(c) for c in cols[1:])
-
 
 @dataclass(frozen=True, eq=False)
 class Traces:
@@ -56,7 +43,7 @@ def read_traces(path: str | Path) -> Traces:
         raise InputError(f"{path}: expected the columns frame, cell_<id>, ...; it has "
                          f"{', '.join(table)}")  # fmt: skip
     names = [c for c in table if c != "frame"]
-    ids = np.array([int(_CELL.match(c).group(1)) for c in names])
+    ids = cell_ids(list(table))
     values = np.column_stack([table[c] for c in names]) if names else np.zeros((0, 0))
     return Traces(table["frame"], ids, values, str(path))
 

@@ -106,7 +106,6 @@ per cell (OASIS's Cython is about 4 times faster).
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from dataclasses import dataclass
@@ -117,6 +116,7 @@ from scipy.signal import lfilter
 
 from ..errors import InputError
 from ..forward.activity import Activity
+from .table import trace_rows
 
 __all__ = [
     "SpikeEstimate",
@@ -126,7 +126,7 @@ __all__ = [
     "estimate_decay_s",
     "score_spikes",
     "write_spikes",
-    "decay_arg",
+    "parse_decay",
     "DECAY_S",
     "S_MIN_PER_SIGMA",
     "S_MIN_FRACTION",
@@ -359,17 +359,21 @@ def _solve(y: np.ndarray, w: np.ndarray, g: float, lam: float, s_min: float, fra
     return lfilter([1.0], [1.0, -g], x), s
 
 
-def decay_arg(text: str) -> float | str:
-    """``--spikes``'s value: a decay time constant in seconds, > 0, or ``estimate``."""
+def parse_decay(text: str) -> float | str:
+    """A decay time constant in seconds (> 0) or ``"estimate"`` from text; a one-line
+    :class:`~lfmloc.errors.InputError` for anything else.
+
+    >>> parse_decay("Estimate"), parse_decay("0.4")
+    ('estimate', 0.4)
+    """
     if text.strip().lower() == "estimate":
         return "estimate"
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"{text!r} is not a decay time in seconds nor 'estimate'") from None  # fmt: skip
+        raise InputError(f"{text!r} is not a decay time in seconds nor 'estimate'") from None
     if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: the decay time must be > 0 seconds")
+        raise InputError(f"{text!r}: the decay time must be > 0 seconds")
     return v
 
 
@@ -625,9 +629,7 @@ def write_spikes(
         s_j, info_j = infer_spikes(block, frame_rate_hz, decay_s)
         spikes[:, j : j + block_cells] = s_j
         info += info_j
-    cols = {"frame": np.arange(spikes.shape[0])}
-    cols.update({f"cell_{i}": spikes[:, j] for j, i in enumerate(ids)})
-    lio.write_table(path, cols, overwrite=overwrite)
+    lio.write_table(path, trace_rows(0, spikes, ids), overwrite=overwrite)
     return {
         "method": "AR(1) deconvolution (OASIS), lfmloc.traces.spikes",
         "decay_s": "estimate" if decay_s == "estimate" else float(decay_s or DECAY_S),
