@@ -303,3 +303,72 @@ def test_the_instruments_depth_error_joins_z_sigma_only(small_case):
     np.testing.assert_array_equal(a.x_sig_um, b.x_sig_um)
     np.testing.assert_array_equal(a.split_normalised, b.split_normalised)
     np.testing.assert_allclose(b.z_sig_um**2 - a.z_sig_um**2, 0.25**2 + (0.03 * a.z_um) ** 2)
+
+
+def test_settings_resolve_the_small_ball_from_the_radius():
+    # the small ball (2 um) is tried only below r*: a smaller r* or points have none
+    assert lz.Settings().small_radius_um == 2.0
+    assert lz.Settings(radius_um=1.5).small_radius_um is None
+    assert lz.Settings(kind="point", radius_um=0).small_radius_um is None
+    assert lz.Settings(radius_um=1.5).radius_nodes_um[1] == 1.5  # the fitted radius still works
+    assert lz.Settings(small_radius_um=None).small_radius_um is None
+    assert lz.Settings(radius_um=8.0, small_radius_um=3.0).small_radius_um == 3.0
+    with pytest.raises(InputError, match="small_radius_um"):  # an explicit one is checked
+        lz.Settings(radius_um=1.5, small_radius_um=2.0)
+    with pytest.raises(InputError, match="small_radius_um"):
+        lz.Settings(small_radius_um="big")
+    # the recorded settings are the resolved ones, and build the same Settings again
+    s = lz.Settings(radius_um=1.5)
+    assert s.to_dict()["small_radius_um"] is None and lz.Settings(**s.to_dict()) == s
+    p = lz.settings_from_options(kind="point", depths_um=(-10.0, 10.0, 1.0), min_snr=None)
+    assert (p.radius_um, p.small_radius_um, p.radius_nodes_um) == (0.0, None, ())
+    assert p.min_snr == lz.Settings().min_snr  # None is "not given"
+    with pytest.raises(InputError, match="unknown localization setting"):
+        lz.settings_from_options(lam=3.0)
+
+
+def test_the_command_lines_defaults_are_the_settings_defaults():
+    import argparse
+
+    from lfmloc.cli import localize as localize_cli
+
+    parser = argparse.ArgumentParser()
+    localize_cli.add(parser.add_subparsers())
+    flags = parser.parse_args(["localize", "RAW.tif", "--out", "cells.csv"])
+    assert localize_cli.settings_from(flags) == lz.Settings()
+    flags = parser.parse_args(["localize", "RAW.tif", "--out", "c.csv", "--kind", "point"])
+    assert localize_cli.settings_from(flags) == lz.Settings(kind="point", radius_um=0.0)
+    flags = parser.parse_args(["localize", "RAW.tif", "--out", "c.csv", "--radius-um", "1.5",
+                               "--fixed-radius"])  # fmt: skip
+    assert localize_cli.settings_from(flags) == lz.Settings(radius_um=1.5, radius_range_rel=None)
+
+
+def test_model_settings_are_what_the_models_are_built_from(small_case):
+    s = small_case["settings"]
+    assert set(lz.settings.MODEL_FIELDS) <= {f.name for f in dataclasses.fields(lz.Settings)}
+    assert s.model_fields() == dataclasses.asdict(s.model_settings)
+    # a run's options change the run, not the models
+    assert dataclasses.replace(s, min_snr=3.0, lam_sigma=4.0).model_settings == s.model_settings
+    assert dataclasses.replace(s, depth_step_um=2.0).model_settings != s.model_settings
+
+
+def test_a_stacks_rows_are_each_frame_localized_alone(small_case):
+    case = small_case
+    raw = case["sim"].raw
+    bad = np.zeros_like(raw)
+    stack = np.stack([raw, bad, np.roll(raw, 0, axis=0)])
+    results = list(lz.localize_stack(stack, case["models"], case["grid"], case["camera"],
+                                     keep_first=True))  # fmt: skip
+    assert [r.index for r in results] == [0, 1, 2]
+    assert results[1].localization is None and "all zero" in results[1].error
+    alone = _run(case)
+    for r in (results[0], results[2]):
+        t = r.table()
+        assert np.array_equal(t["frame"], np.full(len(alone), r.index))
+        for k, v in alone.table().items():
+            np.testing.assert_array_equal(t[k], v)
+    assert results[0].localization.lightfield is not None  # the first frame's kept
+    assert results[2].localization.lightfield is None
+    with pytest.raises(InputError, match="all zero"):
+        list(lz.localize_stack(stack, case["models"], case["grid"], case["camera"],
+                               skip_failed=False))  # fmt: skip

@@ -12,6 +12,7 @@ import tifffile
 
 from lfmloc import io as lio
 from lfmloc.cli import main
+from lfmloc.localize import Settings
 from lfmloc.traces.chunks import ChunkTraces, chunk_starts, in_order
 from lfmloc.traces.demix import Demixer, crop_footprint
 from lfmloc.traces.spikes import score_spikes
@@ -304,7 +305,7 @@ def test_dask_scheduler_address_with_threaded_workers(recording, serial_bad, tmp
 
 
 def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeypatch):
-    from lfmloc.cli import traces as traces_cli
+    from lfmloc.traces import run as traces_run
 
     out = tmp_path / "d"
     for address, words in (("local:x", "local:N must be a whole number"),
@@ -312,7 +313,7 @@ def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeyp
                            ("127.0.0.1:8786", "tcp://HOST:PORT")):  # fmt: skip
         assert _traces(recording, out, "raw.tif", "--dask", address) == 2
         assert words in _one_line(capsys)
-    monkeypatch.setattr(traces_cli, "CONNECT_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(traces_run, "CONNECT_TIMEOUT_S", 0.5)
     assert _traces(recording, out, "raw.tif", "--dask", "tcp://127.0.0.1:9") == 2
     assert "no dask scheduler answered" in _one_line(capsys)
     monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
@@ -500,7 +501,7 @@ def test_dff_is_written_as_chunks_finish_and_resumes_bit_for_bit(recording, tmp_
 
 
 def test_the_figure_bins_a_long_recording():
-    from lfmloc.cli.traces import Binned
+    from lfmloc.traces.run import Binned
 
     rng = np.random.default_rng(1)
     x = rng.normal(100, 10, (1000, 3))
@@ -513,3 +514,88 @@ def test_the_figure_bins_a_long_recording():
     assert long.k == 4 and long.traces().shape == (250, 3)
     assert np.allclose(long.traces()[4], x[16:20].mean(0))
     assert np.allclose(long.traces()[3], x[13:16].mean(0))  # NaN frames left out of the mean
+
+
+# ----------------------------------------------------------------------------- the library
+def _opened(rec, stack="raw.tif"):
+    from lfmloc import Microscope
+    from lfmloc.data import open_data
+    from lfmloc.traces import TracesSettings
+
+    settings = TracesSettings(localize=Settings(depth_min_um=-12.0, depth_max_um=12.0),
+                              chunk_frames=CHUNK)  # fmt: skip
+    data = open_data(rec / stack, Microscope.preset("song2020"), settings.localize,
+                     grid=rec / "grid.json", camera={"offset_adu": 100.0})  # fmt: skip
+    return data, settings
+
+
+def _table(path):
+    t = lio.read_table(path)
+    return np.column_stack([t[c] for c in t if c != "frame"])
+
+
+def test_extract_traces_in_memory_are_the_tables_of_the_written_run(recording, serial_bad):
+    """The library's run of the same recording and settings: in memory it holds what the
+    command wrote (cells, traces, dF/F, spikes), whatever the chunks' size."""
+    from dataclasses import replace
+
+    from lfmloc.traces import extract_traces
+
+    data, settings = _opened(recording, "bad.tif")
+    with data:
+        raw = np.stack([np.asarray(data.frames[i]) if i != BAD_SHAPE
+                        else np.zeros(data.shape, np.uint16) for i in range(N_FRAMES)])
+    optics, grid, camera = data.optics, data.grid, data.camera
+    res = extract_traces(raw, replace(settings, spikes=0.4), optics=optics, grid=grid,
+                         camera=camera)  # fmt: skip
+    assert res.complete and not res.files and res.traces.shape == (N_FRAMES, res.n_cells)
+    written = lio.read_table(serial_bad / "cells.csv")
+    for k, v in res.cells.items():
+        np.testing.assert_array_equal(v, written[k], err_msg=k)
+    assert len(res.footprints) == res.n_cells
+    assert [f["frame"] for f in res.failed_frames] == [BAD_BLANK, BAD_SHAPE]
+    assert np.array_equal(res.traces, _table(serial_bad / "traces.csv"), equal_nan=True)
+    assert np.array_equal(res.dff, _table(serial_bad / "dff.csv"), equal_nan=True)
+    np.testing.assert_allclose(res.spikes, _table(serial_bad / "spikes.csv"), rtol=1e-5,
+                               atol=1e-3, equal_nan=True)  # fmt: skip
+    # the recording in one chunk: the traces of its chunks concatenated
+    whole = extract_traces(raw, replace(settings, chunk_frames=N_FRAMES), optics=optics,
+                           grid=grid, camera=camera)  # fmt: skip
+    np.testing.assert_allclose(whole.traces, res.traces, rtol=1e-5, equal_nan=True)
+
+
+def test_extract_traces_stops_when_asked_and_resumes_to_the_same_tables(recording, serial_bad,
+                                                                        tmp_path):  # fmt: skip
+    from dataclasses import replace
+
+    from lfmloc.traces import extract_traces
+
+    data, settings = _opened(recording, "bad.tif")
+    settings = replace(settings, spikes=0.4)
+    asked, lines = [], []
+    res = extract_traces(data, settings, out_dir=tmp_path / "tr", log=lines.append,
+                         should_stop=lambda: asked.append(1) or len(asked) >= 2)  # fmt: skip
+    assert not res.complete and res.traces is None
+    side = lio.read_json(tmp_path / "tr" / "traces.json")
+    assert not side["complete"] and side["frames_done"] == 2 * CHUNK
+    assert any("cells in the mean image" in line for line in lines)
+    data, _ = _opened(recording, "bad.tif")
+    res = extract_traces(data, settings, out_dir=tmp_path / "tr", resume=True)
+    assert res.complete and res.sidecar["resumed_at_frames"] == [2 * CHUNK]
+    for name in ("cells.csv", "traces.csv", "dff.csv", "spikes.csv"):
+        assert (tmp_path / "tr" / name).read_bytes() == (serial_bad / name).read_bytes(), name
+    assert set(res.files) >= {"traces.csv", "dff.csv", "traces.png", "spikes.csv"}
+
+
+def test_traces_settings_are_checked_and_give_the_flags_defaults():
+    from lfmloc.cli import build_parser
+    from lfmloc.cli.traces import traces_settings
+    from lfmloc.errors import InputError
+    from lfmloc.traces import TracesSettings
+
+    flags = build_parser().parse_args(["traces", "s.tif", "--out", "o"])
+    assert traces_settings(flags) == TracesSettings()
+    for bad in (dict(solver="lsq"), dict(chunk_frames=0), dict(frame_rate_hz=0.0),
+                dict(summary="median-ish"), dict(spikes=-1.0)):  # fmt: skip
+        with pytest.raises(InputError):
+            TracesSettings(**bad)

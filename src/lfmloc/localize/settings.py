@@ -11,18 +11,34 @@ from ..errors import InputError
 from . import dictionary
 
 __all__ = ["Settings", "paper_settings", "settings_from_options", "PURIFY", "EPIS",
-           "MODEL_FIELDS", "DETECT_SIGMA_FIT", "DETECT_SIGMA_NO_FIT", "SMALL_RADIUS_UM"]
+           "ModelSettings", "MODEL_FIELDS", "DETECT_SIGMA_FIT", "DETECT_SIGMA_NO_FIT",
+           "SMALL_RADIUS_UM"]
 
 #: Purification choices (see :mod:`lfmloc.decode.purify`).
 PURIFY = ("svd", "rpca", "highpass", "svd+highpass", "none")
 #: Which EPIs are coded.
 EPIS = ("both", "horizontal")
-#: The settings that the prepared models (dictionary, fit stacks) depend on; changing
-#: any of them needs :func:`lfmloc.localize.prepare` again.
-MODEL_FIELDS = (
-    "kind", "radius_um", "depth_min_um", "depth_max_um", "depth_step_um", "small_radius_um",
-    "radius_range_rel", "radius_step_rel",
-)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    """What the prepared models (dictionary, the fit's source stacks) are built from: the
+    part of :class:`Settings` that needs :func:`lfmloc.localize.prepare` again when it
+    changes (:attr:`Settings.model_settings`); the rest of Settings is what a run does
+    with them. The fields are Settings' of the same names."""
+
+    kind: str
+    radius_um: float
+    depth_min_um: float
+    depth_max_um: float
+    depth_step_um: float
+    small_radius_um: float | None
+    radius_range_rel: tuple[float, float] | None
+    radius_step_rel: float
+
+
+#: The names of :class:`ModelSettings`' fields.
+MODEL_FIELDS = tuple(f.name for f in fields(ModelSettings))
 #: The small ball's radius (um) that ``small_radius_um="auto"`` resolves to where it is below
 #: ``radius_um``.
 SMALL_RADIUS_UM = 2.0
@@ -297,8 +313,13 @@ class Settings:
             return float(self.detect_sigma)
         return DETECT_SIGMA_FIT if self.refine else DETECT_SIGMA_NO_FIT
 
+    @property
+    def model_settings(self) -> ModelSettings:
+        """What the prepared models are built from (:class:`ModelSettings`)."""
+        return ModelSettings(**{k: getattr(self, k) for k in MODEL_FIELDS})
+
     def model_fields(self) -> dict:
-        """The fields the prepared models depend on (:data:`MODEL_FIELDS`)."""
+        """The fields the prepared models depend on (:data:`MODEL_FIELDS`), by name."""
         return {k: getattr(self, k) for k in MODEL_FIELDS}
 
     def to_dict(self) -> dict:

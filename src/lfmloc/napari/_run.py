@@ -1,5 +1,7 @@
-"""What the widgets run, without Qt: the library's calibration and localization, as the
-command line calls them (:mod:`lfmloc.cli.calibrate`, :mod:`lfmloc.cli.localize`).
+"""What the widgets run, without Qt: the library's calibration and localization, the same
+functions the command line calls (:func:`lfmloc.data.check_grid_pitch`,
+:func:`lfmloc.localize.settings_from_options`, :func:`lfmloc.data.camera_from`,
+:func:`lfmloc.localize.localize_stack`).
 
 :func:`localize_frames` is a generator, so that a napari ``thread_worker`` can
 report its progress and stop it between two steps (models, then each frame).
@@ -7,7 +9,6 @@ report its progress and stop it between two steps (models, then each frame).
 
 from __future__ import annotations
 
-import argparse
 import warnings
 from collections.abc import Generator
 from dataclasses import dataclass, field
@@ -17,7 +18,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..decode.grid import LensletGrid
-from ..errors import InputError, LfmlocError
+from ..errors import InputError
 from ..optics import Microscope
 
 __all__ = [
@@ -51,7 +52,7 @@ def calibrate_image(
         What the calibration warned about (a pitch off the optics', micro-images that do
         not fill the pitch as the optics predict).
     """
-    from ..cli._common import check_grid_pitch
+    from ..data import check_grid_pitch
     from ..decode.calibrate import calibrate_grid
 
     img = np.asarray(image, dtype=np.float64)
@@ -73,29 +74,26 @@ def localize_settings(
     *,
     kind: str = "ball",
     radius_um: float | None = None,
-    depths_um: tuple[float, float, float] = (-60.0, 60.0, 1.0),
-    **flags,
+    depths_um: tuple[float, float, float] | None = None,
+    horizontal_only: bool = False,
+    no_refine: bool = False,
+    **changes,
 ):
-    """The :class:`~lfmloc.localize.Settings` of the form, checked as the command line checks
-    its flags (``flags``: any other of ``lfmloc localize``'s, e.g. ``purify="svd"``).
+    """The :class:`~lfmloc.localize.Settings` of the form
+    (:func:`~lfmloc.localize.settings_from_options`: what is not given takes its default;
+    ``changes``: any other setting, e.g. ``purify="svd"``).
 
     >>> s = localize_settings(kind="ball", radius_um=5.0, depths_um=(-10.0, 10.0, 1.0))
     >>> s.depth_min_um, s.depth_max_um, s.radius_um
     (-10.0, 10.0, 5.0)
     """
-    from ..cli.localize import settings_from
+    from ..localize.settings import settings_from_options
 
-    args = argparse.Namespace(
-        kind=kind, radius_um=radius_um, depths=[float(v) for v in depths_um], paper=False,
-        purify=None, horizontal_only=False, no_refine=False, threshold=None, lam_sigma=None,
-        detect_sigma=None, detect_rounds=None, min_snr=None, min_explained=None,
-        min_blob_delta=None,
-    )  # fmt: skip
-    for name, value in flags.items():
-        if not hasattr(args, name):
-            raise LfmlocError(f"unknown localization setting {name!r}")
-        setattr(args, name, value)
-    return settings_from(args)
+    if horizontal_only:
+        changes["epis"] = "horizontal"
+    if no_refine:
+        changes["refine"] = False
+    return settings_from_options(kind=kind, radius_um=radius_um, depths_um=depths_um, **changes)
 
 
 def camera_from(
@@ -106,11 +104,11 @@ def camera_from(
 ) -> tuple[Camera, dict]:
     """The camera (and where each value came from) as ``lfmloc localize`` builds it: what is
     not given is the simulator's camera, listed under ``"assumed"``."""
-    from ..cli._common import load_camera
+    from .. import data
 
-    args = argparse.Namespace(offset_adu=offset_adu, dark=None, gain_e_per_adu=gain_e_per_adu,
-                              read_noise_e=read_noise_e, saturation_adu=None)  # fmt: skip
-    return load_camera(args, dtype)
+    choice = data.camera_from(dtype, offset_adu=offset_adu, gain_e_per_adu=gain_e_per_adu,
+                              read_noise_e=read_noise_e)  # fmt: skip
+    return choice.camera, choice.source
 
 
 @dataclass(eq=False)
@@ -137,6 +135,19 @@ class LocalizeOutput:
     stopped: bool = False
 
 
+class _Float64Frames:
+    """A stack's frames as float64, one at a time (as the viewer's layers hold any dtype)."""
+
+    def __init__(self, stack: np.ndarray) -> None:
+        self._stack = stack
+
+    def __len__(self) -> int:
+        return len(self._stack)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self._stack[i].astype(np.float64)
+
+
 def localize_frames(
     frames: np.ndarray,
     grid: LensletGrid,
@@ -153,9 +164,9 @@ def localize_frames(
     be localized is skipped and listed, as ``lfmloc localize`` does; a single frame that
     cannot be localized raises :class:`~lfmloc.errors.InputError`.
     """
-    from ..cli._common import check_grid_pitch
+    from ..data import check_grid_pitch
     from ..forward import psf
-    from ..localize import localize, prepare
+    from ..localize import localize_stack, prepare
 
     stack = np.asarray(frames)
     if stack.ndim not in (2, 3):
@@ -176,24 +187,17 @@ def localize_frames(
     columns: dict[str, list] = {}
     failed: list[tuple[int, str]] = []
     first = None
-    for f in range(n):
-        try:
-            res = localize(stack[f].astype(np.float64), models, grid, camera,
-                           keep_intermediate=first is None)  # fmt: skip
-        except InputError as exc:
-            if single:
-                raise
-            failed.append((f, str(exc)))
-            yield ("frames", f + 1, n)
-            continue
-        if first is None:
-            first = res
-        rows = res.table()
-        if not single:
-            rows = {"frame": np.full(len(res), float(f)), **rows}
-        for k, v in rows.items():
-            columns.setdefault(k, []).append(np.asarray(v, dtype=float))
-        yield ("frames", f + 1, n)
+    results = localize_stack(_Float64Frames(stack), models, grid, camera, keep_first=True,
+                             skip_failed=not single)  # fmt: skip
+    for r in results:
+        if r.localization is None:
+            failed.append((r.index, r.error))
+        else:
+            first = r.localization if first is None else first
+            rows = r.table() if not single else r.localization.table()
+            for k, v in rows.items():
+                columns.setdefault(k, []).append(np.asarray(v, dtype=float))
+        yield ("frames", r.index + 1, n)
     table = {k: np.concatenate(v) for k, v in columns.items()}
     if not table:
         table = {k: np.zeros(0) for k in ("x_um", "y_um", "z_um")}

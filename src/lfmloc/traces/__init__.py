@@ -1,6 +1,7 @@
 """Traces: every cell's position and activity from a light-field recording.
 
-The flow (``lfmloc traces``), one module each:
+The flow (``lfmloc traces``, run by :func:`~lfmloc.traces.run.extract_traces`), one
+module each:
 
 * :mod:`~lfmloc.traces.summary` - one pass over the recording for its mean and
   standard deviation over time (a chunk of frames in memory at a time);
@@ -13,17 +14,51 @@ The flow (``lfmloc traces``), one module each:
 * :mod:`~lfmloc.traces.spikes` - spikes by deconvolution under an AR(1) model of the
   indicator (OASIS's pooling of adjacent violators; ``--spikes``);
 * :mod:`~lfmloc.traces.nwb` - the cells, traces and ΔF/F as a Neurodata Without Borders
-  file (``--nwb``; the optional ``pynwb``, imported only there).
+  file (``--nwb``; the optional ``pynwb``, imported only there);
+* :mod:`~lfmloc.traces.table` - the tables' ``frame``, ``cell_<id>`` columns;
+* :mod:`~lfmloc.traces.run` - :func:`extract_traces`: all of the above for one
+  recording, in memory or written as the chunks finish (resumable, on dask).
 
->>> from lfmloc.traces import Demixer, dff     # doctest: +SKIP
+A recording (an array here; :func:`lfmloc.data.open_data` opens a file, and
+``out_dir`` writes the tables as ``lfmloc traces`` does, a chunk at a time):
+
+>>> import numpy as np
+>>> from lfmloc import Microscope
+>>> from lfmloc.camera import Camera
+>>> from lfmloc.decode.grid import LensletGrid
+>>> from lfmloc.forward.simulate import Scene, cell_footprints
+>>> from lfmloc.localize import Settings
+>>> from lfmloc.traces import TracesSettings, extract_traces
+>>> optics = Microscope.preset("song2020").replace(sensor_shape_px=(256, 256))
+>>> grid, camera = LensletGrid.from_optics(optics), Camera()
+>>> scene = Scene(x_um=[-20.0, 15.0], y_um=[10.0, -15.0], z_um=[-5.0, 6.0],
+...               radius_um=[5.0, 5.0], brightness=[5e4, 4e4])
+>>> footprints = cell_footprints(optics, scene, grid=grid)  # photons per photon emitted
+>>> rng = np.random.default_rng(0)
+>>> photons = 4e4 * (1 + rng.random((30, 2)))  # each cell's photons in 30 frames
+>>> frames = np.stack([camera.record(np.tensordot(p, footprints, axes=1) + 2.0, rng)
+...                    for p in photons])
+>>> settings = TracesSettings(localize=Settings(depth_min_um=-12, depth_max_um=12,
+...                                             radius_range_rel=None))
+>>> res = extract_traces(frames, settings, optics=optics, grid=grid, camera=camera)
+>>> res.n_cells, res.traces.shape, res.dff.shape
+(2, (30, 2), (30, 2))
+>>> order = np.argsort(res.cells["x_um"])  # the cells as the scene lists them
+>>> [bool(np.corrcoef(res.traces[:, j], photons[:, i])[0, 1] > 0.99)
+...  for i, j in enumerate(order)]
+[True, True]
 """
 
 from .demix import Demixer, background_basis
 from .dff import DFF_PERCENTILE, DFF_WINDOW_S, dff
+from .run import TracesResult, TracesSettings, extract_traces
 from .spikes import SpikeEstimate, deconvolve, infer_spikes
 from .summary import Summary, summarize, summary_frame
 
 __all__ = [
+    "TracesSettings",
+    "TracesResult",
+    "extract_traces",
     "Demixer",
     "background_basis",
     "dff",
