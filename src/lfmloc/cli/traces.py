@@ -45,7 +45,7 @@ import argparse
 import sys
 
 from ..errors import LfmlocError
-from ..traces.run import Binned, TracesInterrupted  # noqa: F401  (Binned: its old home)
+from ..traces.run import TracesInterrupted
 from . import _common as c
 
 
