@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import time
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -143,30 +142,20 @@ def run(args: argparse.Namespace) -> int:
     frames, sized, grid, camera = data.frames, data.optics, data.grid, data.camera
     camera_source = data.camera_source
     shape = tuple(frames.info.shape)
-    mismatch = []
+    mismatch: list[str] = []
     if len(frames) == 1:  # a frame that cannot be localized is refused before the models
-        from ..decode.lightfield import rectify
-        from ..decode.microimage import check_fill, lightfield_fill
-        from ..localize.pipeline import check_frame, check_structure
+        from ..localize.pipeline import check_before_models
 
-        frame0 = frames[0]
-        lf0 = rectify(check_frame(frame0, camera), sized, grid)
-        check_structure(lf0)
-        with warnings.catch_warnings(record=True) as mismatch:
-            warnings.simplefilter("always")
-            fill = lightfield_fill(lf0)
-            check_fill(fill, sized, "the data")
-        if "offset_adu" in camera_source["assumed"]:
-            camera_source["frame_darkest_0.1%_adu"] = float(np.percentile(frame0, 0.1))
-            try:
-                from ..decode.camera_from_data import offset_from_gaps
-
-                camera_source["gaps_median_adu"] = offset_from_gaps(frame0, grid, min(fill, 1.0))
-            except InputError:
-                pass
+        assumed = "offset_adu" in camera_source["assumed"]
+        found = check_before_models(frames[0], sized, grid, camera, offset_hints=assumed)
+        mismatch = found.warnings
+        if assumed:
+            camera_source["frame_darkest_0.1%_adu"] = found.darkest_adu
+            if found.gaps_median_adu is not None:
+                camera_source["gaps_median_adu"] = found.gaps_median_adu
     print(c.optics_line(args, scope))
-    for w in mismatch:
-        c.warn(str(w.message))
+    for line in mismatch:
+        c.warn(line)
     for line in c.camera_lines(camera, camera_source):
         print(line)
     if "frame_darkest_0.1%_adu" in camera_source:

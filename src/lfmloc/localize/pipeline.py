@@ -604,3 +604,70 @@ def localize_stack(
             continue
         kept = True
         yield FrameResult(f, res)
+
+
+@dataclass(frozen=True)
+class FrameCheck:
+    """What :func:`check_before_models` found in a frame that can be localized.
+
+    Attributes
+    ----------
+    warnings : list of str
+        The micro-images do not fill the pitch as the optics predict (a sign of other
+        optics, or a relay), one line each.
+    darkest_adu : float or None
+        The frame's 0.1 percentile (ADU), against which to judge an assumed offset (with
+        ``offset_hints``).
+    gaps_median_adu : float or None
+        The median of the gaps between the micro-images (ADU; stray light makes it an upper
+        bound on the offset), where they can be measured (with ``offset_hints``).
+    """
+
+    warnings: list[str]
+    darkest_adu: float | None = None
+    gaps_median_adu: float | None = None
+
+
+def check_before_models(
+    raw: np.ndarray,
+    optics,
+    grid: LensletGrid,
+    camera: Camera,
+    *,
+    offset_hints: bool = False,
+) -> FrameCheck:
+    """Refuse a frame no localization can use before the models are built (one-line
+    :class:`~lfmloc.errors.InputError`: :func:`check_frame`, :func:`check_structure`), and
+    say what looks off about it.
+
+    Parameters
+    ----------
+    raw : ndarray, shape (rows, cols)
+        The frame (ADU).
+    optics : Microscope
+        Sized to the frame.
+    grid : LensletGrid
+    camera : Camera
+    offset_hints : bool
+        Also measure what the frame says about the camera's offset (for an assumed one).
+    """
+    from ..decode.microimage import check_fill, lightfield_fill
+
+    lf = rectify(check_frame(raw, camera), optics, grid)
+    check_structure(lf)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fill = lightfield_fill(lf)
+        check_fill(fill, optics, "the data")
+    said = [str(w.message) for w in caught]
+    if not offset_hints:
+        return FrameCheck(said)
+    darkest = float(np.percentile(raw, 0.1))
+    gaps = None
+    try:
+        from ..decode.camera_from_data import offset_from_gaps
+
+        gaps = offset_from_gaps(raw, grid, min(fill, 1.0))
+    except InputError:
+        pass
+    return FrameCheck(said, darkest, gaps)
