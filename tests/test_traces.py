@@ -550,8 +550,8 @@ def test_extract_traces_in_memory_are_the_tables_of_the_written_run(recording, s
                          camera=camera)  # fmt: skip
     assert res.complete and not res.files and res.traces.shape == (N_FRAMES, res.n_cells)
     written = lio.read_table(serial_bad / "cells.csv")
-    for k, v in res.cells.items():
-        np.testing.assert_array_equal(v, written[k], err_msg=k)
+    for k, v in res.cells.items():  # the table holds 6 digits
+        np.testing.assert_array_equal(lio.as_written(v), written[k], err_msg=k)
     assert len(res.footprints) == res.n_cells
     assert [f["frame"] for f in res.failed_frames] == [BAD_BLANK, BAD_SHAPE]
     assert np.array_equal(res.traces, _table(serial_bad / "traces.csv"), equal_nan=True)

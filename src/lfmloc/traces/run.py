@@ -495,7 +495,7 @@ class _Memory:
     def append(self, columns: dict) -> None:
         values = np.column_stack([np.asarray(v, dtype=float) for k, v in columns.items()
                                   if k != "frame"])  # fmt: skip
-        self.blocks.append(values)
+        self.blocks.append(lio.as_written(values))
         self.rows += len(values)
 
     def array(self, n_cells: int) -> np.ndarray:
