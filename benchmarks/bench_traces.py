@@ -183,8 +183,9 @@ def _stage(n_frames: int, n_cells: int, chunks, out: Path, bounded: bool) -> flo
     writing traces.csv and dff.csv into ``out``; bounded (now) or whole-array (before).
     Returns the peak traced memory (MB) of the loop."""
     from lfmloc import io as lio
-    from lfmloc.cli.traces import Binned, _rows, _write_dff
     from lfmloc.traces.dff import RunningDff, dff
+    from lfmloc.traces.run import Binned, _write_dff
+    from lfmloc.traces.table import trace_rows
 
     cols = ["frame"] + [f"cell_{i}" for i in range(n_cells)]
     tracemalloc.start()
@@ -194,7 +195,7 @@ def _stage(n_frames: int, n_cells: int, chunks, out: Path, bounded: bool) -> flo
             with lio.TableWriter(out / "dff.csv", cols, overwrite=True) as dtable:
                 for start, tr in chunks:
                     w = lio.as_written(tr)
-                    table.append(_rows(start, w))
+                    table.append(trace_rows(start, w))
                     binned.add_traces(w)
                     running.push(w)
                     _write_dff(running, dtable, binned)
@@ -204,8 +205,8 @@ def _stage(n_frames: int, n_cells: int, chunks, out: Path, bounded: bool) -> flo
             whole = np.full((n_frames, n_cells), np.nan)
             for start, tr in chunks:
                 whole[start : start + len(tr)] = lio.as_written(tr)
-                table.append(_rows(start, whole[start : start + len(tr)]))
-            lio.write_table(out / "dff.csv", _rows(0, dff(whole, 20.0)), overwrite=True)
+                table.append(trace_rows(start, whole[start : start + len(tr)]))
+            lio.write_table(out / "dff.csv", trace_rows(0, dff(whole, 20.0)), overwrite=True)
     peak = tracemalloc.get_traced_memory()[1] / 1e6
     tracemalloc.stop()
     return peak
@@ -261,9 +262,8 @@ def _end_memory(a, synthetic, out: Path) -> None:
     memory-mapped, the spikes 16 cells at a time, the NWB series a block of rows at a
     time) for ``--end-frames`` frames and each of ``--end-cells``, beside the size of the
     three tables (traces, dF/F, spikes) held whole, as before."""
-    import argparse as ap_
-
-    from lfmloc.cli.traces import _whole_table_outputs
+    from lfmloc.localize import Settings
+    from lfmloc.traces.run import TracesSettings, _whole_table_outputs
 
     try:
         import pynwb  # noqa: F401 - imported before the tracing
@@ -278,10 +278,12 @@ def _end_memory(a, synthetic, out: Path) -> None:
         cols = ["frame"] + [f"cell_{i}" for i in range(m)]
         _stage(n, m, synthetic(n, m), out, True)  # traces.csv and dff.csv to start from
         names = {k: out / k for k in ("traces.csv", "dff.csv", "spikes.csv")}
-        args = ap_.Namespace(spikes=0.4, frame_rate_hz=20.0, stack="synthetic", force=True)
+        settings = TracesSettings(localize=Settings(), spikes=0.4, frame_rate_hz=20.0)
         tracemalloc.start()
         t0 = time.perf_counter()
-        _whole_table_outputs(args, names, cols, n, out, {}, cells, out / "t.nwb", True)
+        _whole_table_outputs(
+            settings, names, cols, n, out, {}, cells, out / "t.nwb", "synthetic", True
+        )
         spent = time.perf_counter() - t0
         peak = tracemalloc.get_traced_memory()[1] / 1e6
         tracemalloc.stop()

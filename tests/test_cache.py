@@ -113,7 +113,7 @@ def test_cache_info_shows_the_cap_and_its_use(root, monkeypatch, capsys):
 def test_a_cache_folder_that_is_a_file_or_lies_under_one_is_refused(
     tmp_path, monkeypatch, capsys, scope
 ):
-    from lfmloc.localize import dictionary
+    from lfmloc import forward
 
     f = tmp_path / "not-a-folder"
     f.write_text("")
@@ -125,7 +125,7 @@ def test_a_cache_folder_that_is_a_file_or_lies_under_one_is_refused(
             cache.info()
         # a computation that caches refuses it before it starts
         with pytest.raises(InputError, match="not a folder"):
-            dictionary.missing_depths(scope, np.array([0.0]), 5.0)
+            forward.missing_depths(scope, np.array([0.0]), 5.0)
     assert main(["cache", "info"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("lfmloc: error:") and "not a folder" in err[0]

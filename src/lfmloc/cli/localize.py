@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import time
-import warnings
 from dataclasses import replace
 from pathlib import Path
 
@@ -85,48 +84,38 @@ def add(sub) -> None:
 
 
 def settings_from(args: argparse.Namespace):
-    """The :class:`~lfmloc.localize.Settings` the flags ask for."""
-    from ..localize import Settings, paper_settings
+    """The :class:`~lfmloc.localize.Settings` the flags ask for (what a flag leaves None
+    takes the Settings' default)."""
+    from ..localize.settings import settings_from_options
 
-    depths = args.depths if args.depths is not None else [-60.0, 60.0, 1.0]
-    c.check_depth_grid(depths)
-    lo, hi, step = depths
-    radius = args.radius_um
-    if radius is None:
-        radius = 0.0 if args.kind == "point" else 5.0
-    if radius == 0 and args.kind == "ball":
+    if args.depths is not None:
+        c.check_depth_grid(args.depths)
+    if args.radius_um == 0 and args.kind == "ball":
         raise LfmlocError("--radius-um 0 fits points: use --kind point (or ray) with it")
-    small = Settings().small_radius_um
-    changes = dict(
-        kind=args.kind, radius_um=radius, depth_min_um=lo, depth_max_um=hi, depth_step_um=step,
-        small_radius_um=small if radius > small else None,
-    )  # fmt: skip
-    if radius > 0:
+    points = args.radius_um == 0 or (args.radius_um is None and args.kind == "point")
+    changes: dict = {}
+    if not points:
         changes.update(c.radius_fit_changes(args))
     elif getattr(args, "radius_range_rel", None) is not None:
         raise LfmlocError("--radius-range-rel with points (--radius-um 0): points have no radius")
-    if args.paper:
-        return paper_settings(**changes)
-    if args.purify is not None:
-        changes["purify"] = args.purify
-    if args.horizontal_only:
-        changes["epis"] = "horizontal"
-    if args.no_refine:
-        changes["refine"] = False
-    for name in ("threshold", "lam_sigma", "detect_sigma", "detect_rounds", "min_snr",
-                 "min_explained", "min_blob_delta"):
-        if getattr(args, name) is not None:
-            changes[name] = getattr(args, name)
-    return Settings(**changes)
+    fixed = "radius_range_rel" in changes and changes.pop("radius_range_rel") is None
+    if not args.paper:
+        changes.update(
+            purify=args.purify, epis="horizontal" if args.horizontal_only else None,
+            refine=False if args.no_refine else None,
+            **{name: getattr(args, name) for name in (
+                "threshold", "lam_sigma", "detect_sigma", "detect_rounds", "min_snr",
+                "min_explained", "min_blob_delta")},
+        )  # fmt: skip
+    return settings_from_options(kind=args.kind, radius_um=args.radius_um, depths_um=args.depths,
+                                 paper=args.paper, fixed_radius=fixed, **changes)  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from ..figures import REPORT_FIGURES, report_figures
 
     report_files = REPORT_FIGURES + ("model.tif", "residual.tif")
-    from ..localize import localize, prepare
+    from ..localize import localize_stack, prepare
 
     scope = c.load_optics(args)
     settings = settings_from(args)
@@ -149,33 +138,24 @@ def run(args: argparse.Namespace) -> int:
     lio.check_outputs(outputs, args.force)
     if out.suffix.lower() != ".csv":
         raise LfmlocError(f"--out {out}: cells are written as CSV; name the file *.csv")
-    frames, sized, grid, grid_source, camera, camera_source = c.open_data(
-        args, args.raw, scope, settings)
+    data = c.open_data(args, args.raw, scope, settings)
+    frames, sized, grid, camera = data.frames, data.optics, data.grid, data.camera
+    camera_source = data.camera_source
     shape = tuple(frames.info.shape)
-    mismatch = []
+    mismatch: list[str] = []
     if len(frames) == 1:  # a frame that cannot be localized is refused before the models
-        from ..decode.lightfield import rectify
-        from ..decode.microimage import check_fill, lightfield_fill
-        from ..localize.pipeline import check_frame, check_structure
+        from ..localize.pipeline import check_before_models
 
-        frame0 = frames[0]
-        lf0 = rectify(check_frame(frame0, camera), sized, grid)
-        check_structure(lf0)
-        with warnings.catch_warnings(record=True) as mismatch:
-            warnings.simplefilter("always")
-            fill = lightfield_fill(lf0)
-            check_fill(fill, sized, "the data")
-        if "offset_adu" in camera_source["assumed"]:
-            camera_source["frame_darkest_0.1%_adu"] = float(np.percentile(frame0, 0.1))
-            try:
-                from ..decode.camera_from_data import offset_from_gaps
-
-                camera_source["gaps_median_adu"] = offset_from_gaps(frame0, grid, min(fill, 1.0))
-            except InputError:
-                pass
+        assumed = "offset_adu" in camera_source["assumed"]
+        found = check_before_models(frames[0], sized, grid, camera, offset_hints=assumed)
+        mismatch = found.warnings
+        if assumed:
+            camera_source["frame_darkest_0.1%_adu"] = found.darkest_adu
+            if found.gaps_median_adu is not None:
+                camera_source["gaps_median_adu"] = found.gaps_median_adu
     print(c.optics_line(args, scope))
-    for w in mismatch:
-        c.warn(str(w.message))
+    for line in mismatch:
+        c.warn(line)
     for line in c.camera_lines(camera, camera_source):
         print(line)
     if "frame_darkest_0.1%_adu" in camera_source:
@@ -205,7 +185,7 @@ def run(args: argparse.Namespace) -> int:
         "complete": False,
         "frames_done": 0,
         "failed_frames": [],
-        **c.data_record(sized, grid, grid_source, camera, camera_source),
+        **data.record(),
         "settings": settings.to_dict(),
         "dictionary": {**models.summary(), "file": args.dictionary},
         "dictionary_s": round(t_models, 3),
@@ -215,39 +195,35 @@ def run(args: argparse.Namespace) -> int:
     timings = []
     correlations: list[dict] = []
     n_cells = 0
-    index = range(n_frames)
-    if n_frames > 1 and not args.quiet:
-        index = tqdm(index, total=n_frames, desc="frames", unit="frame")
+    results = localize_stack(frames, models, grid, camera, progress=not args.quiet,
+                             keep_first=bool(args.report), split=split,
+                             skip_failed=n_frames > 1)  # fmt: skip
     with lio.TableWriter(out, cols, overwrite=True) as table:
-        for f in index:
-            try:
-                frame = frames[f]
-                res = localize(
-                    frame, models, grid, camera, progress=not args.quiet and n_frames == 1,
-                    keep_intermediate=first is None and bool(args.report), split=split,
-                )  # fmt: skip
-            except InputError as exc:
-                if n_frames == 1:  # a refused frame leaves nothing behind
-                    table.close()
-                    out.unlink(missing_ok=True)
-                    side.unlink(missing_ok=True)
-                    raise
-                sidecar["failed_frames"].append({"frame": f, "error": str(exc)})
-                c.warn(f"frame {f} skipped: {exc}")
-                continue
-            if first is None:
-                first, first_index = res, f
-            timings.append({k: round(v, 3) for k, v in res.timings_s.items()})
-            if res.correlation:
-                correlations.append({"frame": f, **res.correlation})
-            rows = res.table()
-            if n_frames > 1:
-                rows = {"frame": [f] * len(res), **rows}
-            table.append(rows)
-            n_cells += len(res)
-            sidecar["frames_done"] += 1
-            if f % 20 == 19:
-                lio.write_json(side, sidecar, overwrite=True)
+        try:
+            for r in results:
+                f, res = r.index, r.localization
+                if res is None:
+                    sidecar["failed_frames"].append({"frame": f, "error": r.error})
+                    c.warn(f"frame {f} skipped: {r.error}")
+                    continue
+                if first is None:
+                    first, first_index = res, f
+                timings.append({k: round(v, 3) for k, v in res.timings_s.items()})
+                if res.correlation:
+                    correlations.append({"frame": f, **res.correlation})
+                rows = res.table()
+                if n_frames > 1:
+                    rows = {"frame": [f] * len(res), **rows}
+                table.append(rows)
+                n_cells += len(res)
+                sidecar["frames_done"] += 1
+                if f % 20 == 19:
+                    lio.write_json(side, sidecar, overwrite=True)
+        except InputError:  # a refused frame (of one) leaves nothing behind
+            table.close()
+            out.unlink(missing_ok=True)
+            side.unlink(missing_ok=True)
+            raise
     elapsed = time.perf_counter() - t0
     sidecar.update(
         complete=True, solver=first.csc_info if first is not None else {},

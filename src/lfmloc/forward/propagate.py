@@ -448,9 +448,8 @@ def point_pattern(
     centre_lenslet : (int, int)
         Lenslet (k, l) of the window's middle lenslet.
     """
-    require_type(
-        optics, Microscope, "optics", "give Microscope.preset('song2020') or Microscope.from_toml(path)"
-    )
+    hint = "give Microscope.preset('song2020') or Microscope.from_toml(path)"
+    require_type(optics, Microscope, "optics", hint)
     x_um = require_real(x_um, "x_um", "give the source's position in um")
     y_um = require_real(y_um, "y_um", "give the source's position in um")
     z_um = require_real(z_um, "z_um", "give the source's depth in um")

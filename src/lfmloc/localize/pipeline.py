@@ -514,3 +514,160 @@ def localize(
     res.timings_s = {"rectify": t_rect, **res.timings_s}
     res.timings_s["total"] = time.perf_counter() - t0
     return res
+
+
+@dataclass(eq=False)
+class FrameResult:
+    """One frame of a stack: its cells, or why it could not be localized.
+
+    Attributes
+    ----------
+    index : int
+        The frame's index in the stack.
+    localization : Localization or None
+        The cells (None when the frame failed).
+    error : str or None
+        The one-line reason a frame was skipped (unreadable, another size, blank,
+        saturated, ...); None when it was localized.
+    """
+
+    index: int
+    localization: Localization | None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.localization is not None
+
+    def table(self) -> dict[str, np.ndarray]:
+        """``cells.csv``'s rows of this frame with a first ``frame`` column (none for a
+        failed frame)."""
+        if self.localization is None:
+            return {"frame": np.zeros(0, dtype=int)}
+        rows = self.localization.table()
+        return {"frame": np.full(len(self.localization), self.index), **rows}
+
+
+def localize_stack(
+    frames,
+    models: Models,
+    grid: LensletGrid,
+    camera: Camera,
+    *,
+    settings: Settings | None = None,
+    progress: bool = False,
+    keep_first: bool = False,
+    split: bool = False,
+    skip_failed: bool = True,
+):
+    """Localize every frame of a stack, one at a time, yielding each as it finishes.
+
+    Parameters
+    ----------
+    frames : ndarray, shape (frames, rows, cols), or a frame source
+        Anything with ``len()`` whose ``[i]`` is a raw frame in ADU, e.g. an
+        :class:`lfmloc.io.FrameSource` (read one frame at a time).
+    models, grid, camera, settings, split
+        As for :func:`localize`.
+    progress : bool
+        A progress bar over the frames (over the steps of the frame for a stack of one).
+    keep_first : bool
+        Keep the intermediate results (light field, fits, frame model) of the first frame
+        localized (``keep_intermediate`` of :func:`localize`), for figures.
+    skip_failed : bool
+        A frame that cannot be read or localized (an :class:`~lfmloc.errors.InputError`) is
+        yielded with its ``error`` and skipped (default); False raises it.
+
+    Yields
+    ------
+    FrameResult
+        In frame order. The consumer stops the run by not asking for more (``break``, or
+        closing the generator).
+    """
+    n = len(frames)
+    index = range(n)
+    if progress and n > 1:
+        from tqdm import tqdm
+
+        index = tqdm(index, total=n, desc="frames", unit="frame")
+    kept = not keep_first
+    for f in index:
+        try:
+            res = localize(
+                np.asarray(frames[f]), models, grid, camera, settings=settings,
+                progress=progress and n == 1, keep_intermediate=not kept, split=split,
+            )  # fmt: skip
+        except InputError as exc:
+            if not skip_failed:
+                raise
+            yield FrameResult(f, None, str(exc))
+            continue
+        kept = True
+        yield FrameResult(f, res)
+
+
+@dataclass(frozen=True)
+class FrameCheck:
+    """What :func:`check_before_models` found in a frame that can be localized.
+
+    Attributes
+    ----------
+    warnings : list of str
+        The micro-images do not fill the pitch as the optics predict (a sign of other
+        optics, or a relay), one line each.
+    darkest_adu : float or None
+        The frame's 0.1 percentile (ADU), against which to judge an assumed offset (with
+        ``offset_hints``).
+    gaps_median_adu : float or None
+        The median of the gaps between the micro-images (ADU; stray light makes it an upper
+        bound on the offset), where they can be measured (with ``offset_hints``).
+    """
+
+    warnings: list[str]
+    darkest_adu: float | None = None
+    gaps_median_adu: float | None = None
+
+
+def check_before_models(
+    raw: np.ndarray,
+    optics,
+    grid: LensletGrid,
+    camera: Camera,
+    *,
+    offset_hints: bool = False,
+) -> FrameCheck:
+    """Refuse a frame no localization can use before the models are built (one-line
+    :class:`~lfmloc.errors.InputError`: :func:`check_frame`, :func:`check_structure`), and
+    say what looks off about it.
+
+    Parameters
+    ----------
+    raw : ndarray, shape (rows, cols)
+        The frame (ADU).
+    optics : Microscope
+        Sized to the frame.
+    grid : LensletGrid
+    camera : Camera
+    offset_hints : bool
+        Also measure what the frame says about the camera's offset (for an assumed one).
+    """
+    from ..decode.microimage import check_fill, lightfield_fill
+
+    lf = rectify(check_frame(raw, camera), optics, grid)
+    check_structure(lf)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fill = lightfield_fill(lf)
+        check_fill(fill, optics, "the data")
+    said = [str(w.message) for w in caught]
+    if not offset_hints:
+        return FrameCheck(said)
+    darkest = float(np.percentile(raw, 0.1))
+    gaps = None
+    try:
+        from ..decode.camera_from_data import offset_from_gaps
+
+        gaps = offset_from_gaps(raw, grid, min(fill, 1.0))
+    except InputError:
+        pass
+    return FrameCheck(said, darkest, gaps)
