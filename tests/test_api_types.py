@@ -78,10 +78,8 @@ def cheap_models():
     )
 
 
-_PENDING = "the argument checks of localize() are not applied to localize/pipeline.py yet"
 
 
-@pytest.mark.xfail(strict=True, reason=_PENDING)
 def test_localize_refuses_a_grid_path(cheap_models):
     from lfmloc.localize.pipeline import localize
 
@@ -89,7 +87,6 @@ def test_localize_refuses_a_grid_path(cheap_models):
         localize(np.ones((192, 192)), cheap_models, "grid.json", Camera())
 
 
-@pytest.mark.xfail(strict=True, reason=_PENDING)
 def test_localize_refuses_a_frame_path(cheap_models):
     from lfmloc.localize.pipeline import localize
 
@@ -98,7 +95,6 @@ def test_localize_refuses_a_frame_path(cheap_models):
         localize("raw.tif", cheap_models, grid, Camera())
 
 
-@pytest.mark.xfail(strict=True, reason=_PENDING)
 def test_localize_refuses_swapped_and_none_arguments(cheap_models):
     from lfmloc.localize.pipeline import localize
 

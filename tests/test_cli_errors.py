@@ -158,11 +158,20 @@ def test_a_negative_frame_is_not_called_all_zero(simulated, tmp_path, capsys):
 def test_python_warnings_are_one_warning_line(simulated, tmp_path, capsys):
     """A library warning during a command (here: many pixels below a too-high offset) is
     printed as the CLI's own ``warning:`` line, not as Python's file:line and source."""
-    assert _localize(simulated, tmp_path / "c.csv", "--offset-adu", "110") == 0
+    assert _localize(simulated, tmp_path / "c.csv", "--offset-adu", "103") == 0
     out = capsys.readouterr()
     lines = [ln for ln in out.err.splitlines() if "below the camera offset" in ln]
     assert len(lines) == 1 and lines[0].startswith("warning: "), out.err
     assert "CameraWarning" not in out.err + out.out and ".py:" not in out.err + out.out
+
+
+def test_a_frame_mostly_below_the_offset_is_refused(simulated, tmp_path, capsys):
+    """An offset above most of the frame (photons would be negative) is refused in one line
+    before any work, naming the fraction below and the frame's median."""
+    assert _localize(simulated, tmp_path / "c.csv", "--offset-adu", "2000") == 2
+    line = _one_error_line(capsys)
+    assert "below the camera offset of 2000 ADU" in line and "median" in line
+    assert not (tmp_path / "c.csv").exists()
 
 
 def test_a_frame_without_cells_gives_an_empty_table_not_a_traceback(simulated, tmp_path,

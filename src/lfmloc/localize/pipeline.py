@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..camera import Camera
+from .._checks import require_array, require_type
+from ..camera import Camera, CameraWarning, check_offset
 from ..decode import purify
 from ..decode.grid import LensletGrid, sensor_px_to_specimen
 from ..decode.lightfield import LightField, rectify
@@ -53,10 +54,6 @@ __all__ = [
 _COLUMNS = ("x_um", "y_um", "z_um", "brightness", "score")
 _SIG_COLUMNS = ("x_sig_um", "y_sig_um", "z_sig_um", "brightness_sig")
 _SPLIT_COLUMNS = ("split_x_um", "split_y_um", "split_z_um")
-
-
-class CameraWarning(UserWarning):
-    """The frame does not look like the camera it is said to come from."""
 
 
 @dataclass(eq=False)
@@ -209,22 +206,7 @@ def check_frame(raw: np.ndarray, camera: Camera) -> np.ndarray:
             f"{100 * np.mean(raw >= sat):.1f} % of the pixels are saturated ({sat:g} ADU); "
             "lower the exposure or the excitation"
         )
-    below = float(np.mean(raw < camera.offset_adu - 3 * max(camera.read_noise_e, 1.0)
-                          / camera.gain_e_per_adu))  # fmt: skip
-    if below > 0.99:
-        raise InputError(
-            f"{100 * below:.0f} % of the pixels are below the camera offset of "
-            f"{camera.offset_adu:g} ADU; give the camera's offset (--offset-adu, or --dark), "
-            "0 for offset-corrected frames"
-        )
-    if below > 0.05:
-        warnings.warn(
-            f"{100 * below:.0f} % of the pixels are below the camera offset of "
-            f"{camera.offset_adu:g} ADU (median {float(np.median(raw)):g}): the offset looks too "
-            "high; the fit's background absorbs a small error, but give the camera's offset",
-            CameraWarning,
-            stacklevel=2,
-        )
+    check_offset(raw, camera)
     return camera.to_photons(raw)
 
 
@@ -491,6 +473,14 @@ def localize(
     -------
     Localization
     """
+    require_array(raw, "raw", ndim=2, hint="read a frame with lfmloc.io.read_image(path)")
+    require_type(models, Models, "models", "build them with lfmloc.localize.prepare(optics)")
+    require_type(
+        grid, LensletGrid, "grid", "load it with LensletGrid.from_dict(lfmloc.io.read_json(path))"
+    )
+    require_type(camera, Camera, "camera", "give a lfmloc.camera.Camera with your camera's values")
+    if settings is not None:
+        require_type(settings, Settings, "settings", "give a Settings, or None for the models'")
     settings = models.settings if settings is None else settings
     models.check(None, settings)
     t0 = time.perf_counter()
