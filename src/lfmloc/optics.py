@@ -30,7 +30,7 @@ import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -42,6 +42,9 @@ __all__ = [
     "levoy_depth_of_field_um",
     "sparrow_limit_um",
     "FNumberMismatchWarning",
+    "UnusualOpticsWarning",
+    "FIELD_RANGES",
+    "FieldRange",
 ]
 
 PRESETS = ("song2020",)
@@ -94,18 +97,48 @@ def levoy_depth_of_field_um(
     return (2.0 + n_angular**2) * wavelength_um * index / (2.0 * na**2)
 
 
-# (name, unit text, lower bound exclusive, upper bound inclusive)
-_POSITIVE_FIELDS = {
-    "magnification": (0.0, 1000.0),
-    "numerical_aperture": (0.0, 1.7),
-    "medium_index": (0.999, 2.0),
-    "wavelength_um": (0.2, 10.0),
-    "tube_focal_length_mm": (0.0, 10000.0),
-    "lenslet_pitch_um": (0.0, 10000.0),
-    "lenslet_focal_length_um": (0.0, 100000.0),
-    "pixel_size_um": (0.0, 1000.0),
-    "relay_magnification": (0.0, 100.0),
+class FieldRange(NamedTuple):
+    """What one optics field may be: a hard range (outside it the instrument cannot exist
+    or lfmloc cannot model it: refused), the reason, and a usual range (outside it: a
+    warning on loading, :class:`UnusualOpticsWarning`)."""
+
+    low: float
+    high: float
+    low_inclusive: bool
+    why: str
+    usual_low: float
+    usual_high: float
+
+
+#: The numeric fields' ranges (their units in their names).
+FIELD_RANGES = {
+    "magnification": FieldRange(0.0, 1000.0, False, "an objective magnification", 2.0, 150.0),
+    "numerical_aperture": FieldRange(
+        0.0, 1.7, False, "NA = n sin(alpha) is below the immersion index, at most 1.7 for the "
+        "densest immersion media", 0.05, 1.5),
+    "medium_index": FieldRange(1.0, 2.0, True, "no medium has an index below vacuum's 1; "
+                               "immersion media stay below 2", 1.0, 1.6),
+    "wavelength_um": FieldRange(0.3, 2.0, True, "a fluorescence emission wavelength, near-UV "
+                                "to near-IR, in micrometres", 0.38, 1.0),
+    "tube_focal_length_mm": FieldRange(0.0, 5000.0, False, "a tube-lens focal length in "
+                                       "millimetres", 50.0, 500.0),
+    "lenslet_pitch_um": FieldRange(1.0, 10000.0, True, "a microlens must be larger than the "
+                                   "wavelength to focus it", 20.0, 2000.0),
+    "lenslet_focal_length_um": FieldRange(0.0, 1e6, False, "a microlens focal length in "
+                                          "micrometres", 100.0, 1e5),
+    "pixel_size_um": FieldRange(0.2, 1000.0, True, "a camera pixel pitch in micrometres",
+                                1.0, 50.0),
+    "relay_magnification": FieldRange(0.01, 100.0, True, "a relay magnification", 0.1, 10.0),
 }
+
+#: The fastest lens possible in air: f-number 0.5 (image-side NA 1).
+MIN_F_NUMBER = 0.5
+#: Lenslet f-numbers outside this range are unusual (a warning on loading).
+USUAL_LENSLET_F_NUMBER = (2.0, 100.0)
+
+
+class UnusualOpticsWarning(UserWarning):
+    """An optics value that is possible but far from any instrument lfmloc was made for."""
 
 
 @dataclass(frozen=True)
@@ -184,8 +217,10 @@ class Microscope:
     Raises
     ------
     OpticsError
-        For impossible optics (NA not below the medium index), non-positive
-        lengths, a wavelength that looks like nanometres, an unknown lenslet
+        For impossible optics: a numeric field outside its range of
+        :data:`FIELD_RANGES` (the message names the field, its value, the range
+        and why), NA not below the medium index, lenslets faster than f/0.5 or an
+        image-side NA above 1, a wavelength that looks like nanometres, an unknown lenslet
         shape, a sensor shape that is not two positive integers, Zernike terms
         that are not ``(integer Noll index 1..231, finite coefficient)`` pairs,
         repeat a Noll index or exceed 20 rad, or a native-plane offset that is
@@ -214,7 +249,7 @@ class Microscope:
     depth_scale_sig_rel: float = DEPTH_SCALE_SIG_REL
 
     def __post_init__(self) -> None:
-        for name, (lo, hi) in _POSITIVE_FIELDS.items():
+        for name, r in FIELD_RANGES.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise OpticsError(f"{name} must be a number, got {value!r}")
@@ -222,19 +257,35 @@ class Microscope:
             if not math.isfinite(value):
                 raise OpticsError(f"{name} must be finite, got {value}")
             object.__setattr__(self, name, value)
-            if name == "wavelength_um" and value > hi:
+            if name == "wavelength_um" and value >= 100.0 * r.low:
                 raise OpticsError(
                     f"wavelength_um = {value:g} looks like nanometres; give the wavelength "
-                    f"in micrometres (accepted range {lo:g} to {hi:g}, e.g. 0.52)"
+                    f"in micrometres (accepted range {r.low:g} to {r.high:g}, e.g. 0.52)"
                 )
-            if not (lo < value <= hi):
+            above_low = value >= r.low if r.low_inclusive else value > r.low
+            if not (above_low and value <= r.high):
+                bracket = "[" if r.low_inclusive else "("
                 raise OpticsError(
-                    f"{name} = {value:g} is out of range; it must be in ({lo:g}, {hi:g}]"
+                    f"{name} = {value:g} is out of range; it must be in "
+                    f"{bracket}{r.low:g}, {r.high:g}] ({r.why})"
                 )
         if self.numerical_aperture >= self.medium_index:
             raise OpticsError(
                 f"numerical_aperture = {self.numerical_aperture:g} is not below "
                 f"medium_index = {self.medium_index:g}; NA must be < n (0 < NA < n)"
+            )
+        if self.lenslet_f_number < MIN_F_NUMBER:
+            raise OpticsError(
+                f"lenslet_focal_length_um = {self.lenslet_focal_length_um:g} makes the "
+                f"{self.lenslet_pitch_um:g} um lenslets f/{self.lenslet_f_number:.3g}; it must be "
+                f">= {MIN_F_NUMBER * self.lenslet_pitch_um:g} um (f/{MIN_F_NUMBER:g}: no lens in "
+                "air is faster)"
+            )
+        if self.objective_image_f_number < MIN_F_NUMBER:
+            raise OpticsError(
+                f"magnification = {self.magnification:g} with numerical_aperture = "
+                f"{self.numerical_aperture:g} gives an image-side NA of {self.image_side_na:.3g}; "
+                "it must be <= 1 (magnification >= numerical_aperture: the image is in air)"
             )
         if self.lenslet_shape not in LENSLET_SHAPES:
             raise OpticsError(
@@ -314,7 +365,9 @@ class Microscope:
     def from_dict(cls, values: dict[str, Any], source: str = "input") -> Microscope:
         """Build from a mapping with the field names as keys.
 
-        Every field is required except those of :data:`OPTIONAL_FIELDS`
+        Values that are possible but unusual (:meth:`unusual_values`) give an
+        :class:`UnusualOpticsWarning` each. Every field is required except those of
+        :data:`OPTIONAL_FIELDS`
         (``zernike_rad``, ``native_plane_offset_um``, ``depth_offset_sig_um``,
         ``depth_scale_sig_rel``), which files written
         before they existed lack; they then take their defaults.
@@ -331,7 +384,10 @@ class Microscope:
         kwargs = dict(values)
         if isinstance(kwargs["sensor_shape_px"], list):
             kwargs["sensor_shape_px"] = tuple(kwargs["sensor_shape_px"])
-        return cls(**kwargs)
+        scope = cls(**kwargs)
+        for line in scope.unusual_values():
+            warnings.warn(f"{source}: {line}", UnusualOpticsWarning, stacklevel=2)
+        return scope
 
     @classmethod
     def from_toml_string(cls, text: str, source: str = "TOML") -> Microscope:
@@ -541,6 +597,33 @@ class Microscope:
             )
             return False
         return True
+
+    def unusual_values(self) -> list[str]:
+        """One line for each value that is possible but outside its usual range
+        (:data:`FIELD_RANGES`, :data:`USUAL_LENSLET_F_NUMBER`); empty for common optics.
+
+        Examples
+        --------
+        >>> Microscope.preset().unusual_values()
+        []
+        >>> Microscope.preset().replace(wavelength_um=1.5).unusual_values()[0][:40]
+        'wavelength_um = 1.5 is unusual (usually '
+        """
+        lines = []
+        for name, r in FIELD_RANGES.items():
+            v = getattr(self, name)
+            if not r.usual_low <= v <= r.usual_high:
+                lines.append(
+                    f"{name} = {v:g} is unusual (usually {r.usual_low:g} to {r.usual_high:g}, "
+                    f"{r.why}); check the value and its unit"
+                )
+        lo, hi = USUAL_LENSLET_F_NUMBER
+        if not lo <= self.lenslet_f_number <= hi:
+            lines.append(
+                f"the lenslets are f/{self.lenslet_f_number:.3g} (lenslet_focal_length_um / "
+                f"lenslet_pitch_um), unusual (usually f/{lo:g} to f/{hi:g}); check both values"
+            )
+        return lines
 
     def derived_table(self, wavelength_um: float | None = None) -> list[tuple[str, str, str]]:
         """(quantity, value, unit) rows of the derived numbers, for printing."""
