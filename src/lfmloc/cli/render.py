@@ -1,18 +1,22 @@
 """``lfmloc render``: the noise-free expected image of a list of cells or beads.
 
-The wave-optics forward model of the simulator (:func:`lfmloc.forward.simulate.simulate`
-without camera or scattering), in detected photons per camera pixel, for the cells of a
-table (``x_um, y_um, z_um, brightness``, and ``radius_um`` if present: 0 is a point
-bead) on a lenslet grid: what the reported cells of ``lfmloc localize`` should look
-like on the camera, to compare with the frame.
+The wave-optics forward model of the simulator (:func:`lfmloc.forward.render.render_cells`:
+:func:`lfmloc.forward.simulate.simulate` without camera or scattering), in detected
+photons per camera pixel, for the cells of a table (``x_um, y_um, z_um, brightness``
+in the sensor frame, and ``radius_um`` if present: 0 is a point bead) on a lenslet
+grid: what the reported cells of ``lfmloc localize`` should look like on the camera,
+to compare with the frame.
+
+One call renders one frame. A table of several frames (``lfmloc localize`` of a
+stack) needs ``--frame``: the image of every frame's cells summed would match no
+frame of the recording.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
-
-import numpy as np
+from pathlib import Path
 
 from .. import io as lio
 from ..errors import LfmlocError
@@ -23,56 +27,68 @@ def add(sub) -> None:
     p = c.subcommand(
         sub, "render", "the noise-free expected image (photons) of a table of cells", __doc__
     )
-    p.add_argument("cells", metavar="CELLS.csv", help="x_um, y_um, z_um, brightness [, radius_um]")
+    p.add_argument("cells", metavar="CELLS.csv",
+                   help="x_um, y_um, z_um (sensor frame), brightness [, radius_um, frame]")
     p.add_argument("--grid", required=True, help="grid.json of the sensor")
     c.add_optics(p)
-    p.add_argument("--shape", type=c.positive_int, nargs=2, required=True,
-                   metavar=("ROWS", "COLS"), help="sensor size (px)")  # fmt: skip
+    p.add_argument("--shape", type=c.positive_int, nargs=2, default=None,
+                   metavar=("ROWS", "COLS"),
+                   help="sensor size (px); default: the optics' sensor, or that of the "
+                        "simulation.json beside the grid when the grid was made for it")
     p.add_argument("--radius-um", type=c.nonnegative_float, default=5.0,
                    help="radius of cells without a radius_um column (um; 0: points)")
     p.add_argument("--frame", type=c.nonnegative_int, default=None,
-                   help="render only the rows of this frame (a table from a stack)")
+                   help="the frame of the table to render; needed when it holds several")
     p.add_argument("--out", required=True, help="TIFF to write (float32 photons per pixel)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
 
+def sensor_shape(args: argparse.Namespace, scope) -> tuple[tuple[int, int], str]:
+    """The sensor (rows, cols) and how the messages name where it came from: ``--shape``,
+    else the optics' sensor when the grid fits it, else the sensor of a ``simulation.json``
+    beside the grid (what ``lfmloc simulate`` writes) when the grid fits that."""
+    from ..decode.grid import LensletGrid
+
+    if args.shape is not None:
+        return (args.shape[0], args.shape[1]), "--shape"
+    grid = LensletGrid.from_dict(lio.read_json(args.grid))
+    candidates = [(tuple(scope.sensor_shape_px), "the optics' sensor")]
+    sidecar = Path(args.grid).with_name("simulation.json")
+    if sidecar.is_file():
+        try:
+            shape = lio.read_json(sidecar)["optics"]["sensor_shape_px"]
+            candidates.append(((int(shape[0]), int(shape[1])), str(sidecar)))
+        except (LfmlocError, KeyError, TypeError, ValueError, IndexError):
+            pass
+    for shape, what in candidates:
+        if grid.lenslets == (0, 0) or grid.recentred(shape).lenslets == grid.lenslets:
+            return shape, what
+    shape, what = candidates[0]
+    raise LfmlocError(
+        f"{args.grid} describes {grid.lenslets[0]} x {grid.lenslets[1]} lenslets, which "
+        f"{what} ({shape[0]} x {shape[1]} px) does not hold; give --shape ROWS COLS"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
-    from ..forward import psf
-    from ..forward.simulate import MAX_SIMULATED_SIDE_PX, Scene, simulate
+    from ..forward.render import render_cells
 
     scope = c.load_optics(args)
     out = lio.check_writable(args.out, args.force)
-    shape = tuple(args.shape)
-    if max(shape) > MAX_SIMULATED_SIDE_PX:
-        raise LfmlocError(f"--shape {shape[0]} {shape[1]}: at most {MAX_SIMULATED_SIDE_PX} px")
-    sized = scope.replace(sensor_shape_px=shape)
-    grid = c.load_grid(args.grid, shape, scope, "--shape")
-    t = lio.read_table(args.cells, required=("x_um", "y_um", "z_um", "brightness"))
-    if args.frame is not None:
-        if "frame" not in t:
-            raise LfmlocError(f"{args.cells} has no frame column; drop --frame")
-        keep = t["frame"] == args.frame
-        t = {k: v[keep] for k, v in t.items()}
-    n = len(t["x_um"])
-    radius = t["radius_um"] if "radius_um" in t else np.full(n, args.radius_um)
-    if "model_radius_um" in t and "radius_um" not in t:
-        radius = t["model_radius_um"]  # what lfmloc localize fitted each cell with
-    for name, col in (("x_um", t["x_um"]), ("y_um", t["y_um"]), ("z_um", t["z_um"]),
-                      ("brightness", t["brightness"]), ("radius_um", radius)):  # fmt: skip
-        if not np.all(np.isfinite(col)):
-            raise LfmlocError(f"{args.cells}: column {name} has non-finite values")
-    bright = np.clip(t["brightness"], 0.0, None)
-    psf.check_depths_in_model(sized, np.abs(t["z_um"]) + radius, f"{args.cells}'s depths")
+    shape, what = sensor_shape(args, scope)
+    grid = c.load_grid(args.grid, shape, scope, what)
+    table = lio.read_table(args.cells, required=("x_um", "y_um", "z_um", "brightness"))
     print(c.optics_line(args, scope))
     t0 = time.perf_counter()
-    scene = Scene(t["x_um"], t["y_um"], t["z_um"], radius, bright)
-    sim = simulate(scope, scene, None, grid=grid, sensor_shape_px=shape, camera=None,
-                   progress=not args.quiet)  # fmt: skip
-    lio.write_tiff(out, sim.expected, scope.pixel_size_um, overwrite=args.force)
+    r = render_cells(scope, table, grid, sensor_shape_px=shape, radius_um=args.radius_um,
+                     frame=args.frame, source=str(args.cells), progress=not args.quiet)
+    lio.write_tiff(out, r.expected, scope.pixel_size_um, overwrite=args.force)
+    which = "" if r.frame is None else f" of frame {r.frame}"
     print(
-        f"rendered {n} sources ({int(np.sum(radius == 0))} points) in "
-        f"{time.perf_counter() - t0:.1f} s: {float(sim.expected.sum()):.4g} photons; wrote {out}"
+        f"rendered {r.n_sources} sources{which} ({r.n_points} points) on a {shape[0]} x "
+        f"{shape[1]} px sensor in {time.perf_counter() - t0:.1f} s: "
+        f"{float(r.expected.sum()):.4g} photons; wrote {out}"
     )
     return 0
