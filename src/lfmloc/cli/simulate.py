@@ -15,8 +15,11 @@ frame at or after the spike).
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -28,6 +31,77 @@ from ..optics import Microscope
 from . import _common as c
 
 OUTPUTS = ("raw", "white", "truth", "grid", "sidecar")
+#: Bytes a number takes in a CSV table (digits, separator), for the size check.
+CSV_BYTES_PER_VALUE = 14
+#: Share of the free memory and disk a simulation may plan to use.
+RESOURCE_SHARE = 0.9
+
+
+class Needs(NamedTuple):
+    """What a simulation will take: bytes on disk (the outputs) and in memory (peak)."""
+
+    disk_bytes: int
+    memory_bytes: int
+
+
+def simulation_needs(n_frames: int, n_sources: int, shape: tuple[int, int], noise: bool,
+                     spike_rate_hz: float = 0.0, frame_rate_hz: float = 1.0) -> Needs:
+    """Bytes of the outputs and peak memory of a simulation, estimated before any work.
+
+    Disk: the raw frames (uint16 with noise, float32 without) and the white image, and
+    for a recording the traces table (one value per cell and frame) and the spikes
+    table. Memory: a few frame-sized canvases, each source's footprint (a frame each,
+    float32), and for a recording the per-frame arrays (ΔF/F and photons of every cell,
+    8 bytes each) and the tables' text. Frames are written as they are made: the stack
+    itself is never held.
+    """
+    px = int(shape[0]) * int(shape[1])
+    frame = px * (2 if noise else 4)
+    disk = n_frames * frame + 4 * px
+    memory = 16 * px * 8 + n_sources * px * 4
+    if n_frames > 1:
+        spikes = n_sources * spike_rate_hz * n_frames / frame_rate_hz
+        disk += int(CSV_BYTES_PER_VALUE * (n_frames * (n_sources + 1) + 3 * spikes))
+        memory += 8 * n_frames * (2 * n_sources + 4) + 3 * 8 * int(spikes)
+        memory += CSV_BYTES_PER_VALUE * n_frames * (n_sources + 1)
+    return Needs(int(disk), int(memory))
+
+
+def _available_memory_bytes() -> int | None:
+    """Physical memory free for a new allocation (None where the system does not say)."""
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_resources(needs: Needs, out: Path, what: str) -> None:
+    """Refuse, in one line, a simulation whose outputs would not fit the free disk under
+    ``out`` or whose memory would not fit the free memory."""
+    where = out
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    free = shutil.disk_usage(where).free
+    if needs.disk_bytes > RESOURCE_SHARE * free:
+        raise LfmlocError(
+            f"{what} would write {_size(needs.disk_bytes)} but {where} has "
+            f"{_size(free)} free; simulate fewer frames or a smaller sensor"
+        )
+    mem = _available_memory_bytes()
+    if mem is not None and needs.memory_bytes > RESOURCE_SHARE * mem:
+        raise LfmlocError(
+            f"{what} would need {_size(needs.memory_bytes)} of memory but "
+            f"{_size(mem)} is free; simulate fewer frames, sources or a smaller sensor"
+        )
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.3g} {unit}"
+        n /= 1000
+    return f"{n:.3g} TB"
+
 RECORDING_OUTPUTS = ("traces", "spikes")
 
 
@@ -48,7 +122,8 @@ def add_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
                    help="smallest distance between sources (um, 3D)")  # fmt: skip
     p.add_argument("--seed", type=c.nonnegative_int, default=1, help="random seed")
     p.add_argument("--sensor-px", type=c.positive_int, default=1024 if demo else None,
-                   help="square sensor of this many pixels (default: the optics' sensor)")
+                   help="square sensor of this many pixels"
+                        + ("" if demo else " (default: the optics' sensor)"))
     p.add_argument("--rotation-deg", type=c.finite_float, default=-1.32 if demo else 0.0,
                    help="rotation of the lenslet grid on the sensor (deg)")  # fmt: skip
     p.add_argument("--offset-px", type=c.finite_float, nargs=2,
@@ -56,11 +131,9 @@ def add_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
                    help="sub-pixel offset of the central lenslet (px)")  # fmt: skip
     p.add_argument("--no-noise", action="store_true",
                    help="write the noise-free expected photons (float32)")  # fmt: skip
-    sc = p.add_mutually_exclusive_group()
-    sc.add_argument("--scattering", dest="scattering", action="store_true", default=demo,
-                    help="tissue scattering: ballistic loss, halos and a random background")
-    sc.add_argument("--no-scattering", dest="scattering", action="store_false",
-                    help="a clear specimen")  # fmt: skip
+    p.add_argument("--scattering", action=argparse.BooleanOptionalAction, default=demo,
+                   help="tissue scattering: ballistic loss, halos and a random background "
+                        "(--no-scattering: a clear specimen)")  # fmt: skip
     p.add_argument("--background-photons-per-px", "--background", dest="background",
                    type=c.nonnegative_float, default=None,
                    help="scattering background, photons per pixel (with --scattering; "
@@ -153,6 +226,11 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
     lo, hi = args.depth_range
     if lo > hi:
         raise LfmlocError(f"--depth-range-um {lo:g} {hi:g}: need LOW <= HIGH")
+    needs = simulation_needs(
+        n_frames, args.n_cells + args.n_beads, shape, not args.no_noise,
+        getattr(args, "spike_rate_hz", 0.0), getattr(args, "frame_rate_hz", 1.0),
+    )
+    check_resources(needs, out, f"{n_frames} frames of {shape[0]} x {shape[1]} px")
     reach = max(abs(lo), abs(hi)) + (args.radius_um if args.n_cells else 0.0)
     psf.check_depths_in_model(sized, [reach], "--depth-range-um (with the cells' radius)")
     if args.brightness[0] > args.brightness[1]:
