@@ -136,3 +136,26 @@ def test_views_draws_the_chosen_frame_of_a_stack_and_says_which(
     assert main([*argv, "--frame", "3", "--force"]) == 2
     err = capsys.readouterr().err
     assert "3 frame(s)" in err and "--frame 3" in err
+
+
+def test_report_figures_name_beads_for_point_sources_and_use_the_depth_map(
+    small_case, tmp_path, captured
+):
+    from dataclasses import replace
+
+    from lfmloc import localize as lz
+
+    res = lz.localize(small_case["sim"].raw, small_case["models"], small_case["grid"],
+                      small_case["camera"], keep_intermediate=True)
+    figures.report_figures(res, tmp_path)
+    titles = " ".join(a.get_title() for f in captured for a in f.axes)
+    assert "cells" in titles and "beads" not in titles
+    assert "deg from the sensor frame" in titles  # the grid is rotated by -1.1 deg
+    detections = captured[0]
+    scatter = detections.axes[0].collections[0]
+    assert scatter.get_cmap().name == "lfmloc_depth"
+    captured.clear()
+    points = replace(res, settings=replace(res.settings, kind="point"))
+    figures.report_figures(points, tmp_path, overwrite=True)
+    titles = " ".join(a.get_title() for f in captured for a in f.axes)
+    assert "beads" in titles and "cells" not in titles

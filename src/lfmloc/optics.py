@@ -179,7 +179,7 @@ class Microscope:
         ``lambda0 / (2 pi)`` for the RMS wavefront error). The pupil coordinates
         are ``rho = sin(theta) / sin(alpha)`` (theta the ray's angle to the axis
         in the medium, alpha the aperture half-angle) and ``phi`` the ray's
-        azimuth in the image frame of :mod:`lfmloc` (the frame the patterns
+        azimuth in the sensor frame of :mod:`lfmloc` (the frame the patterns
         and reported positions use: from the +x axis, sensor columns, towards
         +y, sensor rows). Noll 1 (piston) is accepted and has no effect; 2, 3
         (tilts) shift the pattern; 4 is defocus; 5, 6 astigmatism; 7, 8 coma;

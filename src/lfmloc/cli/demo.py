@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     from ..figures import views_figure
 
     views = out / "views.png"
-    views_figure(res.foreground, views)
+    views_figure(res.foreground, views, title="the simulated frame's purified light field")
     print(f"   views: {views} (purified light field {' x '.join(map(str, res.lightfield.shape))})")
     cells = out / "cells.csv"
     lio.write_table(cells, res.table(), overwrite=True)
