@@ -71,9 +71,11 @@ def test_stack_is_localized_frame_by_frame_with_a_report(simulated, tmp_path, ca
         png = rep / f"{name}.png"
         assert png.stat().st_size > 10_000  # a drawn figure, not an empty canvas
     capsys.readouterr()
-    # evaluating several frames against one truth is refused
-    assert main(["evaluate", str(cells), str(simulated / "truth.csv")]) == 2
-    assert "frame" in capsys.readouterr().err
+    # a truth without frames is the scene of every frame: matched in each of the three
+    assert main(["evaluate", str(cells), str(simulated / "truth.csv"), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    n_true = len(lio.read_table(simulated / "truth.csv")["x_um"])
+    assert ev["n_true"] == 3 * n_true and ev["tp"] == 3 * n_true
 
 
 def test_cli_errors_are_one_line(simulated, tmp_path, capsys):
