@@ -34,14 +34,16 @@ demo: $(CORE)
 	$(BIN)/lfmloc demo --out $(DEMO_OUT) --force
 
 test: $(DEV)
-	$(BIN)/ruff check src tests benchmarks experiments
+	$(BIN)/ruff check src tests benchmarks experiments examples
+	$(BIN)/ruff format --check src tests benchmarks experiments examples
 	$(BIN)/python -m pytest -q
 
 test-all: $(DEV)
 	$(BIN)/python -m pytest -q -m "slow or not slow"
 
 lint: $(DEV)
-	$(BIN)/ruff check src tests benchmarks experiments
+	$(BIN)/ruff check src tests benchmarks experiments examples
+	$(BIN)/ruff format --check src tests benchmarks experiments examples
 
 # the paper's experiments, the peers and the Cramer-Rao bound: docs/results.md, docs/img/
 experiments: $(DEV)

@@ -47,10 +47,12 @@ def match_recording(truth_dir, out_dir, max_dist_um: float) -> dict:
     from lfmloc.localize.evaluate import evaluate, match
 
     truth_dir, out_dir = Path(truth_dir), Path(out_dir)
-    out = {"truth": lio.read_table(truth_dir / "truth.csv"),
-           "cells": lio.read_table(out_dir / "cells.csv"),
-           "truth_traces": lio.read_table(truth_dir / "truth_traces.csv"),
-           "traces": lio.read_table(out_dir / "traces.csv")}  # fmt: skip
+    out = {
+        "truth": lio.read_table(truth_dir / "truth.csv"),
+        "cells": lio.read_table(out_dir / "cells.csv"),
+        "truth_traces": lio.read_table(truth_dir / "truth_traces.csv"),
+        "traces": lio.read_table(out_dir / "traces.csv"),
+    }
     cols = ("x_um", "y_um", "z_um")
     out["q"] = np.column_stack([out["truth"][k] for k in cols])
     out["p"] = np.column_stack([out["cells"][k] for k in cols])

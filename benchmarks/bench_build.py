@@ -49,8 +49,9 @@ print(json.dumps({"s": seconds, "rss_mb": resource.getrusage(resource.RUSAGE_SEL
 """
 
 
-def build(src: Path, lo: float, hi: float, kind: str, workers: int | None, toml: str,
-          fixed: bool = False) -> dict:
+def build(
+    src: Path, lo: float, hi: float, kind: str, workers: int | None, toml: str, fixed: bool = False
+) -> dict:
     env = dict(os.environ, PYTHONPATH=str(src), MPLBACKEND="Agg")
     env.pop("LFMLOC_WORKERS", None)
     if workers is not None:
@@ -58,10 +59,21 @@ def build(src: Path, lo: float, hi: float, kind: str, workers: int | None, toml:
     with tempfile.TemporaryDirectory(prefix="lfmloc-build-") as cache:
         env["LFMLOC_CACHE_DIR"] = cache
         out = subprocess.run(
-            [sys.executable, "-c", _CHILD, str(lo), str(hi), kind, toml,
-             "fixed" if fixed else "fitted"],
-            env=env, capture_output=True, text=True, check=True,
-        )  # fmt: skip
+            [
+                sys.executable,
+                "-c",
+                _CHILD,
+                str(lo),
+                str(hi),
+                kind,
+                toml,
+                "fixed" if fixed else "fitted",
+            ],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -72,11 +84,18 @@ def main() -> None:
     ap.add_argument("--optics", default="", help="an instrument's TOML (default the paper's)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--baseline-src", type=Path, default=None,
-                    help="another checkout's src/ to time the same build with (the peer)")
-    ap.add_argument("--fixed-radius", action="store_true",
-                    help="also time this checkout's build with the radius held at r* (no "
-                         "radius stacks beyond r* and the small ball), as the first row")
+    ap.add_argument(
+        "--baseline-src",
+        type=Path,
+        default=None,
+        help="another checkout's src/ to time the same build with (the peer)",
+    )
+    ap.add_argument(
+        "--fixed-radius",
+        action="store_true",
+        help="also time this checkout's build with the radius held at r* (no "
+        "radius stacks beyond r* and the small ball), as the first row",
+    )
     args = ap.parse_args()
     here = Path(__file__).resolve().parents[1] / "src"
     lo, hi = args.depths_um
@@ -85,10 +104,12 @@ def main() -> None:
         configs.append((f"baseline ({args.baseline_src})", args.baseline_src, None, False))
     if args.fixed_radius:
         w = args.workers[-1]
-        configs.append((f"this checkout, radius held, {w} thread{'s' if w > 1 else ''}", here, w,
-                        True))  # fmt: skip
-    configs += [(f"this checkout, {w} thread{'s' if w > 1 else ''}", here, w, False)
-                for w in args.workers]  # fmt: skip
+        configs.append(
+            (f"this checkout, radius held, {w} thread{'s' if w > 1 else ''}", here, w, True)
+        )
+    configs += [
+        (f"this checkout, {w} thread{'s' if w > 1 else ''}", here, w, False) for w in args.workers
+    ]
     results = {}
     for name, src, w, fixed in configs:
         runs = [build(src, lo, hi, args.kind, w, args.optics, fixed) for _ in range(args.repeats)]
@@ -96,9 +117,11 @@ def main() -> None:
         print(f"{name}: {results[name][0]:.1f} s", flush=True)
     ref = results[configs[0][0]][0]
     rows = [[name, f"{s:.1f}", f"{mb:.0f}", f"{ref / s:.2f}"] for name, (s, mb) in results.items()]
-    print(f"\ncold build of prepare() for {args.optics or 'song2020'}, {args.kind} atoms, "
-          f"{lo:g}..{hi:g} um, {len(os.sched_getaffinity(0))} usable cores, "
-          f"median of {args.repeats}")  # fmt: skip
+    print(
+        f"\ncold build of prepare() for {args.optics or 'song2020'}, {args.kind} atoms, "
+        f"{lo:g}..{hi:g} um, {len(os.sched_getaffinity(0))} usable cores, "
+        f"median of {args.repeats}"
+    )
     print_table(rows, ["build", "time (s)", "peak RSS (MB)", f"speed-up vs {configs[0][0]}"])
 
 

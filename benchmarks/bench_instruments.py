@@ -41,11 +41,16 @@ R_STAR_UM = 5.0
 def scope(mag, na, n, pitch_um, pixel_um=6.5, fill=0.8, tube_mm=180.0, wl=0.52) -> Microscope:
     """An instrument whose micro-images fill ``fill`` of the pitch: ``f_ML = fill d M / (2 NA)``."""
     return Microscope(
-        magnification=mag, numerical_aperture=na, medium_index=n, wavelength_um=wl,
-        tube_focal_length_mm=tube_mm, lenslet_pitch_um=pitch_um,
-        lenslet_focal_length_um=fill * pitch_um * mag / (2 * na), pixel_size_um=pixel_um,
+        magnification=mag,
+        numerical_aperture=na,
+        medium_index=n,
+        wavelength_um=wl,
+        tube_focal_length_mm=tube_mm,
+        lenslet_pitch_um=pitch_um,
+        lenslet_focal_length_um=fill * pitch_um * mag / (2 * na),
+        pixel_size_um=pixel_um,
         sensor_shape_px=(2048, 2048),
-    )  # fmt: skip
+    )
 
 
 # name: (optics, half depth range of the cells (um), sensor side (px), cells)
@@ -73,10 +78,16 @@ def run(name: str, n_frames: int) -> dict:
         rng = np.random.default_rng(1000 + seed)
         off = tuple(float(v) for v in rng.uniform(-0.5, 0.5, 2))
         grid = LensletGrid.from_optics(sized, rotation_deg=-1.32, offset_px=off)
-        scene = random_scene(sized, rng, n_cells, depth_range_um=(-zr, zr),
-                             radius_um=CELL_RADIUS_UM, brightness_range=(2e4, 1e5),
-                             min_separation_um=15.0,
-                             margin_um=max(12.0, 2 * sized.lenslet_pitch_specimen_um))  # fmt: skip
+        scene = random_scene(
+            sized,
+            rng,
+            n_cells,
+            depth_range_um=(-zr, zr),
+            radius_um=CELL_RADIUS_UM,
+            brightness_range=(2e4, 1e5),
+            min_separation_um=15.0,
+            margin_um=max(12.0, 2 * sized.lenslet_pitch_specimen_um),
+        )
         raw = simulate(sized, scene, rng, grid=grid, camera=Camera()).raw
         t = time.perf_counter()
         res = lz.localize(raw, models, grid, Camera(), settings=settings)
@@ -91,14 +102,19 @@ def run(name: str, n_frames: int) -> dict:
     s = np.concatenate(sigs) if sigs else np.zeros((0, 3))
     ratio = np.abs(e) / np.where(s > 0, s, np.inf)
     return {
-        "name": name, "px_per_lenslet": sized.pixels_per_lenslet,
-        "pitch_specimen_um": sized.lenslet_pitch_specimen_um, "tp": tp, "fp": fp, "fn": fn,
+        "name": name,
+        "px_per_lenslet": sized.pixels_per_lenslet,
+        "pitch_specimen_um": sized.lenslet_pitch_specimen_um,
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
         "bias": e.mean(axis=0) if len(e) else np.full(3, np.nan),
         "rmse": np.sqrt((e**2).mean(axis=0)) if len(e) else np.full(3, np.nan),
         "within1": float(np.mean(ratio <= 1)) if len(e) else np.nan,
         "within2": float(np.mean(ratio <= 2)) if len(e) else np.nan,
-        "s_frame": float(np.median(times)), "s_models": t_models,
-    }  # fmt: skip
+        "s_frame": float(np.median(times)),
+        "s_models": t_models,
+    }
 
 
 def main() -> int:
@@ -111,16 +127,35 @@ def main() -> int:
     for name in names:
         r = run(name, args.frames)
         print(f"{name}: done", flush=True)
-        rows.append([
-            r["name"], f"{r['px_per_lenslet']:.1f}", f"{r['pitch_specimen_um']:.2f}",
-            f"{r['tp']}/{r['fp']}/{r['fn']}",
-            " / ".join(f"{v:+.3f}" for v in r["bias"]), " / ".join(f"{v:.3f}" for v in r["rmse"]),
-            f"{r['within1']:.2f}", f"{r['within2']:.2f}", f"{r['s_frame']:.1f}",
-            f"{r['s_models']:.0f}",
-        ])  # fmt: skip
-    print_table(rows, ["instrument", "px/lenslet", "pitch at specimen (um)", "TP/FP/FN",
-                 "bias x/y/z (um)", "RMSE x/y/z (um)", "<=1 sigma", "<=2 sigma", "s/frame",
-                 "models (s)"])  # fmt: skip
+        rows.append(
+            [
+                r["name"],
+                f"{r['px_per_lenslet']:.1f}",
+                f"{r['pitch_specimen_um']:.2f}",
+                f"{r['tp']}/{r['fp']}/{r['fn']}",
+                " / ".join(f"{v:+.3f}" for v in r["bias"]),
+                " / ".join(f"{v:.3f}" for v in r["rmse"]),
+                f"{r['within1']:.2f}",
+                f"{r['within2']:.2f}",
+                f"{r['s_frame']:.1f}",
+                f"{r['s_models']:.0f}",
+            ]
+        )
+    print_table(
+        rows,
+        [
+            "instrument",
+            "px/lenslet",
+            "pitch at specimen (um)",
+            "TP/FP/FN",
+            "bias x/y/z (um)",
+            "RMSE x/y/z (um)",
+            "<=1 sigma",
+            "<=2 sigma",
+            "s/frame",
+            "models (s)",
+        ],
+    )
     return 0
 
 

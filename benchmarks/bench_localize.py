@@ -57,9 +57,14 @@ def frame(scope: Microscope, side: int, n_cells: int, scattering: bool, seed: in
     scene = random_scene(sized, rng, n_cells, depth_range_um=(-40.0, 40.0))
     t = time.perf_counter()
     sim = simulate(
-        sized, scene, rng, grid=grid, camera=Camera(),
-        scattering=Scattering() if scattering else None, progress=True,
-    )  # fmt: skip
+        sized,
+        scene,
+        rng,
+        grid=grid,
+        camera=Camera(),
+        scattering=Scattering() if scattering else None,
+        progress=True,
+    )
     print(f"simulated {key} in {time.perf_counter() - t:.0f} s", flush=True)
     truth = np.column_stack([scene.x_um, scene.y_um, scene.z_um])
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -97,8 +102,15 @@ def csc_versus_sporco(res: lz.Localization, models, settings) -> list[list]:
         ours = csc.cbpdn(s, atoms, lam, tol=settings.csc_tol, max_iter=settings.csc_max_iter)
         t.append(time.perf_counter() - t0)
     f_ours = csc.objective(s, atoms, ours.coef, lam)
-    rows = [["lfmloc cbpdn (float32)", f"{statistics.median(t):.2f}", f"{f_ours:.6g}", "1.0",
-             str(ours.iterations)]]  # fmt: skip
+    rows = [
+        [
+            "lfmloc cbpdn (float32)",
+            f"{statistics.median(t):.2f}",
+            f"{f_ours:.6g}",
+            "1.0",
+            str(ours.iterations),
+        ]
+    ]
     try:
         from sporco.admm import cbpdn as scb
     except ImportError:
@@ -109,8 +121,15 @@ def csc_versus_sporco(res: lz.Localization, models, settings) -> list[list]:
     target = f_ours * (1 + 1e-3)
     t_sp, f_sp, it = None, None, 0
     for iters in (50, 100, 200, 400, 800):
-        opt = scb.ConvBPDN.Options({"Verbose": False, "MaxMainIter": iters, "RelStopTol": 1e-9,
-                                    "NonNegCoef": True, "AutoRho": {"Enabled": True}})  # fmt: skip
+        opt = scb.ConvBPDN.Options(
+            {
+                "Verbose": False,
+                "MaxMainIter": iters,
+                "RelStopTol": 1e-9,
+                "NonNegCoef": True,
+                "AutoRho": {"Enabled": True},
+            }
+        )
         b = scb.ConvBPDN(D, S, lam, opt=opt, dimK=1, dimN=1)
         t0 = time.perf_counter()
         x = b.solve()
@@ -122,8 +141,15 @@ def csc_versus_sporco(res: lz.Localization, models, settings) -> list[list]:
         if f <= target:
             break
     reached = "" if f_sp <= target else " (did not reach)"
-    rows.append(["SPORCO ConvBPDN (float64)", f"{t_sp:.2f}", f"{f_sp:.6g}{reached}",
-                 f"{t_sp / statistics.median(t):.1f}", str(it)])  # fmt: skip
+    rows.append(
+        [
+            "SPORCO ConvBPDN (float64)",
+            f"{t_sp:.2f}",
+            f"{f_sp:.6g}{reached}",
+            f"{t_sp / statistics.median(t):.1f}",
+            str(it),
+        ]
+    )
     return rows
 
 
@@ -173,8 +199,12 @@ def main() -> None:
             keys = ("rectify", "purify", "csc", "detect", "refine")
             stages = [f"{tm.get(k, 0):.2f}" for k in keys]
             time_rows.append([label, name, f"{dt:.1f}", *stages, f"{peak:.0f}"])
-            out[f"{label}/{name}"] = {"eval": ev.to_dict(), "time_s": dt, "peak_mb": peak,
-                                      "stages_s": tm}  # fmt: skip
+            out[f"{label}/{name}"] = {
+                "eval": ev.to_dict(),
+                "time_s": dt,
+                "peak_mb": peak,
+                "stages_s": tm,
+            }
             if first is None and name == "lfmloc" and scat:
                 first = res
     for path in pyolaf_frames():
@@ -191,11 +221,23 @@ def main() -> None:
             acc_rows.append([f"pyolaf {path.stem}", name, *_metrics(ev), "", _bias(ev)])
             out[f"pyolaf/{path.stem}/{name}"] = {"eval": ev.to_dict()}
     print(f"\nAccuracy, {side} x {side} px, {n_cells} cells (gate 10 um)")
-    print_table(acc_rows, ["frame", "method", "recall", "precision", "RMSE x, y, z (um)",
-                           "paper RMSE x, y, z", "bias x, y, z (um)"])  # fmt: skip
+    print_table(
+        acc_rows,
+        [
+            "frame",
+            "method",
+            "recall",
+            "precision",
+            "RMSE x, y, z (um)",
+            "paper RMSE x, y, z",
+            "bias x, y, z (um)",
+        ],
+    )
     print(f"\nTime per frame (median of {args.repeats}) and peak traced memory")
-    print_table(time_rows, ["frame", "method", "total s", "rectify", "purify", "csc", "detect",
-                            "refine", "peak MB"])  # fmt: skip
+    print_table(
+        time_rows,
+        ["frame", "method", "total s", "rectify", "purify", "csc", "detect", "refine", "peak MB"],
+    )
     if first is not None:
         print("\nCSC on the frame's horizontal EPIs (same lam, same objective)")
         rows = csc_versus_sporco(first, models, settings)

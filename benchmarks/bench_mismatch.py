@@ -73,8 +73,13 @@ def conditions() -> list[Condition]:
     for r in (2.0, 3.0, 8.0, 10.0, 12.0):
         out.append(Condition(f"cell radius {r:g} um", "radius", radius_um=r))
     for f in (0.9, 1.1):
-        out.append(Condition(f"lenslet focal length x{f:g}", "focal",
-                             optics={"lenslet_focal_length_um": 1250.0 * f}))  # fmt: skip
+        out.append(
+            Condition(
+                f"lenslet focal length x{f:g}",
+                "focal",
+                optics={"lenslet_focal_length_um": 1250.0 * f},
+            )
+        )
     out += [
         Condition("camera offset +20 ADU", "camera", camera={"offset_adu": 120.0}),
         Condition("camera offset -20 ADU", "camera", camera={"offset_adu": 80.0}),
@@ -84,8 +89,11 @@ def conditions() -> list[Condition]:
     ]
     for noll, what in ((11, "spherical"), (5, "astigmatism")):
         for rad in (0.5, 1.0):
-            out.append(Condition(f"{what} {rad:g} rad rms", "aberration",
-                                 optics={"zernike_rad": ((noll, rad),)}))  # fmt: skip
+            out.append(
+                Condition(
+                    f"{what} {rad:g} rad rms", "aberration", optics={"zernike_rad": ((noll, rad),)}
+                )
+            )
     out.append(Condition("pyolaf-made frames", "pyolaf", pyolaf=True))
     return out
 
@@ -104,12 +112,18 @@ def _frame(c: Condition, seed: int):
     """(raw, truth (n, 3), grid) for a condition and seed, cached."""
     nominal = Microscope.preset().replace(sensor_shape_px=(SIDE, SIDE))
     grid = LensletGrid.from_optics(nominal, rotation_deg=-1.32, offset_px=(0.31, -0.17))
-    key = entry_key({
-        "code": source_digest(*PATTERN_MODULES, *BALL_MODULES, "forward/simulate.py", "camera.py",
-                              "optics.py"),
-        "condition": [c.name, repr(c.optics), c.radius_um, list(c.axes), repr(c.camera)],
-        "seed": seed, "side": SIDE, "n": N_CELLS, "depths": list(DEPTHS),
-    })  # fmt: skip
+    key = entry_key(
+        {
+            "code": source_digest(
+                *PATTERN_MODULES, *BALL_MODULES, "forward/simulate.py", "camera.py", "optics.py"
+            ),
+            "condition": [c.name, repr(c.optics), c.radius_um, list(c.axes), repr(c.camera)],
+            "seed": seed,
+            "side": SIDE,
+            "n": N_CELLS,
+            "depths": list(DEPTHS),
+        }
+    )
     path = cache_dir() / "bench" / f"mismatch_{key}.npz"
     if path.exists():
         with np.load(path) as f:
@@ -117,8 +131,14 @@ def _frame(c: Condition, seed: int):
     rng = np.random.default_rng(seed)
     scene = random_scene(nominal, rng, N_CELLS, depth_range_um=DEPTHS, radius_um=c.radius_um)
     if c.axes != (1.0, 1.0, 1.0):
-        scene = Scene(scene.x_um, scene.y_um, scene.z_um, scene.radius_um, scene.brightness,
-                      np.tile(np.array(c.axes), (len(scene), 1)))  # fmt: skip
+        scene = Scene(
+            scene.x_um,
+            scene.y_um,
+            scene.z_um,
+            scene.radius_um,
+            scene.brightness,
+            np.tile(np.array(c.axes), (len(scene), 1)),
+        )
     optics = nominal.replace(**c.optics)
     camera = Camera(**{**NOMINAL_CAMERA.to_dict(), **c.camera})
     sim = simulate(optics, scene, rng, grid=grid, camera=camera)
@@ -176,8 +196,11 @@ def score(results) -> tuple[dict, dict]:
             radii.append(rad[ie])
     e = np.vstack(errs) if errs else np.zeros((0, 3))
     s = np.vstack(sigs) if sigs else np.ones((0, 3))
-    cells = {"error_um": e, "sigma_um": s,
-             "truth_um": np.vstack(truths) if truths else np.zeros((0, 3))}  # fmt: skip
+    cells = {
+        "error_um": e,
+        "sigma_um": s,
+        "truth_um": np.vstack(truths) if truths else np.zeros((0, 3)),
+    }
     z = np.abs(e) / np.where(s > 0, s, np.inf)
     return cells, {
         "recall": tp / n_true if n_true else float("nan"),
@@ -196,15 +219,33 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--quick", action="store_true", help="one frame per condition")
     ap.add_argument("--only", default=None, help="comma-separated groups (radius, focal, ...)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
-    ap.add_argument("--seeds", type=int, nargs="+", default=None,
-                    help="the frames' seeds (default 11 12; 11 with --quick): others give "
-                         "frames the defaults were not chosen on")
-    ap.add_argument("--cells", type=Path, default=None,
-                    help="also write every matched cell (errors, sigmas, truth) to this .npz")
-    ap.add_argument("--fixed-radius", action="store_true",
-                    help="fit with the radius held at r* (lfmloc before the fitted radius)")
-    ap.add_argument("--radius-range-rel", type=float, nargs=2, default=None,
-                    metavar=("LOW", "HIGH"), help="the fitted radius's range over r*")
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        help="the frames' seeds (default 11 12; 11 with --quick): others give "
+        "frames the defaults were not chosen on",
+    )
+    ap.add_argument(
+        "--cells",
+        type=Path,
+        default=None,
+        help="also write every matched cell (errors, sigmas, truth) to this .npz",
+    )
+    ap.add_argument(
+        "--fixed-radius",
+        action="store_true",
+        help="fit with the radius held at r* (lfmloc before the fitted radius)",
+    )
+    ap.add_argument(
+        "--radius-range-rel",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="the fitted radius's range over r*",
+    )
     args = ap.parse_args(argv)
     seeds = args.seeds or ([11] if args.quick else [11, 12])
     nominal = Microscope.preset().replace(sensor_shape_px=(SIDE, SIDE))
@@ -254,17 +295,36 @@ def main(argv: list[str] | None = None) -> None:
         per_cell[c.name], s = score(results)
         s["s_per_frame"] = statistics.median(times) if times else float("nan")
         out[c.name] = s
-        rows.append([
-            c.name, str(s["n_true"]), f"{s['recall']:.2f}", f"{s['precision']:.2f}",
-            " / ".join(f"{v:.2f}" for v in s["rmse_um"]),
-            " / ".join(f"{v:+.2f}" for v in s["bias_um"]),
-            f"{s['within_1sigma']:.2f}", f"{s['within_2sigma']:.2f}",
-            f"{s['radius_median_um']:.1f}", f"{s['s_per_frame']:.1f}",
-        ])  # fmt: skip
+        rows.append(
+            [
+                c.name,
+                str(s["n_true"]),
+                f"{s['recall']:.2f}",
+                f"{s['precision']:.2f}",
+                " / ".join(f"{v:.2f}" for v in s["rmse_um"]),
+                " / ".join(f"{v:+.2f}" for v in s["bias_um"]),
+                f"{s['within_1sigma']:.2f}",
+                f"{s['within_2sigma']:.2f}",
+                f"{s['radius_median_um']:.1f}",
+                f"{s['s_per_frame']:.1f}",
+            ]
+        )
         print(f"{c.name}: done", flush=True)
-    print_table(rows, ["condition", "cells", "recall", "precision", "RMSE x/y/z (um)",
-                       "bias x/y/z (um)", "<=1 sigma", "<=2 sigma", "fitted radius (um)",
-                       "s/frame"])  # fmt: skip
+    print_table(
+        rows,
+        [
+            "condition",
+            "cells",
+            "recall",
+            "precision",
+            "RMSE x/y/z (um)",
+            "bias x/y/z (um)",
+            "<=1 sigma",
+            "<=2 sigma",
+            "fitted radius (um)",
+            "s/frame",
+        ],
+    )
     print(coverage_summary(per_cell))
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))

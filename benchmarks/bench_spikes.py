@@ -56,8 +56,11 @@ def trace(kind: str, snr: float, rate: float, seed: int):
     if kind == "AR(1)":
         on = rng.random(N) < rate / FPS
         sd = 1.0 / snr
-        return 10.0 + lfilter([1.0], [1.0, -G], on * 1.0) + rng.normal(0, sd, N), \
-            np.flatnonzero(on), sd  # fmt: skip
+        return (
+            10.0 + lfilter([1.0], [1.0, -G], on * 1.0) + rng.normal(0, sd, N),
+            np.flatnonzero(on),
+            sd,
+        )
     act = Activity(frame_rate_hz=FPS, spike_rate_hz=rate)
     times = act.spike_times(1, N, rng)
     f0 = 1000.0
@@ -89,17 +92,36 @@ def detection_table(oasis) -> None:
                     if oasis is not None:
                         r = oasis.deconvolve(y, tau_d=DECAY_S, framerate=FPS, penalty=0)
                         ref.append(score_spikes(frames, np.where(r[1] > 1e-9 * sd, 1.0, 0.0)))
-                        r2 = oasis.deconvolve(y, tau_d=DECAY_S, tau_r=0.05, framerate=FPS,
-                                              penalty=0)  # fmt: skip
+                        r2 = oasis.deconvolve(
+                            y, tau_d=DECAY_S, tau_r=0.05, framerate=FPS, penalty=0
+                        )
                         ref2.append(score_spikes(frames, np.where(r2[1] > 1e-9 * sd, 1.0, 0.0)))
                 rec, prec, f1, lag = summed(ours)
-                row = [kind, f"{rate:g}", snr, f"{rec:.3f}", f"{prec:.3f}", f"{f1:.3f}",
-                       f"{lag:+.2f}", f"{np.mean(sig_i):.2f}", f"{np.mean(sig_p):.2f}"]  # fmt: skip
+                row = [
+                    kind,
+                    f"{rate:g}",
+                    snr,
+                    f"{rec:.3f}",
+                    f"{prec:.3f}",
+                    f"{f1:.3f}",
+                    f"{lag:+.2f}",
+                    f"{np.mean(sig_i):.2f}",
+                    f"{np.mean(sig_p):.2f}",
+                ]
                 if oasis is not None:
                     row += [f"{summed(ref)[2]:.3f}", f"{summed(ref2)[2]:.3f}"]
                 rows.append(row)
-    header = ["traces", "spikes/s", "SNR", "recall", "precision", "F1", "lag (frames)",
-              "sigma/true", "psd sigma/true"]  # fmt: skip
+    header = [
+        "traces",
+        "spikes/s",
+        "SNR",
+        "recall",
+        "precision",
+        "F1",
+        "lag (frames)",
+        "sigma/true",
+        "psd sigma/true",
+    ]
     if oasis is not None:
         header += ["OASIS AR(1) F1", "OASIS AR(2) F1"]
     print_table(rows, header)
@@ -141,25 +163,62 @@ def s_min_table() -> None:
     for k in (1.25, 1.5, 1.75, 2.0):
         for frac in (0.0, 0.2, 0.3, 0.4):
             f1s = _grid_f1(s_min=k, s_min_fraction=frac)
-            rows.append([k, frac, f"{np.mean(f1s):.3f}", f"{min(f1s):.3f}",
-                         f"{_false_per_1000(s_min=k, s_min_fraction=frac):.2f}"])  # fmt: skip
-    print_table(rows, ["s_min / sigma", "s_min_fraction", "mean F1 (16 cases)", "worst F1",
-                       "false spikes per 1000 frames of noise"])  # fmt: skip
+            rows.append(
+                [
+                    k,
+                    frac,
+                    f"{np.mean(f1s):.3f}",
+                    f"{min(f1s):.3f}",
+                    f"{_false_per_1000(s_min=k, s_min_fraction=frac):.2f}",
+                ]
+            )
+    print_table(
+        rows,
+        [
+            "s_min / sigma",
+            "s_min_fraction",
+            "mean F1 (16 cases)",
+            "worst F1",
+            "false spikes per 1000 frames of noise",
+        ],
+    )
 
 
 def lam_table() -> None:
     rows = []
     for lam in (0.0, 0.5, 1.0, 2.0):
         f1s = _grid_f1(lam=lam)
-        rows.append([f"{lam:g}", "defaults", f"{np.mean(f1s):.3f}", f"{min(f1s):.3f}",
-                     f"{_false_per_1000(lam=lam):.2f}"])  # fmt: skip
+        rows.append(
+            [
+                f"{lam:g}",
+                "defaults",
+                f"{np.mean(f1s):.3f}",
+                f"{min(f1s):.3f}",
+                f"{_false_per_1000(lam=lam):.2f}",
+            ]
+        )
     for lam in (1.0, 3.0):
         opts = {"lam": lam, "s_min": 0.0, "s_min_fraction": 0.0}
         f1s = _grid_f1(**opts)
-        rows.append([f"{lam:g}", "0 (L1 alone)", f"{np.mean(f1s):.3f}", f"{min(f1s):.3f}",
-                     f"{_false_per_1000(**opts):.2f}"])  # fmt: skip
-    print_table(rows, ["lam / sigma", "s_min", "mean F1 (16 cases)", "worst F1",
-                       "false spikes per 1000 frames of noise"])  # fmt: skip
+        rows.append(
+            [
+                f"{lam:g}",
+                "0 (L1 alone)",
+                f"{np.mean(f1s):.3f}",
+                f"{min(f1s):.3f}",
+                f"{_false_per_1000(**opts):.2f}",
+            ]
+        )
+    print_table(
+        rows,
+        [
+            "lam / sigma",
+            "s_min",
+            "mean F1 (16 cases)",
+            "worst F1",
+            "false spikes per 1000 frames of noise",
+        ],
+    )
 
 
 def decay_table() -> None:
@@ -201,18 +260,31 @@ def score_recording(rec: Path, out: Path) -> None:
         if d[i, j] > 5.0:
             rows.append([i, "not found", "", "", "", ""])
             continue
-        r = score_spikes(true["frame"][true["cell"] == i].astype(int),
-                         spikes[f"cell_{int(cells['id'][j])}"])  # fmt: skip
+        r = score_spikes(
+            true["frame"][true["cell"] == i].astype(int), spikes[f"cell_{int(cells['id'][j])}"]
+        )
         res.append(r)
-        rows.append([i, int(cells["id"][j]), r["true"], r["detected"], f"{r['f1']:.3f}",
-                     f"{r['timing_mean_frames']:+.2f}"])  # fmt: skip
+        rows.append(
+            [
+                i,
+                int(cells["id"][j]),
+                r["true"],
+                r["detected"],
+                f"{r['f1']:.3f}",
+                f"{r['timing_mean_frames']:+.2f}",
+            ]
+        )
     print_table(rows, ["true cell", "found cell", "true events", "detected", "F1", "lag"])
     if res:
         rec_, prec, f1, lag = summed(res)
-        rms = math.sqrt(sum(r["timing_rms_frames"] ** 2 * r["matched"] for r in res)
-                        / max(sum(r["matched"] for r in res), 1))  # fmt: skip
-        print(f"all cells: recall {rec_:.3f}, precision {prec:.3f}, F1 {f1:.3f}, "
-              f"timing {lag:+.2f} frames (rms {rms:.2f})")  # fmt: skip
+        rms = math.sqrt(
+            sum(r["timing_rms_frames"] ** 2 * r["matched"] for r in res)
+            / max(sum(r["matched"] for r in res), 1)
+        )
+        print(
+            f"all cells: recall {rec_:.3f}, precision {prec:.3f}, F1 {f1:.3f}, "
+            f"timing {lag:+.2f} frames (rms {rms:.2f})"
+        )
 
 
 def main() -> None:

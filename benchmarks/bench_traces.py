@@ -78,20 +78,42 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=64, help="frames demixed together")
     ap.add_argument("--localize-frames", type=int, default=3)
     ap.add_argument("--seed", type=int, default=3)
-    ap.add_argument("--dask", type=int, default=2,
-                    help="worker processes of the dask rows (0: no dask rows)")  # fmt: skip
-    ap.add_argument("--memory-frames", type=int, nargs="+", default=[100, 2000],
-                    help="recording lengths of the traces stage's memory table")  # fmt: skip
-    ap.add_argument("--wide-cells", type=int, default=500,
-                    help="cells of the tables-and-dF/F memory table (0: none)")  # fmt: skip
-    ap.add_argument("--wide-frames", type=int, nargs="+", default=[100, 2000, 10000],
-                    help="recording lengths of the tables-and-dF/F memory table")  # fmt: skip
-    ap.add_argument("--end-cells", type=int, nargs="*", default=[20, 200],
-                    help="cells of the --spikes --nwb memory table (none: no table)")
-    ap.add_argument("--end-frames", type=int, default=5000,
-                    help="frames of the --spikes --nwb memory table")  # fmt: skip
-    ap.add_argument("--memory-only", action="store_true",
-                    help="only the memory tables of the traces stage")  # fmt: skip
+    ap.add_argument(
+        "--dask", type=int, default=2, help="worker processes of the dask rows (0: no dask rows)"
+    )
+    ap.add_argument(
+        "--memory-frames",
+        type=int,
+        nargs="+",
+        default=[100, 2000],
+        help="recording lengths of the traces stage's memory table",
+    )
+    ap.add_argument(
+        "--wide-cells",
+        type=int,
+        default=500,
+        help="cells of the tables-and-dF/F memory table (0: none)",
+    )
+    ap.add_argument(
+        "--wide-frames",
+        type=int,
+        nargs="+",
+        default=[100, 2000, 10000],
+        help="recording lengths of the tables-and-dF/F memory table",
+    )
+    ap.add_argument(
+        "--end-cells",
+        type=int,
+        nargs="*",
+        default=[20, 200],
+        help="cells of the --spikes --nwb memory table (none: no table)",
+    )
+    ap.add_argument(
+        "--end-frames", type=int, default=5000, help="frames of the --spikes --nwb memory table"
+    )
+    ap.add_argument(
+        "--memory-only", action="store_true", help="only the memory tables of the traces stage"
+    )
     a = ap.parse_args()
 
     scope = Microscope.preset("song2020")
@@ -101,8 +123,7 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     scene = random_scene(sized, rng, a.cells, depth_range_um=(-15.0, 15.0))
     act = Activity(spike_rate_hz=1.0)
-    truth = act.traces(scene.brightness, act.dff(act.spike_times(a.cells, a.frames, rng),
-                                                 a.frames))  # fmt: skip
+    truth = act.traces(scene.brightness, act.dff(act.spike_times(a.cells, a.frames, rng), a.frames))
     t = time.perf_counter()
     scat = Scattering(slab_um=(-35.0, 35.0))
     sim_fp = cell_footprints(sized, scene, grid=grid, scattering=scat)
@@ -122,9 +143,11 @@ def main() -> None:
     dm = Demixer(fps, white, 1.0 / (mean + 2.56), 4 * float(np.mean(grid.pitch_px)))
     t_setup = time.perf_counter() - t
     box_px = np.mean([f.data.size for f in fps])
-    print(f"{a.side} x {a.side} px, {a.cells} cells, {a.frames} frames; simulation {t_sim:.1f} s, "
-          f"footprints and Gram matrix {t_setup:.1f} s ({dm.n_background} background "
-          f"components, mean footprint box {box_px:.0f} px)")  # fmt: skip
+    print(
+        f"{a.side} x {a.side} px, {a.cells} cells, {a.frames} frames; simulation {t_sim:.1f} s, "
+        f"footprints and Gram matrix {t_setup:.1f} s ({dm.n_background} background "
+        f"components, mean footprint box {box_px:.0f} px)"
+    )
     _stage_memory(a, dm, cam, frame)
     if a.memory_only:
         return
@@ -144,17 +167,26 @@ def main() -> None:
     rows = []
     for solver in ("nnls", "fista"):
         spent, out = run(solver, a.frames)
-        r = [np.corrcoef(out[:, i], truth[:, i])[0, 1] for i in range(a.cells)
-             if truth[:, i].std() > 0]  # fmt: skip
+        r = [
+            np.corrcoef(out[:, i], truth[:, i])[0, 1]
+            for i in range(a.cells)
+            if truth[:, i].std() > 0
+        ]
         peaks = []
         for n in (a.frames // 2, 2 * a.frames):
             tracemalloc.start()
             run(solver, n)
             peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
             tracemalloc.stop()
-        rows.append([f"demix ({solver})", f"{a.frames / spent:.0f}",
-                     f"{1e3 * spent / a.frames:.2f}", f"{peaks[0]:.0f} / {peaks[1]:.0f}",
-                     f"{np.median(r):.3f} (min {np.min(r):.3f})"])  # fmt: skip
+        rows.append(
+            [
+                f"demix ({solver})",
+                f"{a.frames / spent:.0f}",
+                f"{1e3 * spent / a.frames:.2f}",
+                f"{peaks[0]:.0f} / {peaks[1]:.0f}",
+                f"{np.median(r):.3f} (min {np.min(r):.3f})",
+            ]
+        )
 
     if a.dask > 0:
         rows += _from_file(a, dm, cam, frame, truth)
@@ -172,9 +204,16 @@ def main() -> None:
     tracemalloc.stop()
     med = float(np.median(times))
     rows.append(["per-frame localize", f"{1 / med:.2f}", f"{1e3 * med:.0f}", f"{peak:.0f}", "-"])
-    print_table(rows, ["method", "frames/s", "ms/frame",
-                       f"peak MB ({a.frames // 2} / {2 * a.frames} frames)",
-                       "trace correlation with truth (median)"])  # fmt: skip
+    print_table(
+        rows,
+        [
+            "method",
+            "frames/s",
+            "ms/frame",
+            f"peak MB ({a.frames // 2} / {2 * a.frames} frames)",
+            "trace correlation with truth (median)",
+        ],
+    )
     print(f"demixing is {med * float(rows[0][1]):.0f}x cheaper per frame than localize (nnls)")
 
 
@@ -238,20 +277,34 @@ def _stage_memory(a, dm, cam, frame) -> None:
         rows = []
         for bounded in (True, False):
             peaks = [_stage(n, a.cells, demixed(n), out, bounded) for n in lengths]
-            rows.append(["bounded (RunningDff, now)" if bounded else "whole array (before)",
-                         *[f"{p:.1f}" for p in peaks]])  # fmt: skip
-        print(f"traces stage, {a.side} x {a.side} px, {a.cells} cells, chunks of {a.chunk} "
-              "frames (read, demix, traces.csv, dF/F, dff.csv):")  # fmt: skip
+            rows.append(
+                [
+                    "bounded (RunningDff, now)" if bounded else "whole array (before)",
+                    *[f"{p:.1f}" for p in peaks],
+                ]
+            )
+        print(
+            f"traces stage, {a.side} x {a.side} px, {a.cells} cells, chunks of {a.chunk} "
+            "frames (read, demix, traces.csv, dF/F, dff.csv):"
+        )
         print_table(rows, ["traces stage", *[f"peak MB, {n} frames" for n in lengths]])
         if a.wide_cells > 0:
             rows, lengths = [], a.wide_frames
             for bounded in (True, False):
-                peaks = [_stage(n, a.wide_cells, synthetic(n, a.wide_cells), out, bounded)
-                         for n in lengths]  # fmt: skip
-                rows.append(["bounded (RunningDff, now)" if bounded else "whole array (before)",
-                             *[f"{p:.1f}" for p in peaks]])  # fmt: skip
-            print(f"tables and dF/F alone, {a.wide_cells} cells of synthetic traces, 30 s "
-                  "window at 20 Hz:")  # fmt: skip
+                peaks = [
+                    _stage(n, a.wide_cells, synthetic(n, a.wide_cells), out, bounded)
+                    for n in lengths
+                ]
+                rows.append(
+                    [
+                        "bounded (RunningDff, now)" if bounded else "whole array (before)",
+                        *[f"{p:.1f}" for p in peaks],
+                    ]
+                )
+            print(
+                f"tables and dF/F alone, {a.wide_cells} cells of synthetic traces, 30 s "
+                "window at 20 Hz:"
+            )
             print_table(rows, ["tables and dF/F", *[f"peak MB, {n} frames" for n in lengths]])
         if a.end_cells:
             _end_memory(a, synthetic, out)
@@ -273,8 +326,13 @@ def _end_memory(a, synthetic, out: Path) -> None:
     n = a.end_frames
     rows = []
     for m in a.end_cells:
-        cells = {"id": np.arange(m), "x_um": np.linspace(-50, 50, m), "y_um": np.zeros(m),
-                 "z_um": np.zeros(m), "model_radius_um": np.full(m, 5.0)}  # fmt: skip
+        cells = {
+            "id": np.arange(m),
+            "x_um": np.linspace(-50, 50, m),
+            "y_um": np.zeros(m),
+            "z_um": np.zeros(m),
+            "model_radius_um": np.full(m, 5.0),
+        }
         cols = ["frame"] + [f"cell_{i}" for i in range(m)]
         _stage(n, m, synthetic(n, m), out, True)  # traces.csv and dff.csv to start from
         names = {k: out / k for k in ("traces.csv", "dff.csv", "spikes.csv")}
@@ -306,8 +364,11 @@ def _from_file(a, dm, cam, frame, truth) -> list[list[str]]:
     from lfmloc.traces.chunks import chunk_starts, demix_chunk_from_path, in_order
 
     def corr(out):
-        r = [np.corrcoef(out[:, i], truth[:, i])[0, 1] for i in range(a.cells)
-             if truth[:, i].std() > 0]  # fmt: skip
+        r = [
+            np.corrcoef(out[:, i], truth[:, i])[0, 1]
+            for i in range(a.cells)
+            if truth[:, i].std() > 0
+        ]
         return f"{np.median(r):.3f} (min {np.min(r):.3f})"
 
     rows = []
@@ -320,27 +381,46 @@ def _from_file(a, dm, cam, frame, truth) -> list[list[str]]:
         res = [demix_chunk_from_path(path, s, e, dm, cam, "nnls") for s, e in spans]
         spent = time.perf_counter() - t0
         serial = np.concatenate([r.traces for r in res])
-        rows.append(["from file, serial (nnls)", f"{a.frames / spent:.0f}",
-                     f"{1e3 * spent / a.frames:.2f}", "-", corr(serial)])  # fmt: skip
+        rows.append(
+            [
+                "from file, serial (nnls)",
+                f"{a.frames / spent:.0f}",
+                f"{1e3 * spent / a.frames:.2f}",
+                "-",
+                corr(serial),
+            ]
+        )
         t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=a.dask, threads_per_worker=1, processes=True,
-                               dashboard_address=None)  # fmt: skip
+        cluster = LocalCluster(
+            n_workers=a.dask, threads_per_worker=1, processes=True, dashboard_address=None
+        )
         with cluster, Client(cluster) as client:
             started = time.perf_counter() - t0
             t0 = time.perf_counter()
             dmf = client.scatter(dm, broadcast=True, hash=False)
-            futs = [client.submit(demix_chunk_from_path, path, s, e, dmf, cam, "nnls",
-                                  pure=False) for s, e in spans]  # fmt: skip
+            futs = [
+                client.submit(demix_chunk_from_path, path, s, e, dmf, cam, "nnls", pure=False)
+                for s, e in spans
+            ]
             from distributed import as_completed
 
             got = list(in_order((f.result() for f in as_completed(futs)), 0))
             spent = time.perf_counter() - t0
         out = np.concatenate([r.traces for r in got])
         same = np.allclose(out, serial, rtol=1e-12, atol=0, equal_nan=True)
-        rows.append([f"from file, dask local:{a.dask} (nnls)", f"{a.frames / spent:.0f}",
-                     f"{1e3 * spent / a.frames:.2f}", "-", corr(out)])  # fmt: skip
-        print(f"dask local:{a.dask}: cluster started in {started:.1f} s; traces "
-              f"{'identical to' if same else 'DIFFERENT from'} the serial ones")  # fmt: skip
+        rows.append(
+            [
+                f"from file, dask local:{a.dask} (nnls)",
+                f"{a.frames / spent:.0f}",
+                f"{1e3 * spent / a.frames:.2f}",
+                "-",
+                corr(out),
+            ]
+        )
+        print(
+            f"dask local:{a.dask}: cluster started in {started:.1f} s; traces "
+            f"{'identical to' if same else 'DIFFERENT from'} the serial ones"
+        )
     return rows
 
 

@@ -41,20 +41,40 @@ def main() -> None:
     ap.add_argument("out", type=Path)
     out = ap.parse_args().out
     cases = [
-        ("tyx-v04.ome.zarr", FormatV04(), pixels(6), "tyx", (4, 12, 16),
-         {"t": 0.05, "y": 0.26, "x": 0.26},
-         {"t": "second", "y": "micrometer", "x": "micrometer"}),
-        ("tczyx-v05.ome.zarr", FormatV05(), pixels(5)[:, None, None], "tczyx", (1, 1, 1, 12, 16),
-         {"t": 0.05, "c": 1.0, "z": 1.0, "y": 325.0, "x": 325.0},
-         {"t": "second", "z": "nanometer", "y": "nanometer", "x": "nanometer"}),
-    ]  # fmt: skip
+        (
+            "tyx-v04.ome.zarr",
+            FormatV04(),
+            pixels(6),
+            "tyx",
+            (4, 12, 16),
+            {"t": 0.05, "y": 0.26, "x": 0.26},
+            {"t": "second", "y": "micrometer", "x": "micrometer"},
+        ),
+        (
+            "tczyx-v05.ome.zarr",
+            FormatV05(),
+            pixels(5)[:, None, None],
+            "tczyx",
+            (1, 1, 1, 12, 16),
+            {"t": 0.05, "c": 1.0, "z": 1.0, "y": 325.0, "x": 325.0},
+            {"t": "second", "z": "nanometer", "y": "nanometer", "x": "nanometer"},
+        ),
+    ]
     for name, fmt, data, axes, chunks, scale, units in cases:
         path = out / name
         if path.exists():
             shutil.rmtree(path)
         group = zarr.open_group(str(path), mode="w", zarr_format=fmt.zarr_format)
-        write_image(data, group=group, axes=axes, fmt=fmt, scale_factors=[2],
-                    storage_options={"chunks": chunks}, scale=scale, axes_units=units)  # fmt: skip
+        write_image(
+            data,
+            group=group,
+            axes=axes,
+            fmt=fmt,
+            scale_factors=[2],
+            storage_options={"chunks": chunks},
+            scale=scale,
+            axes_units=units,
+        )
         print(f"wrote {path}")
 
 

@@ -154,18 +154,30 @@ def localize(d: dict, settings: lz.Settings) -> tuple[list[dict], float, int]:
             row["error"] = (res.positions[j] - t[:3]).tolist()
             row["brightness_ratio"] = float(res.brightness[j] / t[4])
             if res.z_sig_um is not None:
-                row["sigma"] = [float(res.x_sig_um[j]), float(res.y_sig_um[j]),
-                                float(res.z_sig_um[j])]  # fmt: skip
+                row["sigma"] = [
+                    float(res.x_sig_um[j]),
+                    float(res.y_sig_um[j]),
+                    float(res.z_sig_um[j]),
+                ]
         rows.append(row)
     return rows, secs, len(res)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--instruments", nargs="*", default=["20x0.5air_23.1"],
-                    help="names from bench_instruments.INSTRUMENTS")  # fmt: skip
-    ap.add_argument("--depths", type=float, nargs="+", default=[40.0, 55.0, 70.0],
-                    help="|z| of the cells (um); one cell at each sign")  # fmt: skip
+    ap.add_argument(
+        "--instruments",
+        nargs="*",
+        default=["20x0.5air_23.1"],
+        help="names from bench_instruments.INSTRUMENTS",
+    )
+    ap.add_argument(
+        "--depths",
+        type=float,
+        nargs="+",
+        default=[40.0, 55.0, 70.0],
+        help="|z| of the cells (um); one cell at each sign",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sensor-px", type=int, default=768)
     ap.add_argument("--plane-step", type=float, default=5.0)
@@ -183,8 +195,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--regenerate", action="store_true")
     ap.add_argument("--paper-frame", type=Path, default=None)
     ap.add_argument("--paper-seed", type=int, default=0)
-    ap.add_argument("--paper-depth-range", type=float, default=70.0,
-                    help="lfmloc's -R..R (um) for --paper-frame")  # fmt: skip
+    ap.add_argument(
+        "--paper-depth-range",
+        type=float,
+        default=70.0,
+        help="lfmloc's -R..R (um) for --paper-frame",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -217,16 +233,37 @@ def main(argv: list[str] | None = None) -> int:
             # the pyolaf seconds of this cell's planes (|z| +- the slab offsets)
             p_s = sum(v for k, v in pats.items() if abs(float(k) - abs(z)) < RADIUS_UM)
             err = r.get("error")
-            table.append([
-                name, f"{z:+.1f}",
-                " / ".join(f"{v:+.2f}" for v in err) if err else "missed",
-                f"{r['brightness_ratio']:.3f}" if err else "",
-                f"{p_s:.0f}" if pats else "", f"{secs:.0f}",
-            ])  # fmt: skip
-        out.append({"instrument": name, "cells": rows, "localize_s": secs, "reported": n_found,
-                    "pyolaf_patterns_s": pats, "settings": str(st)})  # fmt: skip
-    print_table(table, ["instrument", "true z (um)", "error x / y / z (um)",
-                        "brightness ratio", "pyolaf s", "lfmloc s (frame)"])  # fmt: skip
+            table.append(
+                [
+                    name,
+                    f"{z:+.1f}",
+                    " / ".join(f"{v:+.2f}" for v in err) if err else "missed",
+                    f"{r['brightness_ratio']:.3f}" if err else "",
+                    f"{p_s:.0f}" if pats else "",
+                    f"{secs:.0f}",
+                ]
+            )
+        out.append(
+            {
+                "instrument": name,
+                "cells": rows,
+                "localize_s": secs,
+                "reported": n_found,
+                "pyolaf_patterns_s": pats,
+                "settings": str(st),
+            }
+        )
+    print_table(
+        table,
+        [
+            "instrument",
+            "true z (um)",
+            "error x / y / z (um)",
+            "brightness ratio",
+            "pyolaf s",
+            "lfmloc s (frame)",
+        ],
+    )
     if args.json is not None:
         args.json.write_text(json.dumps({"frames": out}, indent=1))
     return 0

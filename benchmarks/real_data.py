@@ -75,20 +75,70 @@ def hylfm(out: Path) -> None:
     nominal = out / "hylfm_nominal.toml"
     nominal.write_text(HYLFM_NOMINAL)
     effective = out / "hylfm_effective.toml"
-    effective.write_text(HYLFM_NOMINAL.replace("lenslet_focal_length_um = 3125.0",
-                                               "lenslet_focal_length_um = 2500.0"))  # fmt: skip
-    _run(["calibrate", str(d / "white.tif"), "--optics", str(effective), "--out",
-          str(out / "grid.json"), "--force"])  # fmt: skip
-    _run(["localize", str(d / "raw.tif"), "--grid", str(out / "grid.json"), "--optics",
-          str(nominal), "--kind", "point", "--depths-um", "-40", "40", "1", "--out",
-          str(out / "cells_nominal.csv"), "--force", "--quiet"])  # fmt: skip
-    rc, dt = _run([
-        "localize", str(d / "raw.tif"), "--grid", str(out / "grid.json"), "--optics",
-        str(effective), "--kind", "point", "--depths-um", "-120", "120", "1",
-        "--detect-rounds", "3", "--min-explained", "0.6", "--min-blob-delta", "0",
-        "--report", str(out / "report_effective"), "--out", str(out / "cells_effective.csv"),
-        "--force", "--quiet",
-    ])  # fmt: skip
+    effective.write_text(
+        HYLFM_NOMINAL.replace(
+            "lenslet_focal_length_um = 3125.0", "lenslet_focal_length_um = 2500.0"
+        )
+    )
+    _run(
+        [
+            "calibrate",
+            str(d / "white.tif"),
+            "--optics",
+            str(effective),
+            "--out",
+            str(out / "grid.json"),
+            "--force",
+        ]
+    )
+    _run(
+        [
+            "localize",
+            str(d / "raw.tif"),
+            "--grid",
+            str(out / "grid.json"),
+            "--optics",
+            str(nominal),
+            "--kind",
+            "point",
+            "--depths-um",
+            "-40",
+            "40",
+            "1",
+            "--out",
+            str(out / "cells_nominal.csv"),
+            "--force",
+            "--quiet",
+        ]
+    )
+    rc, dt = _run(
+        [
+            "localize",
+            str(d / "raw.tif"),
+            "--grid",
+            str(out / "grid.json"),
+            "--optics",
+            str(effective),
+            "--kind",
+            "point",
+            "--depths-um",
+            "-120",
+            "120",
+            "1",
+            "--detect-rounds",
+            "3",
+            "--min-explained",
+            "0.6",
+            "--min-blob-delta",
+            "0",
+            "--report",
+            str(out / "report_effective"),
+            "--out",
+            str(out / "cells_effective.csv"),
+            "--force",
+            "--quiet",
+        ]
+    )
     print(f"effective optics: exit {rc}, {dt:.0f} s")
 
 
@@ -100,17 +150,52 @@ def guv(out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     optics = out / "guv.toml"
     optics.write_text(GUV)
-    _run(["calibrate", str(d / "white.tif"), "--optics", str(optics), "--out",
-          str(out / "guv_grid.json"), "--force"])  # fmt: skip
-    _run(["views", str(d / "raw.tif"), "--grid", str(out / "guv_grid.json"), "--optics",
-          str(optics), "--out", str(out / "guv_views.png"),
-          "--force"])  # fmt: skip
-    rc, dt = _run([
-        "localize", str(d / "raw.tif"), "--grid", str(out / "guv_grid.json"), "--optics",
-        str(optics), "--dark", str(d / "dark.tif"), "--depths-um", "-20", "20", "1",
-        "--report", str(out / "guv_report"), "--out", str(out / "guv_cells.csv"), "--force",
-        "--quiet",
-    ])  # fmt: skip
+    _run(
+        [
+            "calibrate",
+            str(d / "white.tif"),
+            "--optics",
+            str(optics),
+            "--out",
+            str(out / "guv_grid.json"),
+            "--force",
+        ]
+    )
+    _run(
+        [
+            "views",
+            str(d / "raw.tif"),
+            "--grid",
+            str(out / "guv_grid.json"),
+            "--optics",
+            str(optics),
+            "--out",
+            str(out / "guv_views.png"),
+            "--force",
+        ]
+    )
+    rc, dt = _run(
+        [
+            "localize",
+            str(d / "raw.tif"),
+            "--grid",
+            str(out / "guv_grid.json"),
+            "--optics",
+            str(optics),
+            "--dark",
+            str(d / "dark.tif"),
+            "--depths-um",
+            "-20",
+            "20",
+            "1",
+            "--report",
+            str(out / "guv_report"),
+            "--out",
+            str(out / "guv_cells.csv"),
+            "--force",
+            "--quiet",
+        ]
+    )
     print(f"GUV: exit {rc}, {dt:.0f} s")
 
 

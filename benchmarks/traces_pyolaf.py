@@ -84,16 +84,26 @@ def pyolaf_footprints(a, work: Path) -> dict:
     path = work / "footprints.npz"
     if path.exists():
         with np.load(path) as z:
-            return {"fp": z["fp"], "truth": z["truth"], "grid": json.loads(str(z["grid"])),
-                    "seconds": float(z["seconds"])}  # fmt: skip
+            return {
+                "fp": z["fp"],
+                "truth": z["truth"],
+                "grid": json.loads(str(z["grid"])),
+                "seconds": float(z["seconds"]),
+            }
     from pyolaf_images import make_pyolaf_image
 
     t0 = time.perf_counter()
     with _cache_at(a.pyolaf_cache):
-        d = make_pyolaf_image(a.seed, n_cells=a.cells, sensor_px=a.sensor_px,
-                              cell_depths_um=tuple(a.cell_depths), brightness_range=(1.0, 1.0),
-                              min_separation_um=a.min_separation_um,
-                              keep_cells=tuple(range(a.cells)), camera=Camera())  # fmt: skip
+        d = make_pyolaf_image(
+            a.seed,
+            n_cells=a.cells,
+            sensor_px=a.sensor_px,
+            cell_depths_um=tuple(a.cell_depths),
+            brightness_range=(1.0, 1.0),
+            min_separation_um=a.min_separation_um,
+            keep_cells=tuple(range(a.cells)),
+            camera=Camera(),
+        )
     secs = time.perf_counter() - t0
     fp = np.stack([d["cell_images"][i] for i in range(a.cells)]).astype(np.float32)
     out = {"fp": fp, "truth": d["truth"], "grid": d["grid"].to_dict(), "seconds": secs}
@@ -128,8 +138,9 @@ def make_recording(a, work: Path) -> dict:
     total = a.background_ratio * a.cells * a.photons  # background photons per frame
     fields = [f * (total / 2 / f.sum()) for f in fields]
     t = np.arange(a.frames) / 20.0
-    drift = np.column_stack([1 + 0.1 * np.sin(2 * np.pi * t / 10.0),
-                             1 + 0.1 * np.cos(2 * np.pi * t / 7.0)])  # fmt: skip
+    drift = np.column_stack(
+        [1 + 0.1 * np.sin(2 * np.pi * t / 10.0), 1 + 0.1 * np.cos(2 * np.pi * t / 7.0)]
+    )
     cam = Camera()
     flat = fp.reshape(a.cells, -1)
 
@@ -141,14 +152,20 @@ def make_recording(a, work: Path) -> dict:
 
     lio.write_stack(work / "raw.tif", frames(), a.frames, shape, np.uint16)
     lio.write_json(work / "grid.json", grid.to_dict(), overwrite=True)
-    lio.write_table(work / "truth.csv", {k: truth[:, i] for i, k in enumerate(
-        ("x_um", "y_um", "z_um", "radius_um", "brightness"))}, overwrite=True)  # fmt: skip
+    lio.write_table(
+        work / "truth.csv",
+        {k: truth[:, i] for i, k in enumerate(("x_um", "y_um", "z_um", "radius_um", "brightness"))},
+        overwrite=True,
+    )
     tt = {"frame": np.arange(a.frames), **{f"cell_{i}": photons[:, i] for i in range(a.cells)}}
     lio.write_table(work / "truth_traces.csv", tt, overwrite=True)
     on_sensor = flat.sum(axis=1)
-    return {"pyolaf_s": fps["seconds"], "footprint_photons_on_sensor": on_sensor.tolist(),
-            "background_photons_per_frame": float(sum(f.sum() for f in fields)),
-            "cells_photons_per_frame_at_baseline": float(a.cells * a.photons * on_sensor.mean())}
+    return {
+        "pyolaf_s": fps["seconds"],
+        "footprint_photons_on_sensor": on_sensor.tolist(),
+        "background_photons_per_frame": float(sum(f.sum() for f in fields)),
+        "cells_photons_per_frame_at_baseline": float(a.cells * a.photons * on_sensor.mean()),
+    }
 
 
 def score(a, work: Path) -> dict:
@@ -159,17 +176,30 @@ def score(a, work: Path) -> dict:
     for j, i in zip(ei.tolist(), ti.tolist(), strict=True):
         x, y = got[f"cell_{int(cells['id'][j])}"], tt[f"cell_{i}"]
         ok = np.isfinite(x)
-        per_cell.append({"truth": i, "found": int(cells["id"][j]),
-                         "z_um": float(q[i, 2]), "dist_um": float(np.linalg.norm(p[j] - q[i])),
-                         "correlation": float(np.corrcoef(x[ok], y[ok])[0, 1]),
-                         "photons_ratio": float(np.nanmean(x) / np.mean(y))})  # fmt: skip
+        per_cell.append(
+            {
+                "truth": i,
+                "found": int(cells["id"][j]),
+                "z_um": float(q[i, 2]),
+                "dist_um": float(np.linalg.norm(p[j] - q[i])),
+                "correlation": float(np.corrcoef(x[ok], y[ok])[0, 1]),
+                "photons_ratio": float(np.nanmean(x) / np.mean(y)),
+            }
+        )
     r = np.array([c["correlation"] for c in per_cell])
-    return {"true": ev.n_true, "found": ev.n_estimated, "tp": ev.tp, "recall": ev.recall,
-            "precision": ev.precision, "rmse_x_um": ev.rmse_x_um, "rmse_y_um": ev.rmse_y_um,
-            "rmse_z_um": ev.rmse_z_um,
-            "corr_median": float(np.median(r)) if r.size else float("nan"),
-            "corr_min": float(np.min(r)) if r.size else float("nan"),
-            "per_cell": per_cell}  # fmt: skip
+    return {
+        "true": ev.n_true,
+        "found": ev.n_estimated,
+        "tp": ev.tp,
+        "recall": ev.recall,
+        "precision": ev.precision,
+        "rmse_x_um": ev.rmse_x_um,
+        "rmse_y_um": ev.rmse_y_um,
+        "rmse_z_um": ev.rmse_z_um,
+        "corr_median": float(np.median(r)) if r.size else float("nan"),
+        "corr_min": float(np.min(r)) if r.size else float("nan"),
+        "per_cell": per_cell,
+    }
 
 
 def main() -> None:
@@ -177,20 +207,36 @@ def main() -> None:
     ap.add_argument("--cells", type=int, default=8)
     ap.add_argument("--frames", type=int, default=250)
     ap.add_argument("--sensor-px", type=int, default=448)
-    ap.add_argument("--cell-depths", type=float, nargs="+", default=[-15.0, 15.0],
-                    help="depths the cells alternate between (um, > 0 deeper)")  # fmt: skip
-    ap.add_argument("--min-separation-um", type=float, default=20.0,
-                    help="least lateral distance between cells (um)")  # fmt: skip
-    ap.add_argument("--photons", type=float, default=1.5e4,
-                    help="baseline detected photons per cell per frame")  # fmt: skip
-    ap.add_argument("--background-ratio", type=float, default=1.0,
-                    help="background photons per frame over the cells' at baseline")
+    ap.add_argument(
+        "--cell-depths",
+        type=float,
+        nargs="+",
+        default=[-15.0, 15.0],
+        help="depths the cells alternate between (um, > 0 deeper)",
+    )
+    ap.add_argument(
+        "--min-separation-um",
+        type=float,
+        default=20.0,
+        help="least lateral distance between cells (um)",
+    )
+    ap.add_argument(
+        "--photons", type=float, default=1.5e4, help="baseline detected photons per cell per frame"
+    )
+    ap.add_argument(
+        "--background-ratio",
+        type=float,
+        default=1.0,
+        help="background photons per frame over the cells' at baseline",
+    )
     ap.add_argument("--spike-rate-hz", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-dist-um", type=float, default=5.0)
-    ap.add_argument("--pyolaf-cache", default=str(Path.home() / ".cache" / "lfmloc"),
-                    help="cache folder holding pyolaf_patterns/ (the patterns are read "
-                         "from there)")  # fmt: skip
+    ap.add_argument(
+        "--pyolaf-cache",
+        default=str(Path.home() / ".cache" / "lfmloc"),
+        help="cache folder holding pyolaf_patterns/ (the patterns are read from there)",
+    )
     ap.add_argument("--work", default=None, help="folder kept for the recording and tables")
     ap.add_argument("--json", default=None, help="write the results as JSON")
     a = ap.parse_args()
@@ -200,33 +246,55 @@ def main() -> None:
         t0 = time.perf_counter()
         made = make_recording(a, work)
         t_rec = time.perf_counter() - t0
-        print(f"recording: {a.cells} cells at {a.cell_depths} um (pyolaf footprints, "
-              f"{made['pyolaf_s']:.0f} s), {a.frames} frames of {a.sensor_px} px, "
-              f"{a.photons:g} photons/cell/frame at baseline, background "
-              f"{made['background_photons_per_frame']:.3g} photons/frame; {t_rec:.0f} s",
-              flush=True)  # fmt: skip
-        cmd = ["traces", str(work / "raw.tif"), "--grid", str(work / "grid.json"),
-               "--depths-um", "-20", "20", "1", "--offset-adu", "100", "--frame-rate-hz", "20",
-               "--out", str(work / "tr"), "--force", "--quiet"]  # fmt: skip
+        print(
+            f"recording: {a.cells} cells at {a.cell_depths} um (pyolaf footprints, "
+            f"{made['pyolaf_s']:.0f} s), {a.frames} frames of {a.sensor_px} px, "
+            f"{a.photons:g} photons/cell/frame at baseline, background "
+            f"{made['background_photons_per_frame']:.3g} photons/frame; {t_rec:.0f} s",
+            flush=True,
+        )
+        cmd = [
+            "traces",
+            str(work / "raw.tif"),
+            "--grid",
+            str(work / "grid.json"),
+            "--depths-um",
+            "-20",
+            "20",
+            "1",
+            "--offset-adu",
+            "100",
+            "--frame-rate-hz",
+            "20",
+            "--out",
+            str(work / "tr"),
+            "--force",
+            "--quiet",
+        ]
         print("lfmloc " + " ".join(cmd), flush=True)
         t0 = time.perf_counter()
         with open(work / "traces.log", "w") as fh:
-            rc = subprocess.call([sys.executable, "-c", _RUN, *cmd], stdout=fh,
-                                 stderr=subprocess.STDOUT)  # fmt: skip
+            rc = subprocess.call(
+                [sys.executable, "-c", _RUN, *cmd], stdout=fh, stderr=subprocess.STDOUT
+            )
         t_tr = time.perf_counter() - t0
         if rc != 0:
             raise SystemExit(f"lfmloc traces failed ({rc}):\n{(work / 'traces.log').read_text()}")
         res = score(a, work)
         res.update(made, traces_s=t_tr, recording_s=t_rec, settings=vars(a))
-        print(f"{res['tp']}/{res['true']} cells found, {res['found'] - res['tp']} false: recall "
-              f"{res['recall']:.3f}, precision {res['precision']:.3f}; RMSE x/y/z "
-              f"{res['rmse_x_um']:.2f}/{res['rmse_y_um']:.2f}/{res['rmse_z_um']:.2f} um; trace "
-              f"correlation median {res['corr_median']:.3f}, worst {res['corr_min']:.3f}; "
-              f"traces {t_tr:.0f} s")  # fmt: skip
+        print(
+            f"{res['tp']}/{res['true']} cells found, {res['found'] - res['tp']} false: recall "
+            f"{res['recall']:.3f}, precision {res['precision']:.3f}; RMSE x/y/z "
+            f"{res['rmse_x_um']:.2f}/{res['rmse_y_um']:.2f}/{res['rmse_z_um']:.2f} um; trace "
+            f"correlation median {res['corr_median']:.3f}, worst {res['corr_min']:.3f}; "
+            f"traces {t_tr:.0f} s"
+        )
         for c in res["per_cell"]:
-            print(f"  truth {c['truth']} (z {c['z_um']:+.0f} um) -> cell {c['found']}: "
-                  f"{c['dist_um']:.2f} um, r = {c['correlation']:.3f}, photons "
-                  f"x{c['photons_ratio']:.2f}")  # fmt: skip
+            print(
+                f"  truth {c['truth']} (z {c['z_um']:+.0f} um) -> cell {c['found']}: "
+                f"{c['dist_um']:.2f} um, r = {c['correlation']:.3f}, photons "
+                f"x{c['photons_ratio']:.2f}"
+            )
         if a.json:
             Path(a.json).write_text(json.dumps(res, indent=1, default=float))
 

@@ -75,11 +75,13 @@ def _lfmloc(args: list[str], log: Path) -> float:
     """``lfmloc ARGS`` in its own process (this interpreter), output to ``log``; seconds."""
     t0 = time.perf_counter()
     with open(log, "w") as fh:
-        rc = subprocess.call([sys.executable, "-c", _RUN, *args], stdout=fh,
-                             stderr=subprocess.STDOUT)  # fmt: skip
+        rc = subprocess.call(
+            [sys.executable, "-c", _RUN, *args], stdout=fh, stderr=subprocess.STDOUT
+        )
     if rc != 0:
-        raise SystemExit(f"lfmloc {' '.join(args)} failed ({rc}); see {log}:\n"
-                         + log.read_text()[-2000:])  # fmt: skip
+        raise SystemExit(
+            f"lfmloc {' '.join(args)} failed ({rc}); see {log}:\n" + log.read_text()[-2000:]
+        )
     return time.perf_counter() - t0
 
 
@@ -98,18 +100,62 @@ def run_condition(a, photons: float, n_cells: int, work: Path) -> dict:
     rec = work / f"p{photons:g}_n{n_cells}"
     n_px = a.sensor_px * a.sensor_px
     bg = 0.0 if a.no_scattering else a.background_ratio * n_cells * photons / n_px
-    scat = (["--no-scattering"] if a.no_scattering
-            else ["--scattering", "--background-photons-per-px", f"{bg:.6g}"])  # fmt: skip
-    sim = ["simulate", "--out", str(rec), "--sensor-px", str(a.sensor_px), "--n-cells",
-           str(n_cells), "--depth-range-um", str(a.depth_range_um[0]), str(a.depth_range_um[1]),
-           "--brightness-photons", f"{photons:g}", f"{photons:g}", *scat, "--frames", str(a.frames),
-           "--frame-rate-hz", "20", "--spike-rate-hz", f"{a.spike_rate_hz:g}", "--seed",
-           str(a.seed), "--rotation-deg", "0.7", "--force", "--quiet"]  # fmt: skip
-    tr = ["traces", str(rec / "raw.tif"), "--grid", str(rec / "grid.json"), "--depths-um",
-          "-20", "20", "1", "--offset-adu", "100", "--frame-rate-hz", "20", "--out",
-          str(rec / "tr"), "--force", "--quiet"]  # fmt: skip
-    print(f"\n== {photons:g} photons/cell/frame, {n_cells} cells, seed {a.seed}, background "
-          f"{bg:.4g} photons/px", flush=True)  # fmt: skip
+    scat = (
+        ["--no-scattering"]
+        if a.no_scattering
+        else ["--scattering", "--background-photons-per-px", f"{bg:.6g}"]
+    )
+    sim = [
+        "simulate",
+        "--out",
+        str(rec),
+        "--sensor-px",
+        str(a.sensor_px),
+        "--n-cells",
+        str(n_cells),
+        "--depth-range-um",
+        str(a.depth_range_um[0]),
+        str(a.depth_range_um[1]),
+        "--brightness-photons",
+        f"{photons:g}",
+        f"{photons:g}",
+        *scat,
+        "--frames",
+        str(a.frames),
+        "--frame-rate-hz",
+        "20",
+        "--spike-rate-hz",
+        f"{a.spike_rate_hz:g}",
+        "--seed",
+        str(a.seed),
+        "--rotation-deg",
+        "0.7",
+        "--force",
+        "--quiet",
+    ]
+    tr = [
+        "traces",
+        str(rec / "raw.tif"),
+        "--grid",
+        str(rec / "grid.json"),
+        "--depths-um",
+        "-20",
+        "20",
+        "1",
+        "--offset-adu",
+        "100",
+        "--frame-rate-hz",
+        "20",
+        "--out",
+        str(rec / "tr"),
+        "--force",
+        "--quiet",
+    ]
+    print(
+        f"\n== {photons:g} photons/cell/frame, {n_cells} cells, seed {a.seed}, background "
+        f"{bg:.4g} photons/px",
+        flush=True,
+    )
     print("   lfmloc " + " ".join(sim), flush=True)
     t_sim = _lfmloc(sim, work / f"{rec.name}_simulate.log")
     print("   lfmloc " + " ".join(tr), flush=True)
@@ -118,8 +164,9 @@ def run_condition(a, photons: float, n_cells: int, work: Path) -> dict:
         (rec / "raw.tif").unlink()
 
     m = match_recording(rec, rec / "tr", a.max_dist_um)
-    truth, cells, tt, got, q, p = (m[k] for k in ("truth", "cells", "truth_traces", "traces",
-                                                   "q", "p"))  # fmt: skip
+    truth, cells, tt, got, q, p = (
+        m[k] for k in ("truth", "cells", "truth_traces", "traces", "q", "p")
+    )
     ev, ei, ti = m["ev"], m["ei"], m["ti"]
     side = lio.read_json(rec / "tr" / "traces.json")
 
@@ -135,10 +182,18 @@ def run_condition(a, photons: float, n_cells: int, work: Path) -> dict:
     bg_total = bg * n_px
     per_cell = []
     for i in range(len(q)):
-        row = {"truth": i, "x_um": q[i, 0], "y_um": q[i, 1], "z_um": q[i, 2],
-               "nearest_um": float(d3[i].min()), "nearest_lateral_um": float(dl[i].min()),
-               "edge_um": float(edge[i]), "found": None, "dist_um": None,
-               "correlation": None}  # fmt: skip
+        row = {
+            "truth": i,
+            "x_um": q[i, 0],
+            "y_um": q[i, 1],
+            "z_um": q[i, 2],
+            "nearest_um": float(d3[i].min()),
+            "nearest_lateral_um": float(dl[i].min()),
+            "edge_um": float(edge[i]),
+            "found": None,
+            "dist_um": None,
+            "correlation": None,
+        }
         k = np.nonzero(ti == i)[0]
         if len(k):
             j = int(ei[k[0]])
@@ -146,38 +201,62 @@ def run_condition(a, photons: float, n_cells: int, work: Path) -> dict:
             x, y = got[f"cell_{cid}"], tt[f"cell_{i}"]
             ok = np.isfinite(x)
             r = float(np.corrcoef(x[ok], y[ok])[0, 1]) if y[ok].std() > 0 else float("nan")
-            row.update(found=cid, dist_um=float(np.linalg.norm(p[j] - q[i])), correlation=r,
-                       found_brightness=float(cells["brightness"][j]))  # fmt: skip
+            row.update(
+                found=cid,
+                dist_um=float(np.linalg.norm(p[j] - q[i])),
+                correlation=r,
+                found_brightness=float(cells["brightness"][j]),
+            )
         per_cell.append(row)
     unmatched = sorted(set(range(len(p))) - set(ei.tolist()))
     false = []
     for j in unmatched:
         dn = np.linalg.norm(q - p[j], axis=1)
-        false.append({"found": int(cells["id"][j]), "x_um": p[j, 0], "y_um": p[j, 1],
-                      "z_um": p[j, 2], "brightness": float(cells["brightness"][j]),
-                      "nearest_truth": int(dn.argmin()),
-                      "nearest_truth_um": float(dn.min())})  # fmt: skip
+        false.append(
+            {
+                "found": int(cells["id"][j]),
+                "x_um": p[j, 0],
+                "y_um": p[j, 1],
+                "z_um": p[j, 2],
+                "brightness": float(cells["brightness"][j]),
+                "nearest_truth": int(dn.argmin()),
+                "nearest_truth_um": float(dn.min()),
+            }
+        )
     r = np.array([c["correlation"] for c in per_cell if c["correlation"] is not None], float)
     r = r[np.isfinite(r)]
     result = {
-        "photons": photons, "cells": n_cells, "seed": a.seed,
+        "photons": photons,
+        "cells": n_cells,
+        "seed": a.seed,
         "background_photons_per_px": bg,
         "background_to_cells_at_baseline": bg_total / (n_cells * photons),
         "background_to_cells_mean": float(bg_total / truth_total.mean()),
-        "true": ev.n_true, "found": ev.n_estimated, "tp": ev.tp, "recall": ev.recall,
-        "precision": ev.precision, "rmse_x_um": ev.rmse_x_um, "rmse_y_um": ev.rmse_y_um,
+        "true": ev.n_true,
+        "found": ev.n_estimated,
+        "tp": ev.tp,
+        "recall": ev.recall,
+        "precision": ev.precision,
+        "rmse_x_um": ev.rmse_x_um,
+        "rmse_y_um": ev.rmse_y_um,
         "rmse_z_um": ev.rmse_z_um,
         "corr_median": float(np.median(r)) if len(r) else float("nan"),
         "corr_min": float(np.min(r)) if len(r) else float("nan"),
-        "simulate_s": t_sim, "traces_s": t_tr,
-        "traces_timings": side.get("timings"), "failed_frames": len(side["failed_frames"]),
-        "per_cell": per_cell, "false_cells": false,
+        "simulate_s": t_sim,
+        "traces_s": t_tr,
+        "traces_timings": side.get("timings"),
+        "failed_frames": len(side["failed_frames"]),
+        "per_cell": per_cell,
+        "false_cells": false,
         "simulate_command": "lfmloc " + " ".join(sim),
         "traces_command": "lfmloc " + " ".join(tr),
-    }  # fmt: skip
-    print(f"   {ev.tp}/{ev.n_true} found, {ev.fp} false; traces median "
-          f"{result['corr_median']:.3f}, min {result['corr_min']:.3f}; simulate {t_sim:.0f} s, "
-          f"traces {t_tr:.0f} s", flush=True)  # fmt: skip
+    }
+    print(
+        f"   {ev.tp}/{ev.n_true} found, {ev.fp} false; traces median "
+        f"{result['corr_median']:.3f}, min {result['corr_min']:.3f}; simulate {t_sim:.0f} s, "
+        f"traces {t_tr:.0f} s",
+        flush=True,
+    )
     return result
 
 
@@ -191,17 +270,40 @@ def _f(v, fmt: str) -> str:
 
 
 def report(results: list[dict], below: float) -> None:
-    rows = [[_sci(r["photons"]), r["cells"], r["seed"], f"{r['background_photons_per_px']:.3g}",
-             f"{r['true']} / {r['found']}", _f(r["recall"], ".3f"), _f(r["precision"], ".3f"),
-             f"{_f(r['rmse_x_um'], '.2f')} / {_f(r['rmse_y_um'], '.2f')} / "
-             f"{_f(r['rmse_z_um'], '.2f')}",
-             _f(r["corr_median"], ".3f"), _f(r["corr_min"], ".3f"),
-             f"{r['simulate_s']:.0f} + {r['traces_s']:.0f}"]
-            for r in results]  # fmt: skip
+    rows = [
+        [
+            _sci(r["photons"]),
+            r["cells"],
+            r["seed"],
+            f"{r['background_photons_per_px']:.3g}",
+            f"{r['true']} / {r['found']}",
+            _f(r["recall"], ".3f"),
+            _f(r["precision"], ".3f"),
+            f"{_f(r['rmse_x_um'], '.2f')} / {_f(r['rmse_y_um'], '.2f')} / "
+            f"{_f(r['rmse_z_um'], '.2f')}",
+            _f(r["corr_median"], ".3f"),
+            _f(r["corr_min"], ".3f"),
+            f"{r['simulate_s']:.0f} + {r['traces_s']:.0f}",
+        ]
+        for r in results
+    ]
     print()
-    print_table(rows, ["photons", "cells", "seed", "bg ph/px", "true / found", "recall",
-                       "precision", "RMSE x / y / z (um)", "r median", "r min",
-                       "s (simulate + traces)"])  # fmt: skip
+    print_table(
+        rows,
+        [
+            "photons",
+            "cells",
+            "seed",
+            "bg ph/px",
+            "true / found",
+            "recall",
+            "precision",
+            "RMSE x / y / z (um)",
+            "r median",
+            "r min",
+            "s (simulate + traces)",
+        ],
+    )
     for r in results:
         lines = []
         for c in r["per_cell"]:
@@ -217,21 +319,30 @@ def report(results: list[dict], below: float) -> None:
                     f"{c['found_brightness']:.3g} ph): r {c['correlation']:.3f}; {why}"
                 )
         for f in r["false_cells"]:
-            lines.append(f"  false found {f['found']}: z {f['z_um']:+.1f} um, "
-                         f"{f['brightness']:.3g} ph/frame, nearest true {f['nearest_truth']} at "
-                         f"{f['nearest_truth_um']:.1f} um")  # fmt: skip
+            lines.append(
+                f"  false found {f['found']}: z {f['z_um']:+.1f} um, "
+                f"{f['brightness']:.3g} ph/frame, nearest true {f['nearest_truth']} at "
+                f"{f['nearest_truth_um']:.1f} um"
+            )
         if lines:
             print(f"\n{_sci(r['photons'])} photons, {r['cells']} cells:")
             print("\n".join(lines))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 epilog="\n".join(__doc__.splitlines()[1:]))  # fmt: skip
-    ap.add_argument("--photons", type=float, nargs="+", default=None,
-                    help="photon sweep: detected photons per cell per frame at baseline "
-                         "(default 5e3 1.5e4 5e4)")  # fmt: skip
+    ap = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="\n".join(__doc__.splitlines()[1:]),
+    )
+    ap.add_argument(
+        "--photons",
+        type=float,
+        nargs="+",
+        default=None,
+        help="photon sweep: detected photons per cell per frame at baseline "
+        "(default 5e3 1.5e4 5e4)",
+    )
     ap.add_argument(
         "--cells-at-photons", type=int, default=None, help="cells of the photon sweep (default 16)"
     )
@@ -313,9 +424,17 @@ def main() -> None:
     report(results, a.report_below)
     print(f"\nwall time {total:.0f} s")
     if a.json:
-        a.json.write_text(lio.dumps({"settings": {k: (str(v) if isinstance(v, Path) else v)
-                                                  for k, v in vars(a).items()},
-                                     "wall_s": total, "results": results}))  # fmt: skip
+        a.json.write_text(
+            lio.dumps(
+                {
+                    "settings": {
+                        k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()
+                    },
+                    "wall_s": total,
+                    "results": results,
+                }
+            )
+        )
         print(f"wrote {a.json}")
 
 

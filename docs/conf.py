@@ -35,9 +35,16 @@ extensions = [
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
 smartquotes = False  # flags keep their two hyphens, quotes stay as typed
-exclude_patterns = ["_build", "results-sections", "**/*.json", "auto_examples/*.ipynb",
-                    "auto_examples/*.py", "auto_examples/*.zip", "auto_examples/*.md5",
-                    "auto_examples/*.codeobj.json"]
+exclude_patterns = [
+    "_build",
+    "results-sections",
+    "**/*.json",
+    "auto_examples/*.ipynb",
+    "auto_examples/*.py",
+    "auto_examples/*.zip",
+    "auto_examples/*.md5",
+    "auto_examples/*.codeobj.json",
+]
 
 # MyST: Markdown pages with headings as link targets, ``$...$`` maths and ``:::`` fences
 myst_enable_extensions = ["colon_fence", "dollarmath", "deflist"]

@@ -21,11 +21,15 @@ truth = LensletGrid.from_optics(scope, rotation_deg=-1.32, offset_px=(0.31, -0.2
 white = white_image(scope, truth, 3, sensor_shape_px=(320, 320), camera=Camera())
 
 grid, report = calibrate_grid(white, scope)
-print(f"pitch {grid.pitch_px[0]:.4f} x {grid.pitch_px[1]:.4f} px "
-      f"(true {truth.pitch_px[0]:.4f}), rotation {grid.rotation_deg:+.3f} deg "
-      f"(true {truth.rotation_deg:+.3f})")
-print(f"{report.n_lenslets_fitted} lenslets fitted, {report.n_rejected} rejected, "
-      f"residual {report.residual_rms_px:.3f} px rms")
+print(
+    f"pitch {grid.pitch_px[0]:.4f} x {grid.pitch_px[1]:.4f} px "
+    f"(true {truth.pitch_px[0]:.4f}), rotation {grid.rotation_deg:+.3f} deg "
+    f"(true {truth.rotation_deg:+.3f})"
+)
+print(
+    f"{report.n_lenslets_fitted} lenslets fitted, {report.n_rejected} rejected, "
+    f"residual {report.residual_rms_px:.3f} px rms"
+)
 
 # %%
 # The estimated centres against the true ones, over every lenslet wholly on

@@ -15,13 +15,19 @@ import numpy as np
 from lfmloc import Microscope
 
 scope = Microscope.preset("song2020")
-print(f"objective {scope.magnification:g}x / NA {scope.numerical_aperture:g}, "
-      f"medium index {scope.medium_index:g}")
-print(f"lenslets: pitch {scope.lenslet_pitch_um:g} um, focal length "
-      f"{scope.lenslet_focal_length_um:g} um")
+print(
+    f"objective {scope.magnification:g}x / NA {scope.numerical_aperture:g}, "
+    f"medium index {scope.medium_index:g}"
+)
+print(
+    f"lenslets: pitch {scope.lenslet_pitch_um:g} um, focal length "
+    f"{scope.lenslet_focal_length_um:g} um"
+)
 print(f"camera pixels: {scope.pixel_size_um:g} um, {scope.pixels_per_lenslet:.2f} per lenslet")
-print(f"emission wavelength {scope.wavelength_um:g} um; collection efficiency "
-      f"{scope.collection_efficiency:.3f} of the emitted photons")
+print(
+    f"emission wavelength {scope.wavelength_um:g} um; collection efficiency "
+    f"{scope.collection_efficiency:.3f} of the emitted photons"
+)
 
 # %%
 # An instrument is frozen: :meth:`~lfmloc.optics.Microscope.replace` gives a

@@ -19,8 +19,13 @@ from lfmloc.forward.simulate import Scene, simulate
 
 scope = Microscope.preset("song2020").replace(sensor_shape_px=(256, 256))
 grid = LensletGrid.from_optics(scope, rotation_deg=2.0, offset_px=(0.3, -0.2))
-scene = Scene(x_um=[-15.0, 12.0, 5.0], y_um=[-10.0, 8.0, 20.0], z_um=[-8.0, 0.0, 8.0],
-              radius_um=[5.0, 5.0, 5.0], brightness=[5e4, 5e4, 5e4])
+scene = Scene(
+    x_um=[-15.0, 12.0, 5.0],
+    y_um=[-10.0, 8.0, 20.0],
+    z_um=[-8.0, 0.0, 8.0],
+    radius_um=[5.0, 5.0, 5.0],
+    brightness=[5e4, 5e4, 5e4],
+)
 camera = Camera()  # the simulator's camera: 100 ADU offset, 1 e/ADU, 1.6 e read noise
 sim = simulate(scope, scene, 1, grid=grid, camera=camera)
 print(f"raw frame {sim.raw.shape}, {sim.raw.dtype}, counts {sim.raw.min()}..{sim.raw.max()} ADU")

@@ -81,15 +81,31 @@ CAMERA = Camera()
 def forward_model_digest() -> str:
     """A hash of the code of everything that makes a simulated frame (the forward model,
     the camera, the optics, the grid): editing any of them invalidates the cached frames."""
-    return source_digest(*PATTERN_MODULES, *BALL_MODULES, "forward/simulate.py", "camera.py",
-                         "optics.py", "decode/grid.py")  # fmt: skip
+    return source_digest(
+        *PATTERN_MODULES,
+        *BALL_MODULES,
+        "forward/simulate.py",
+        "camera.py",
+        "optics.py",
+        "decode/grid.py",
+    )
 
 
 def _key(side, scene: Scene, seed, scattering, extra) -> str:
     """Cache key: the scene, the seed and everything else that makes the frame."""
     h = hashlib.sha1()
-    what = [side, seed, bool(scattering), extra, ROTATION_DEG, OFFSET_PX, forward_model_digest(),
-            repr(CAMERA), repr(Scattering()), repr(Microscope.preset("song2020"))]  # fmt: skip
+    what = [
+        side,
+        seed,
+        bool(scattering),
+        extra,
+        ROTATION_DEG,
+        OFFSET_PX,
+        forward_model_digest(),
+        repr(CAMERA),
+        repr(Scattering()),
+        repr(Microscope.preset("song2020")),
+    ]
     h.update(json.dumps(what).encode())
     for c in Scene.columns():
         h.update(np.ascontiguousarray(getattr(scene, c), dtype=np.float64).tobytes())
@@ -97,9 +113,14 @@ def _key(side, scene: Scene, seed, scattering, extra) -> str:
 
 
 def make_frame(
-    side: int, scene: Scene, seed: int, *, scattering: bool = False, cache: bool = True,
+    side: int,
+    scene: Scene,
+    seed: int,
+    *,
+    scattering: bool = False,
+    cache: bool = True,
     cell_level: str = "fine",
-) -> Frame:  # fmt: skip
+) -> Frame:
     """Simulate (or load) a frame of ``scene`` with camera noise drawn from ``seed``."""
     optics, grid = optics_for(side)
     extra = 1 if cell_level == "fine" else cell_level
@@ -109,9 +130,14 @@ def make_frame(
         with np.load(path) as f:
             return Frame(f["raw"], truth, optics, grid, scattering, seed)
     sim = simulate(
-        optics, scene, np.random.default_rng(seed), grid=grid, camera=CAMERA,
-        scattering=Scattering() if scattering else None, cell_level=cell_level,
-    )  # fmt: skip
+        optics,
+        scene,
+        np.random.default_rng(seed),
+        grid=grid,
+        camera=CAMERA,
+        scattering=Scattering() if scattering else None,
+        cell_level=cell_level,
+    )
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, raw=sim.raw)
@@ -164,9 +190,13 @@ class Runner:
             self.models[key] = lz.prepare(frame.optics, settings)
         t = time.perf_counter()
         res = lz.localize(
-            frame.raw, self.models[key], frame.grid, CAMERA, settings=settings,
+            frame.raw,
+            self.models[key],
+            frame.grid,
+            CAMERA,
+            settings=settings,
             keep_intermediate=keep,
-        )  # fmt: skip
+        )
         return res, time.perf_counter() - t
 
 
@@ -186,11 +216,13 @@ def pooled(evals: list[Evaluation]) -> dict:
             sq += np.array([e.rmse_x_um, e.rmse_y_um, e.rmse_z_um]) ** 2 * e.tp
     rmse = np.sqrt(sq / tp) if tp else np.full(3, np.nan)
     return {
-        "tp": tp, "fp": fp, "fn": fn,
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
         "recall": tp / (tp + fn) if tp + fn else np.nan,
         "precision": tp / (tp + fp) if tp + fp else np.nan,
         "rmse_um": rmse.tolist(),
-    }  # fmt: skip
+    }
 
 
 # ----------------------------------------------------------------------------- report pieces
@@ -244,9 +276,13 @@ def save_figure(fig, out: Path, name: str) -> str:
 
 
 def grid_scene(
-    rng: np.random.Generator, centres_um: list[tuple[float, float]], z_range: tuple[float, float],
-    brightness: float, radius_um: float = 5.0, jitter_um: float = 2.5,
-) -> Scene:  # fmt: skip
+    rng: np.random.Generator,
+    centres_um: list[tuple[float, float]],
+    z_range: tuple[float, float],
+    brightness: float,
+    radius_um: float = 5.0,
+    jitter_um: float = 2.5,
+) -> Scene:
     """Cells near given lateral centres (uniform jitter), uniform depths."""
     c = np.asarray(centres_um, float)
     n = len(c)

@@ -115,8 +115,16 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
     rows.append(
         ["scattering", "*Phase-Space, reported (Fig. 18 f)*", np.nan, np.nan, px, py, pz, np.nan]
     )
-    header = ["frames", "method", "recall", "precision", "RMSE x (um)", "RMSE y (um)",
-              "RMSE z (um)", "time / frame (s)"]  # fmt: skip
+    header = [
+        "frames",
+        "method",
+        "recall",
+        "precision",
+        "RMSE x (um)",
+        "RMSE y (um)",
+        "RMSE z (um)",
+        "time / frame (s)",
+    ]
     table = C.md_table(header, rows)
     rows1 = []
     for cond in ("clear", "scattering"):
@@ -125,15 +133,17 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
         for name in NAMES:
             r = first.get((cond, name))
             if r is not None:
-                rows1.append([cond, LABEL[name], r["recall"], r["precision"], *r["rmse_um"],
-                              r["time_s"]])  # fmt: skip
+                rows1.append(
+                    [cond, LABEL[name], r["recall"], r["precision"], *r["rmse_um"], r["time_s"]]
+                )
     table1 = C.md_table(header, rows1) if rows1 else ""
 
     # ---- figure: truth and detections (x-y and x-z) on the first clear and scattering frames
     figs = []
     shown = [n for n in ("lfmloc", "paper", "phase-space", "rl") if ("clear", n) in examples]
-    fig, axes = plt.subplots(2, len(shown), figsize=(3.6 * len(shown), 7.0), squeeze=False,
-                             constrained_layout=True)  # fmt: skip
+    fig, axes = plt.subplots(
+        2, len(shown), figsize=(3.6 * len(shown), 7.0), squeeze=False, constrained_layout=True
+    )
     for c, name in enumerate(shown):
         for r_, cond in enumerate(("clear", "scattering")):
             ax = axes[r_, c]
@@ -142,8 +152,9 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
                 ax.set_axis_off()
                 continue
             p = examples[(cond, name)]
-            ax.scatter(t[:, 0], t[:, 2], s=40, facecolors="none", edgecolors="tab:blue",
-                       label="truth")  # fmt: skip
+            ax.scatter(
+                t[:, 0], t[:, 2], s=40, facecolors="none", edgecolors="tab:blue", label="truth"
+            )
             ax.scatter(p[:, 0], p[:, 2], s=14, marker="^", c="tab:red", label="found")
             ax.set_title(f"{name}, {cond}", fontsize=9)
             ax.set_xlabel("x (um)")
@@ -198,8 +209,13 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
     body = intro + "\n\n" + table
     if table1:
         body += "\n\nThe first frame of each condition alone, with pyolaf RL:\n\n" + table1
-    sec = C.Section("Headline: every method on the same frames (experiments 1, 2, 9)",
-                    body, figs, data, time.perf_counter() - t0)  # fmt: skip
+    sec = C.Section(
+        "Headline: every method on the same frames (experiments 1, 2, 9)",
+        body,
+        figs,
+        data,
+        time.perf_counter() - t0,
+    )
     return [sec, _e2(results), _e9(results)]
 
 
@@ -207,8 +223,15 @@ def _ratio_rows(results, cond, ours, other, label):
     a, b = results.get((cond, ours)), results.get((cond, other))
     if a is None or b is None:
         return []
-    return [[cond, label, *(np.array(b["rmse_um"]) / np.array(a["rmse_um"])),
-             a["recall"] - b["recall"], a["precision"] - b["precision"]]]  # fmt: skip
+    return [
+        [
+            cond,
+            label,
+            *(np.array(b["rmse_um"]) / np.array(a["rmse_um"])),
+            a["recall"] - b["recall"],
+            a["precision"] - b["precision"],
+        ]
+    ]
 
 
 def _e2(results) -> C.Section:
@@ -218,21 +241,50 @@ def _e2(results) -> C.Section:
         r = results.get(("scattering", name))
         if r is not None:
             rows.append([LABEL[name], "measured", *r["rmse_um"], r["recall"], r["precision"]])
-    rows.append(["this method (Song et al.)", "reported, Fig. 18 g",
-                 *C.PAPER["multi_scattering"], np.nan, np.nan])  # fmt: skip
-    rows.append(["Phase-Space", "reported, Fig. 18 f",
-                 *C.PAPER["multi_scattering_phase_space"], np.nan, np.nan])  # fmt: skip
+    rows.append(
+        [
+            "this method (Song et al.)",
+            "reported, Fig. 18 g",
+            *C.PAPER["multi_scattering"],
+            np.nan,
+            np.nan,
+        ]
+    )
+    rows.append(
+        [
+            "Phase-Space",
+            "reported, Fig. 18 f",
+            *C.PAPER["multi_scattering_phase_space"],
+            np.nan,
+            np.nan,
+        ]
+    )
     text = (
         "The scattering frames of the headline. The paper's experiment used recordings of a "
         "genetically encoded mouse, which we do not have; its numbers are quoted beside ours "
         "on simulated scattering frames.\n\n"
-        + C.md_table(["method", "source", "RMSE x (um)", "RMSE y (um)", "RMSE z (um)", "recall",
-                      "precision"], rows)  # fmt: skip
+        + C.md_table(
+            [
+                "method",
+                "source",
+                "RMSE x (um)",
+                "RMSE y (um)",
+                "RMSE z (um)",
+                "recall",
+                "precision",
+            ],
+            rows,
+        )
         + "\n\nThe paper reports Phase-Space about 2x worse than its method on every axis "
         "(4.63 / 4.89 / 4.15 against 2.23 / 2.11 / 1.69 um)."
     )
-    return C.Section("Experiment 2: multiple cells in scattering, against the phase-space "
-                     "baseline", text, [], {}, 0.0)  # fmt: skip
+    return C.Section(
+        "Experiment 2: multiple cells in scattering, against the phase-space baseline",
+        text,
+        [],
+        {},
+        0.0,
+    )
 
 
 def _e9(results) -> C.Section:
@@ -248,11 +300,13 @@ def _e9(results) -> C.Section:
         "lfmloc's default is more accurate; the recall and precision columns are lfmloc's "
         "minus the paper-faithful configuration's. The absolute numbers are in the headline "
         "table.\n\n"
-        + C.md_table(["frames", "ratio", "RMSE x", "RMSE y", "RMSE z", "recall gain",
-                      "precision gain"], rows)  # fmt: skip
+        + C.md_table(
+            ["frames", "ratio", "RMSE x", "RMSE y", "RMSE z", "recall gain", "precision gain"], rows
+        )
     )
-    return C.Section("Experiment 9: paper-faithful configuration against lfmloc's default",
-                     text, [], {}, 0.0)  # fmt: skip
+    return C.Section(
+        "Experiment 9: paper-faithful configuration against lfmloc's default", text, [], {}, 0.0
+    )
 
 
 if __name__ == "__main__":

@@ -81,12 +81,28 @@ def run(out: Path, quick: bool = False, seed: int = 101) -> list[C.Section]:
                 if f is frames[0] and pname.startswith("lfmloc"):
                     example[kind] = (loc, truth_lf(f, loc))
             p = C.pooled(evals)
-            row = [pname, kind, p["recall"], p["precision"], *p["rmse_um"],
-                   float(np.mean(near)), float(np.mean(nnz))]  # fmt: skip
+            row = [
+                pname,
+                kind,
+                p["recall"],
+                p["precision"],
+                *p["rmse_um"],
+                float(np.mean(near)),
+                float(np.mean(nnz)),
+            ]
             rows.append(row)
             data[f"{pname}/{kind}"] = {**p, "mass_on_cells": row[7], "nonzeros_per_cell": row[8]}
-    header = ["pipeline", "atoms", "recall", "precision", "RMSE x", "RMSE y", "RMSE z",
-              "coef. mass on cells", "non-zeros / cell"]  # fmt: skip
+    header = [
+        "pipeline",
+        "atoms",
+        "recall",
+        "precision",
+        "RMSE x",
+        "RMSE y",
+        "RMSE z",
+        "coef. mass on cells",
+        "non-zeros / cell",
+    ]
 
     # figure: horizontal-EPI coefficients (lenslet col x depth) at the row of the brightest cell
     figs = []
@@ -98,8 +114,13 @@ def run(out: Path, quick: bool = False, seed: int = 101) -> list[C.Section]:
         k = int(round(t[i, 0]))
         img = loc.coef_h[k].T  # (M, L)
         z = loc.dictionary.depths_um
-        ax.imshow(img, aspect="auto", origin="lower", cmap="magma",
-                  extent=[-0.5, img.shape[1] - 0.5, z[0], z[-1]])  # fmt: skip
+        ax.imshow(
+            img,
+            aspect="auto",
+            origin="lower",
+            cmap="magma",
+            extent=[-0.5, img.shape[1] - 0.5, z[0], z[-1]],
+        )
         on_row = np.abs(t[:, 0] - k) < 1.0
         ax.scatter(t[on_row, 1], t[on_row, 2], s=60, facecolors="none", edgecolors="cyan")
         ax.set_title(f"{kind} atoms", fontsize=10)
@@ -115,8 +136,15 @@ def run(out: Path, quick: bool = False, seed: int = 101) -> list[C.Section]:
         "Coefficient mass on cells: share of the coefficients' photons within 1 lenslet and "
         "3 um of a true cell (higher is cleaner).\n\n" + C.md_table(header, rows)
     )
-    return [C.Section("Experiment 3: dictionary kinds (ball, point, ray)", text, figs, data,
-                      time.perf_counter() - t0)]  # fmt: skip
+    return [
+        C.Section(
+            "Experiment 3: dictionary kinds (ball, point, ray)",
+            text,
+            figs,
+            data,
+            time.perf_counter() - t0,
+        )
+    ]
 
 
 if __name__ == "__main__":

@@ -75,10 +75,19 @@ def run(out: Path, quick: bool = False, seed: int = 401) -> list[C.Section]:
         rates[m] = [np.mean([ok for ok, _ in res[m][s]]) for s in seps]
         for s, r in zip(seps, rates[m], strict=True):
             errs = [e for ok, e in res[m][s] if ok]
-            rows.append([m, s, f"{int(round(r * n_trials))}/{n_trials}",
-                         float(np.mean(errs)) if errs else np.nan])  # fmt: skip
-        data[m] = {"separations_um": seps, "success": rates[m],
-                   "smallest_resolved_um": smallest_resolved(seps, rates[m])}  # fmt: skip
+            rows.append(
+                [
+                    m,
+                    s,
+                    f"{int(round(r * n_trials))}/{n_trials}",
+                    float(np.mean(errs)) if errs else np.nan,
+                ]
+            )
+        data[m] = {
+            "separations_um": seps,
+            "success": rates[m],
+            "smallest_resolved_um": smallest_resolved(seps, rates[m]),
+        }
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
     for m in methods:
         ax.plot(seps, rates[m], "o-", label=m)
@@ -98,12 +107,20 @@ def run(out: Path, quick: bool = False, seed: int = 401) -> list[C.Section]:
         f"(>= 3/4 of trials from there up): {summary}; the paper reports 10 um (the cell "
         "diameter).\n\n"
         + C.md_table(
-            ["method", "separation (um)", "success", "depth error when resolved (um, RMS over "
-             "the pair, mean over trials)"], rows
+            [
+                "method",
+                "separation (um)",
+                "success",
+                "depth error when resolved (um, RMS over the pair, mean over trials)",
+            ],
+            rows,
         )
     )
-    return [C.Section("Experiment 4: two cells separated in depth", text, figs, data,
-                      time.perf_counter() - t0)]  # fmt: skip
+    return [
+        C.Section(
+            "Experiment 4: two cells separated in depth", text, figs, data, time.perf_counter() - t0
+        )
+    ]
 
 
 if __name__ == "__main__":

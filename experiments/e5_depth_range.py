@@ -31,19 +31,15 @@ DEPTHS = (-5.0, 125.0)
 def run(out: Path, quick: bool = False, seed: int = 501) -> list[C.Section]:
     t0 = time.perf_counter()
     side = 512 if quick else 1024
-    depths = [0.0, 15.0] if quick else [0.0, 10.0, 20.0, 30.0, 45.0, 60.0, 75.0, 90.0,
-                                               105.0, 120.0]  # fmt: skip
+    depths = [0.0, 15.0] if quick else [0.0, 10.0, 20.0, 30.0, 45.0, 60.0, 75.0, 90.0, 105.0, 120.0]
     drange = C.ranges(True)[0] if quick else DEPTHS
-    methods = {
-        k: v for k, v in C.method_settings(drange, 2.0).items() if k in ("lfmloc", "paper")
-    }
+    methods = {k: v for k, v in C.method_settings(drange, 2.0).items() if k in ("lfmloc", "paper")}
     runner = C.Runner()
     rows, data = [], {m: {"z_um": depths, "err_xyz_um": [], "fp": []} for m in methods}
     for i, z in enumerate(depths):
         rng = np.random.default_rng([seed, i])
         x, y = rng.uniform(-2.5, 2.5, 2)
-        frame = C.make_frame(side, Scene([x], [y], [z], [5.0], [5e4]), seed + i,
-                             cell_level="pixel")  # fmt: skip
+        frame = C.make_frame(side, Scene([x], [y], [z], [5.0], [5e4]), seed + i, cell_level="pixel")
         for m, st in methods.items():
             loc, _ = runner(frame, st)
             e = C.score(loc.positions, frame)
@@ -72,11 +68,20 @@ def run(out: Path, quick: bool = False, seed: int = 501) -> list[C.Section]:
         f"{side} x {side} px frames, one trial per depth, seeds from {seed}; dictionary "
         f"{drange[0]:g}..{drange[1]:g} um. Missing points on the log plot are zero error or "
         "not found.\n\n"
-        + C.md_table(["method", "z (um)", "found", "|dx| (um)", "|dy| (um)", "|dz| (um)",
-                      "false positives"], rows)  # fmt: skip
+        + C.md_table(
+            ["method", "z (um)", "found", "|dx| (um)", "|dy| (um)", "|dz| (um)", "false positives"],
+            rows,
+        )
     )
-    return [C.Section("Experiment 5: a single cell at depths 0 to 120 um", text, figs, data,
-                      time.perf_counter() - t0)]  # fmt: skip
+    return [
+        C.Section(
+            "Experiment 5: a single cell at depths 0 to 120 um",
+            text,
+            figs,
+            data,
+            time.perf_counter() - t0,
+        )
+    ]
 
 
 if __name__ == "__main__":

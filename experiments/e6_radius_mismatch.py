@@ -74,10 +74,18 @@ def run(out: Path, quick: bool = False, seed: int = 611) -> list[C.Section]:
         ax.legend(fontsize=8)
     fig.suptitle("Radius mismatch (r* = 5 um; shaded: the paper's tolerated range)")
     figs = [C.save_figure(fig, out, "e6_radius_mismatch")]
-    text = (
-        f"{n_trials} trial(s) per radius, seeds from {seed}.\n\n"
-        + C.md_table(["method", "r (um)", "r - r* (um)", "found", "RMSE x", "RMSE y", "RMSE z",
-                      "extra cells / frame"], rows)  # fmt: skip
+    text = f"{n_trials} trial(s) per radius, seeds from {seed}.\n\n" + C.md_table(
+        [
+            "method",
+            "r (um)",
+            "r - r* (um)",
+            "found",
+            "RMSE x",
+            "RMSE y",
+            "RMSE z",
+            "extra cells / frame",
+        ],
+        rows,
     )
     return [C.Section("Experiment 6: radius mismatch", text, figs, data, time.perf_counter() - t0)]
 

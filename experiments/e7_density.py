@@ -32,13 +32,20 @@ def run(out: Path, quick: bool = False, seed: int = 701) -> list[C.Section]:
     drange, crange = C.ranges(quick)
     methods = {k: v for k, v in C.method_settings(drange).items() if k in ("lfmloc", "paper")}
     runner = C.Runner()
-    rows, data = [], {m: {"density": densities, "recall": [], "precision": [], "rmse_um": []}
-                      for m in methods}  # fmt: skip
+    rows, data = (
+        [],
+        {m: {"density": densities, "recall": [], "precision": [], "rmse_um": []} for m in methods},
+    )
     for i, d in enumerate(densities):
         n = max(1, int(round(d * vol)))
         optics, _ = C.optics_for(side)
-        scene = random_scene(optics, np.random.default_rng([seed, i]), n,
-                             depth_range_um=crange, min_separation_um=10.0)  # fmt: skip
+        scene = random_scene(
+            optics,
+            np.random.default_rng([seed, i]),
+            n,
+            depth_range_um=crange,
+            min_separation_um=10.0,
+        )
         frame = C.make_frame(side, scene, seed + i)
         for m, st in methods.items():
             loc, sec = runner(frame, st)
@@ -52,8 +59,13 @@ def run(out: Path, quick: bool = False, seed: int = 701) -> list[C.Section]:
         axes[0].plot(densities, data[m]["recall"], "o-", c=col, label=f"{m} recall")
         axes[0].plot(densities, data[m]["precision"], "s--", c=col, label=f"{m} precision")
         axes[1].plot(densities, [r[2] for r in data[m]["rmse_um"]], "o-", c=col, label=f"{m} z")
-        axes[1].plot(densities, [np.hypot(r[0], r[1]) for r in data[m]["rmse_um"]], "s--",
-                     c=col, label=f"{m} lateral")  # fmt: skip
+        axes[1].plot(
+            densities,
+            [np.hypot(r[0], r[1]) for r in data[m]["rmse_um"]],
+            "s--",
+            c=col,
+            label=f"{m} lateral",
+        )
     axes[0].set_ylim(-0.05, 1.05)
     axes[1].set_yscale("log")
     axes[1].set_ylabel("RMSE (um)")
@@ -68,8 +80,20 @@ def run(out: Path, quick: bool = False, seed: int = 701) -> list[C.Section]:
     text = (
         f"{side} x {side} px frames ({vol:.2f} (100 um)^3 of specimen), one frame per "
         f"density, seeds from {seed}.\n\n"
-        + C.md_table(["method", "cells / (100 um)^3", "cells", "recall", "precision", "RMSE x",
-                      "RMSE y", "RMSE z", "time (s)"], rows)  # fmt: skip
+        + C.md_table(
+            [
+                "method",
+                "cells / (100 um)^3",
+                "cells",
+                "recall",
+                "precision",
+                "RMSE x",
+                "RMSE y",
+                "RMSE z",
+                "time (s)",
+            ],
+            rows,
+        )
     )
     return [C.Section("Experiment 7: density", text, figs, data, time.perf_counter() - t0)]
 

@@ -43,8 +43,9 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
     bound = crlb(optics, shape, grid=grid, photons=levels)
     t_crlb = time.perf_counter() - t
     bound_axis = np.sqrt(np.mean(bound.std_xyz_um**2, axis=1))  # (levels, 3)
-    methods = {k: v for k, v in C.method_settings(C.ranges(quick)[0]).items()
-               if k in ("lfmloc", "paper")}
+    methods = {
+        k: v for k, v in C.method_settings(C.ranges(quick)[0]).items() if k in ("lfmloc", "paper")
+    }
     runner = C.Runner()
     cam = Camera()
     truth = np.column_stack([shape.x_um, shape.y_um, shape.z_um])
@@ -52,9 +53,14 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
     for a, n in enumerate(levels):
         for r in range(n_real):
             raw = cam.record(mu * n, np.random.default_rng([seed, a, r]))
-            frame = C.Frame(raw, np.column_stack([truth, np.full(len(truth), 5.0),
-                                                  np.full(len(truth), n)]),
-                            optics, grid, False, seed)  # fmt: skip
+            frame = C.Frame(
+                raw,
+                np.column_stack([truth, np.full(len(truth), 5.0), np.full(len(truth), n)]),
+                optics,
+                grid,
+                False,
+                seed,
+            )
             for m, st in methods.items():
                 loc, _ = runner(frame, st)
                 res[m].append((a, C.score(loc.positions, truth, gate_um=10.0)))
@@ -67,8 +73,12 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
             rec.append(p["recall"])
             prec.append(p["precision"])
         rm = np.array(rm)
-        data[m] = {"rmse_um": rm.tolist(), "recall": rec, "precision": prec,
-                   "ratio": (rm / bound_axis).tolist()}  # fmt: skip
+        data[m] = {
+            "rmse_um": rm.tolist(),
+            "recall": rec,
+            "precision": prec,
+            "ratio": (rm / bound_axis).tolist(),
+        }
         for a, n in enumerate(levels):
             ratio = [f"{v:.3g}" + ("*" if rec[a] < 1 else "") for v in rm[a] / bound_axis[a]]
             rows.append([m, n, rec[a], prec[a], *rm[a], *bound_axis[a], *ratio])
@@ -85,8 +95,21 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
     axes[0].set_ylabel("RMSE (um)")
     fig.suptitle("Precision against the photon budget, beside the Cramer-Rao lower bound")
     figs = [C.save_figure(fig, out, "e8_photons_crlb")]
-    header = ["method", "photons / cell", "recall", "precision", "RMSE x", "RMSE y", "RMSE z",
-              "CRLB x", "CRLB y", "CRLB z", "ratio x", "ratio y", "ratio z"]  # fmt: skip
+    header = [
+        "method",
+        "photons / cell",
+        "recall",
+        "precision",
+        "RMSE x",
+        "RMSE y",
+        "RMSE z",
+        "CRLB x",
+        "CRLB y",
+        "CRLB z",
+        "ratio x",
+        "ratio y",
+        "ratio z",
+    ]
     n_fits = len(centres) * n_real
     text = (
         f"{len(centres)} cells per frame, {n_real} noise realization(s) per level, "
@@ -98,8 +121,15 @@ def run(out: Path, quick: bool = False, seed: int = 801) -> list[C.Section]:
         "known and the cell a 5 um ball; lfmloc also fits a background plane.\n\n"
         + C.md_table(header, rows)
     )
-    return [C.Section("Experiment 8: photon budget and the Cramer-Rao bound", text, figs, data,
-                      time.perf_counter() - t0)]  # fmt: skip
+    return [
+        C.Section(
+            "Experiment 8: photon budget and the Cramer-Rao bound",
+            text,
+            figs,
+            data,
+            time.perf_counter() - t0,
+        )
+    ]
 
 
 if __name__ == "__main__":

@@ -30,8 +30,13 @@ def main() -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=str(Path(__file__).parents[1] / "docs" / "img" / "napari.png"))
-    p.add_argument("--angles-deg", type=float, nargs=3, default=(0.0, 35.0, 15.0),
-                   help="napari's 3D camera angles")  # fmt: skip
+    p.add_argument(
+        "--angles-deg",
+        type=float,
+        nargs=3,
+        default=(0.0, 35.0, 15.0),
+        help="napari's 3D camera angles",
+    )
     p.add_argument("--field-um", type=float, default=90.0, help="field of view shown (um)")
     args = p.parse_args()
     viewer = napari.Viewer(show=True, title="lfmloc in napari")

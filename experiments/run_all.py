@@ -45,8 +45,9 @@ def _commit() -> str:
     try:
         run = dict(cwd=HERE.parent, capture_output=True, text=True, check=False)
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], **run).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "src", "experiments"],
-                               **run).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "src", "experiments"], **run
+        ).stdout.strip()
     except OSError:
         return ""
     return commit + ("+changes" if commit and dirty else "")
@@ -85,8 +86,11 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--only", help="comma-separated experiments (e1,e3,...,e8)")
     ap.add_argument("--no-rl", action="store_true", help="skip the pyolaf RL peer")
-    ap.add_argument("--report-only", action="store_true",
-                    help="rebuild the report from the stored sections, run nothing")  # fmt: skip
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="rebuild the report from the stored sections, run nothing",
+    )
     a = ap.parse_args(argv)
     out = a.out or (HERE / "out-quick" if a.quick else HERE.parent / "docs")
     out.mkdir(parents=True, exist_ok=True)
@@ -107,8 +111,13 @@ def main(argv=None) -> int:
         got = mod.run(out, quick=a.quick, **kw)
         for s in got:
             print(f"[{n}] {s.title}: {s.seconds:.0f} s", flush=True)
-        record = {"quick": a.quick, "seconds": time.perf_counter() - t, "finished": _now(),
-                  "commit": _commit(), "sections": [vars(s) for s in got]}  # fmt: skip
+        record = {
+            "quick": a.quick,
+            "seconds": time.perf_counter() - t,
+            "finished": _now(),
+            "commit": _commit(),
+            "sections": [vars(s) for s in got],
+        }
         (store / f"{n}.json").write_text(json.dumps(record, indent=1, default=_default))
     # the report: every experiment's latest run of this mode (``--only`` reruns a subset)
     sections: list[C.Section] = []
@@ -134,11 +143,12 @@ def main(argv=None) -> int:
         + ", ".join(f"{n} {r['seconds'] / 60:.1f} min, {r['finished']}" for n, r in runs.items())
         + ").",
         f"Machine: {machine()}.",
-        "" if len(commits) == 1 else
-        f"**The sections come from runs at different commits ({', '.join(commits)}); rerun "
+        ""
+        if len(commits) == 1
+        else f"**The sections come from runs at different commits ({', '.join(commits)}); rerun "
         "`make experiments` for a consistent report.**",
         "",
-        "All images are simulated with the paper's instrument (`Microscope.preset(\"song2020\")`: "
+        'All images are simulated with the paper\'s instrument (`Microscope.preset("song2020")`: '
         f"{o.magnification:g}x / NA {o.numerical_aperture:g} objective in a medium of index "
         f"{o.medium_index:g}, {o.lenslet_pitch_um:g} um lenslets, f = "
         f"{o.lenslet_focal_length_um:g} um, {o.pixel_size_um:g} um pixels, "

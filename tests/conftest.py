@@ -52,8 +52,15 @@ def small_case(session_cache, scope):
     sim = simulate(sized, scene, 7, grid=grid, camera=Camera())
     settings = lz.Settings(depth_min_um=-20.0, depth_max_um=20.0)
     models = lz.prepare(sized, settings)
-    return {"optics": sized, "grid": grid, "scene": scene, "sim": sim, "camera": Camera(),
-            "settings": settings, "models": models}  # fmt: skip
+    return {
+        "optics": sized,
+        "grid": grid,
+        "scene": scene,
+        "sim": sim,
+        "camera": Camera(),
+        "settings": settings,
+        "models": models,
+    }
 
 
 @pytest.fixture(scope="session")
@@ -63,9 +70,25 @@ def cli_sim(tmp_path_factory, session_cache):
     from lfmloc.cli import main
 
     out = tmp_path_factory.mktemp("sim")
-    args = ["simulate", "--out", str(out), "--sensor-px", "384", "--n-cells", "2",
-            "--depth-range-um", "-12", "12", "--min-separation-um", "20", "--seed", "4",
-            "--rotation-deg", "0.7", "--quiet"]  # fmt: skip
+    args = [
+        "simulate",
+        "--out",
+        str(out),
+        "--sensor-px",
+        "384",
+        "--n-cells",
+        "2",
+        "--depth-range-um",
+        "-12",
+        "12",
+        "--min-separation-um",
+        "20",
+        "--seed",
+        "4",
+        "--rotation-deg",
+        "0.7",
+        "--quiet",
+    ]
     assert main(args) == 0
     return out
 

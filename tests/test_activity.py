@@ -100,9 +100,29 @@ def test_frames_are_footprints_times_traces_plus_background_within_noise(scope):
 
 def test_simulate_writes_a_recording(tmp_path, scope):
     out = tmp_path / "rec"
-    args = ["simulate", "--out", str(out), "--sensor-px", "160", "--n-cells", "2",
-            "--depth-range-um", "-10", "10", "--min-separation-um", "20", "--seed", "2",
-            "--frames", "12", "--frame-rate-hz", "10", "--spike-rate-hz", "4", "--quiet"]
+    args = [
+        "simulate",
+        "--out",
+        str(out),
+        "--sensor-px",
+        "160",
+        "--n-cells",
+        "2",
+        "--depth-range-um",
+        "-10",
+        "10",
+        "--min-separation-um",
+        "20",
+        "--seed",
+        "2",
+        "--frames",
+        "12",
+        "--frame-rate-hz",
+        "10",
+        "--spike-rate-hz",
+        "4",
+        "--quiet",
+    ]
     assert main(args) == 0
     src = lio.FrameSource(out / "raw.tif")
     assert len(src) == 12 and src.info.shape == (160, 160) and src.info.dtype == np.uint16
@@ -118,8 +138,9 @@ def test_simulate_writes_a_recording(tmp_path, scope):
         assert np.allclose(tr[f"cell_{i}"][:first], base, rtol=1e-5)
         assert np.all(tr[f"cell_{i}"][first:] > base)
     # every frame's photons add up to the cells' photons of that frame
-    scene = Scene(truth["x_um"], truth["y_um"], truth["z_um"], truth["radius_um"],
-                  truth["brightness"])  # fmt: skip
+    scene = Scene(
+        truth["x_um"], truth["y_um"], truth["z_um"], truth["radius_um"], truth["brightness"]
+    )
     grid = LensletGrid.from_dict(lio.read_json(out / "grid.json"))
     fp = cell_footprints(scope.replace(sensor_shape_px=(160, 160)), scene, grid=grid)
     cam = Camera()
@@ -134,9 +155,31 @@ def test_simulate_writes_a_recording(tmp_path, scope):
 
 def test_a_recording_with_a_drifting_background(tmp_path):
     out = tmp_path / "rec"
-    assert main(["simulate", "--out", str(out), "--sensor-px", "128", "--n-cells", "1",
-                 "--depth-range-um", "-5", "5", "--frames", "5", "--scattering",
-                 "--background-photons-per-px", "8", "--seed", "1", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(out),
+                "--sensor-px",
+                "128",
+                "--n-cells",
+                "1",
+                "--depth-range-um",
+                "-5",
+                "5",
+                "--frames",
+                "5",
+                "--scattering",
+                "--background-photons-per-px",
+                "8",
+                "--seed",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     side = lio.read_json(out / "simulation.json")
     lo, hi = side["simulation"]["background_factor_min_max"]
     assert 0.5 < lo <= hi < 1.5
@@ -147,8 +190,25 @@ def test_a_recording_with_a_drifting_background(tmp_path):
 
 
 def test_bad_indicator_times_are_one_line_errors(tmp_path, capsys):
-    assert main(["simulate", "--out", str(tmp_path / "x"), "--sensor-px", "128", "--frames",
-                 "3", "--tau-rise-s", "1", "--tau-decay-s", "0.5", "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(tmp_path / "x"),
+                "--sensor-px",
+                "128",
+                "--frames",
+                "3",
+                "--tau-rise-s",
+                "1",
+                "--tau-decay-s",
+                "0.5",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "tau" in err[0]
     assert not (tmp_path / "x").exists()

@@ -23,8 +23,9 @@ def test_fill_advice_names_the_focal_length_that_explains_the_fill():
 
 
 def _fit(x_um, snr):
-    return SimpleNamespace(x_lenslet_um=x_um, y_lenslet_um=0.0, brightness=100.0 * snr,
-                           snr=snr, z_um=0.0)  # fmt: skip
+    return SimpleNamespace(
+        x_lenslet_um=x_um, y_lenslet_um=0.0, brightness=100.0 * snr, snr=snr, z_um=0.0
+    )
 
 
 def test_too_few_beads_says_what_it_found_and_what_helps():

@@ -78,8 +78,6 @@ def cheap_models():
     )
 
 
-
-
 def test_localize_refuses_a_grid_path(cheap_models):
     from lfmloc.localize.pipeline import localize
 

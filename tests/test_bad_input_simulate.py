@@ -11,8 +11,21 @@ from lfmloc.cli import simulate as sim_cli
 
 def test_a_recording_larger_than_the_disk_is_refused_before_anything_is_made(tmp_path, capsys):
     out = tmp_path / "huge"
-    assert main(["simulate", "--out", str(out), "--sensor-px", "256", "--frames",
-                 "100000000", "--quiet"]) == 2
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(out),
+                "--sensor-px",
+                "256",
+                "--frames",
+                "100000000",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert "free" in err and "TB" in err and "\n" not in err
     assert not out.exists()
@@ -21,8 +34,10 @@ def test_a_recording_larger_than_the_disk_is_refused_before_anything_is_made(tmp
 def test_memory_is_checked_too(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(sim_cli, "_available_memory_bytes", lambda: 10_000_000)
     out = tmp_path / "m"
-    assert main(["simulate", "--out", str(out), "--sensor-px", "256", "--frames", "20",
-                 "--quiet"]) == 2
+    assert (
+        main(["simulate", "--out", str(out), "--sensor-px", "256", "--frames", "20", "--quiet"])
+        == 2
+    )
     assert "memory" in capsys.readouterr().err
     assert not out.exists()
 

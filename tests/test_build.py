@@ -108,8 +108,9 @@ def test_swept_balls_with_strides_give_each_ball_rendered_alone(scope, monkeypat
         reach = int(stack.radius_lenslets[m])
         for i, (ua, ub) in enumerate(forward.stored_offset_pairs(scope, n)):
             st = strides(scope, points.depths_um, n)
-            w, total = forward.ball_weights_raw(scope, points.depths_um, n, ub * step, ua * step, z,
-                                            r, strides=st)  # fmt: skip
+            w, total = forward.ball_weights_raw(
+                scope, points.depths_um, n, ub * step, ua * step, z, r, strides=st
+            )
             assert any(e[5] > 1.0 for e in w)  # the strided slices are in it (weights up to 4)
             img = np.zeros(((2 * reach + 1) * q,) * 2)
             forward.render_weights(points, w, img, (-reach, -reach), scale=1.0 / total)
@@ -136,8 +137,13 @@ def test_split_balances_and_keeps_runs():
 
 def test_fine_lattices_integrate_far_slices_on_every_other_point(scope):
     # 60x / 1.2 NA water immersion, 100 um lenslets: a 0.33 um source lattice
-    guv = scope.replace(magnification=60.0, numerical_aperture=1.2, medium_index=1.35,
-                        wavelength_um=0.593, lenslet_pitch_um=100.0)  # fmt: skip
+    guv = scope.replace(
+        magnification=60.0,
+        numerical_aperture=1.2,
+        medium_index=1.35,
+        wavelength_um=0.593,
+        lenslet_pitch_um=100.0,
+    )
     n, r = 5, 1.5
     assert np.all(forward.ball_strides(scope, np.arange(-60.0, 61.0), n) == 1)  # 1 um lattice
     strides = forward.ball_strides(guv, np.arange(-2.0, 11.0), n)

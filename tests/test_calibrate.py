@@ -164,8 +164,9 @@ def test_micro_images_measure_the_pupil_and_tell_another_instrument():
     )
 
     paper = Microscope.preset().replace(sensor_shape_px=(384, 384))
-    other = paper.replace(magnification=20.0, numerical_aperture=0.5,
-                          lenslet_focal_length_um=2500.0)  # fmt: skip
+    other = paper.replace(
+        magnification=20.0, numerical_aperture=0.5, lenslet_focal_length_um=2500.0
+    )
     for scope, fill in ((paper, 0.8), (other, 1.0)):
         grid = LensletGrid.from_optics(scope, 0.7, (0.2, -0.3))
         white = sim.white_image(scope, grid, 3, camera=sim.Camera())

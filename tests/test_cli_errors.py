@@ -22,16 +22,32 @@ def simulated(cli_sim):
 
 def _one_error_line(capsys) -> str:
     """The one error line on standard error (warnings said before it are separate lines)."""
-    err = [ln for ln in capsys.readouterr().err.strip().splitlines()
-           if not ln.startswith("warning: ")]  # fmt: skip
+    err = [
+        ln for ln in capsys.readouterr().err.strip().splitlines() if not ln.startswith("warning: ")
+    ]
     assert len(err) == 1 and err[0].startswith("lfmloc: error:"), err
     return err[0]
 
 
 def _localize(sim, out, *extra):
-    return main(["localize", str(sim / "raw.tif"), "--grid", str(sim / "grid.json"), "--out",
-                 str(out), "--depths-um", "-20", "20", "1", "--offset-adu", "100", "--quiet",
-                 *extra])  # fmt: skip
+    return main(
+        [
+            "localize",
+            str(sim / "raw.tif"),
+            "--grid",
+            str(sim / "grid.json"),
+            "--out",
+            str(out),
+            "--depths-um",
+            "-20",
+            "20",
+            "1",
+            "--offset-adu",
+            "100",
+            "--quiet",
+            *extra,
+        ]
+    )
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -51,8 +67,24 @@ def test_an_output_that_is_a_directory_is_named_as_such(simulated, tmp_path, cap
     d.mkdir()
     assert _localize(simulated, d) == 2
     assert "is a directory" in _one_error_line(capsys)
-    assert main(["dictionary", "--kind", "ray", "--depths-um", "-10", "10", "5", "--out",
-                 str(tmp_path / "d.npz"), "--png", str(d)]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "dictionary",
+                "--kind",
+                "ray",
+                "--depths-um",
+                "-10",
+                "10",
+                "5",
+                "--out",
+                str(tmp_path / "d.npz"),
+                "--png",
+                str(d),
+            ]
+        )
+        == 2
+    )
     assert "is a directory" in _one_error_line(capsys)
     assert not (tmp_path / "d.npz").exists()
 
@@ -94,7 +126,7 @@ def test_a_tiff_claiming_a_huge_frame_is_refused_before_reading(tmp_path, capsys
         (["--background-photons-per-px", "3"], "needs --scattering"),
         (["--brightness-photons", "5e4", "1e4"], "LOW <= HIGH"),
     ],
-)  # fmt: skip
+)
 def test_simulate_refuses_what_it_cannot_do_before_computing(tmp_path, capsys, extra, match):
     out = tmp_path / "s"
     assert main(["simulate", "--out", str(out), "--quiet", "--n-cells", "1", *extra]) == 2
@@ -124,13 +156,23 @@ def test_radius_bound_in_the_model():
         (["--radius-range-rel", "0.5", "1.5", "--fixed-radius"], "give one of them"),
         (["--kind", "point", "--radius-range-rel", "0.5", "1.5"], "points have no radius"),
     ],
-)  # fmt: skip
+)
 def test_localize_refuses_settings_before_any_work(simulated, tmp_path, capsys, extra, match):
     cells = tmp_path / "c.csv"
     code = None
     try:
-        code = main(["localize", str(simulated / "raw.tif"), "--grid",
-                     str(simulated / "grid.json"), "--out", str(cells), "--quiet", *extra])
+        code = main(
+            [
+                "localize",
+                str(simulated / "raw.tif"),
+                "--grid",
+                str(simulated / "grid.json"),
+                "--out",
+                str(cells),
+                "--quiet",
+                *extra,
+            ]
+        )
     except SystemExit as exc:  # argparse's own refusal of a value
         code = exc.code
     assert code == 2
@@ -150,8 +192,20 @@ def test_a_negative_frame_is_not_called_all_zero(simulated, tmp_path, capsys):
     raw = tifffile.imread(simulated / "raw.tif").astype(np.float32)
     neg = tmp_path / "neg.tif"
     tifffile.imwrite(neg, -raw)
-    assert main(["localize", str(neg), "--grid", str(simulated / "grid.json"), "--out",
-                 str(tmp_path / "c.csv"), "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "localize",
+                str(neg),
+                "--grid",
+                str(simulated / "grid.json"),
+                "--out",
+                str(tmp_path / "c.csv"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "no positive pixels" in _one_error_line(capsys)
 
 
@@ -174,21 +228,55 @@ def test_a_frame_mostly_below_the_offset_is_refused(simulated, tmp_path, capsys)
     assert not (tmp_path / "c.csv").exists()
 
 
-def test_a_frame_without_cells_gives_an_empty_table_not_a_traceback(simulated, tmp_path,
-                                                                     capsys):
+def test_a_frame_without_cells_gives_an_empty_table_not_a_traceback(simulated, tmp_path, capsys):
     """A uniformly lit frame (the white image: micro-images, no cell) has no candidate at
     the noise-scaled threshold: localize writes the header and no rows; fit-psf says it
     found too few beads, in one line."""
     cells = tmp_path / "c.csv"
-    assert main(["localize", str(simulated / "white.tif"), "--grid", str(simulated / "grid.json"),
-                 "--out", str(cells), "--depths-um", "-20", "20", "1", "--offset-adu", "100",
-                 "--split-aperture", "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "localize",
+                str(simulated / "white.tif"),
+                "--grid",
+                str(simulated / "grid.json"),
+                "--out",
+                str(cells),
+                "--depths-um",
+                "-20",
+                "20",
+                "1",
+                "--offset-adu",
+                "100",
+                "--split-aperture",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     lines = cells.read_text().splitlines()
     assert len(lines) == 1 and "x_sig_um" in lines[0] and "split_z_um" in lines[0], lines
     capsys.readouterr()
-    assert main(["fit-psf", str(simulated / "white.tif"), "--grid", str(simulated / "grid.json"),
-                 "--depths-um", "-20", "20", "1", "--offset-adu", "100", "--out",
-                 str(tmp_path / "f.toml"), "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "fit-psf",
+                str(simulated / "white.tif"),
+                "--grid",
+                str(simulated / "grid.json"),
+                "--depths-um",
+                "-20",
+                "20",
+                "1",
+                "--offset-adu",
+                "100",
+                "--out",
+                str(tmp_path / "f.toml"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "isolated beads" in _one_error_line(capsys)
     assert not (tmp_path / "f.toml").exists() and not (tmp_path / "f.json").exists()
 
@@ -197,8 +285,21 @@ def test_fit_psf_never_overwrites_its_inputs(simulated, tmp_path, capsys):
     grid = tmp_path / "grid.json"
     grid.write_bytes((simulated / "grid.json").read_bytes())
     before = grid.read_bytes()
-    assert main(["fit-psf", str(simulated / "raw.tif"), "--grid", str(grid), "--out",
-                 str(tmp_path / "grid.toml"), "--force", "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "fit-psf",
+                str(simulated / "raw.tif"),
+                "--grid",
+                str(grid),
+                "--out",
+                str(tmp_path / "grid.toml"),
+                "--force",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "overwrite the input" in _one_error_line(capsys)
     assert grid.read_bytes() == before
 
@@ -215,8 +316,19 @@ def test_views_and_localize_check_the_grid_against_the_optics(simulated, tmp_pat
     d["pitch_px"] = [23.0, 23.0]
     g = tmp_path / "grid.json"
     g.write_text(json.dumps(d))
-    assert main(["views", str(simulated / "raw.tif"), "--grid", str(g), "--out",
-                 str(tmp_path / "v.png")]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "views",
+                str(simulated / "raw.tif"),
+                "--grid",
+                str(g),
+                "--out",
+                str(tmp_path / "v.png"),
+            ]
+        )
+        == 2
+    )
     err = _one_error_line(capsys)
     assert "23.000 px" in err and "19.231" in err
     assert _localize(simulated, tmp_path / "c.csv", "--grid", str(g)) == 2
@@ -229,8 +341,26 @@ def test_calibrate_from_sparse_in_focus_data_finds_the_true_lattice(tmp_path, ca
     from lfmloc.decode.grid import LensletGrid
 
     out = tmp_path / "s"
-    assert main(["simulate", "--out", str(out), "--sensor-px", "448", "--n-cells", "6",
-                 "--depth-range-um", "-2", "2", "--seed", "3", "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(out),
+                "--sensor-px",
+                "448",
+                "--n-cells",
+                "6",
+                "--depth-range-um",
+                "-2",
+                "2",
+                "--seed",
+                "3",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     g = tmp_path / "g.json"
     assert main(["calibrate", "--from-data", str(out / "raw.tif"), "--out", str(g)]) == 0
@@ -247,8 +377,7 @@ def test_calibrate_from_sparse_in_focus_data_finds_the_true_lattice(tmp_path, ca
 def test_evaluate_json_is_valid_when_nothing_matches(tmp_path, capsys):
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
     lio.write_table(a, {"x_um": np.array([0.0]), "y_um": np.array([0.0]), "z_um": np.array([0.0])})
-    lio.write_table(b, {"x_um": np.array([99.0]), "y_um": np.array([0.0]),
-                        "z_um": np.array([0.0])})  # fmt: skip
+    lio.write_table(b, {"x_um": np.array([99.0]), "y_um": np.array([0.0]), "z_um": np.array([0.0])})
     assert main(["evaluate", str(a), str(b), "--json"]) == 0
     out = capsys.readouterr().out
     ev = json.loads(out, parse_constant=lambda c: pytest.fail(f"invalid JSON constant {c}"))
@@ -261,9 +390,26 @@ def test_a_bad_frame_in_a_stack_is_recorded_and_skipped(simulated, tmp_path, cap
     stack = tmp_path / "stack.tif"
     tifffile.imwrite(stack, np.stack([raw, np.zeros_like(raw), raw]), photometric="minisblack")
     cells = tmp_path / "cells.csv"
-    assert main(["localize", str(stack), "--grid", str(simulated / "grid.json"), "--out",
-                 str(cells), "--depths-um", "-20", "20", "1", "--offset-adu", "100",
-                 "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "localize",
+                str(stack),
+                "--grid",
+                str(simulated / "grid.json"),
+                "--out",
+                str(cells),
+                "--depths-um",
+                "-20",
+                "20",
+                "1",
+                "--offset-adu",
+                "100",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().err
     assert "frame 1 skipped" in out and "all zero" in out
     t = lio.read_table(cells)
@@ -277,14 +423,53 @@ def test_small_sensor_report_and_small_cells(tmp_path, capsys, session_cache):
     """A sensor narrower than the atoms (10 lenslets against 19) still gets its report,
     and radius 2 um cells are accepted (no small-ball hypothesis below r*)."""
     out = tmp_path / "s"
-    assert main(["simulate", "--out", str(out), "--sensor-px", "192", "--n-cells", "1",
-                 "--depth-range-um", "-5", "5", "--seed", "2", "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(out),
+                "--sensor-px",
+                "192",
+                "--n-cells",
+                "1",
+                "--depth-range-um",
+                "-5",
+                "5",
+                "--seed",
+                "2",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     rep = tmp_path / "rep"
     for radius in ("5", "2"):
-        assert main(["localize", str(out / "raw.tif"), "--grid", str(out / "grid.json"),
-                     "--out", str(tmp_path / f"c{radius}.csv"), "--depths-um", "-20", "20", "1",
-                     "--radius-um", radius, "--offset-adu", "100", "--quiet", "--force",
-                     "--report", str(rep)]) == 0  # fmt: skip
+        assert (
+            main(
+                [
+                    "localize",
+                    str(out / "raw.tif"),
+                    "--grid",
+                    str(out / "grid.json"),
+                    "--out",
+                    str(tmp_path / f"c{radius}.csv"),
+                    "--depths-um",
+                    "-20",
+                    "20",
+                    "1",
+                    "--radius-um",
+                    radius,
+                    "--offset-adu",
+                    "100",
+                    "--quiet",
+                    "--force",
+                    "--report",
+                    str(rep),
+                ]
+            )
+            == 0
+        )
         assert (rep / "epis.png").stat().st_size > 10_000
     side = json.loads((tmp_path / "c2.json").read_text())
     assert side["settings"]["radius_um"] == 2.0 and side["settings"]["small_radius_um"] is None
@@ -298,7 +483,7 @@ def test_small_sensor_report_and_small_cells(tmp_path, capsys, session_cache):
         (MemoryError(), "out of memory"),
         (BrokenPipeError(32, "Broken pipe"), "pipe was closed"),
     ],
-)  # fmt: skip
+)
 def test_system_errors_become_one_line(monkeypatch, capsys, exc, match):
     from lfmloc.cli import optics
 
@@ -313,15 +498,20 @@ def test_system_errors_become_one_line(monkeypatch, capsys, exc, match):
 
 
 # ----------------------------------------------------------------------------- properties
-_fuzz = settings(max_examples=40, deadline=None,
-                 suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
+_fuzz = settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 
 
 @_fuzz
 @given(st.binary(min_size=0, max_size=600))
 def test_no_bytes_make_the_loaders_raise_anything_but_a_one_line_error(tmp_path, data):
-    for name, load in (("f.tif", lio.read_image), ("f.npy", lio.read_image),
-                       ("f.csv", lio.read_table), ("f.json", lio.read_json)):  # fmt: skip
+    for name, load in (
+        ("f.tif", lio.read_image),
+        ("f.npy", lio.read_image),
+        ("f.csv", lio.read_table),
+        ("f.json", lio.read_json),
+    ):
         p = tmp_path / name
         header = b"II*\x00" if name == "f.tif" else b""
         p.write_bytes(header + data)
@@ -335,9 +525,11 @@ _cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_si
 
 
 @_fuzz
-@given(st.lists(st.lists(_cell, min_size=0, max_size=4), min_size=0, max_size=4),
-       st.sampled_from(["x_um,y_um,z_um", "x_um,y_um", "", "x_um,y_um,z_um,frame"]),
-       st.one_of(st.floats(), st.just(10.0)))  # fmt: skip
+@given(
+    st.lists(st.lists(_cell, min_size=0, max_size=4), min_size=0, max_size=4),
+    st.sampled_from(["x_um,y_um,z_um", "x_um,y_um", "", "x_um,y_um,z_um,frame"]),
+    st.one_of(st.floats(), st.just(10.0)),
+)
 def test_no_table_makes_evaluate_crash(tmp_path, capsys, rows, header, gate):
     est, tru = tmp_path / "e.csv", tmp_path / "t.csv"
     est.write_text("\n".join([header] + [",".join(map(str, r)) for r in rows]) + "\n")
@@ -353,12 +545,29 @@ def test_no_table_makes_evaluate_crash(tmp_path, capsys, rows, header, gate):
 
 
 @_fuzz
-@given(st.dictionaries(
-    st.sampled_from(["magnification", "numerical_aperture", "medium_index", "wavelength_um",
-                     "lenslet_pitch_um", "pixel_size_um", "sensor_shape_px", "extra"]),
-    st.one_of(st.floats(allow_nan=True), st.integers(-10, 10**9), st.text(max_size=3),
-              st.lists(st.integers(-5, 10**6), max_size=3)),
-    max_size=4))  # fmt: skip
+@given(
+    st.dictionaries(
+        st.sampled_from(
+            [
+                "magnification",
+                "numerical_aperture",
+                "medium_index",
+                "wavelength_um",
+                "lenslet_pitch_um",
+                "pixel_size_um",
+                "sensor_shape_px",
+                "extra",
+            ]
+        ),
+        st.one_of(
+            st.floats(allow_nan=True),
+            st.integers(-10, 10**9),
+            st.text(max_size=3),
+            st.lists(st.integers(-5, 10**6), max_size=3),
+        ),
+        max_size=4,
+    )
+)
 def test_no_optics_file_makes_optics_crash(tmp_path, capsys, changes):
     from lfmloc.optics import Microscope
 

@@ -17,9 +17,19 @@ def simulated(cli_sim):
 
 def _localize(sim, out, *extra):
     return main(
-        ["localize", str(sim / "raw.tif"), "--out", str(out), "--depths", "-20", "20", "1",
-         "--quiet", *extra]
-    )  # fmt: skip
+        [
+            "localize",
+            str(sim / "raw.tif"),
+            "--out",
+            str(out),
+            "--depths",
+            "-20",
+            "20",
+            "1",
+            "--quiet",
+            *extra,
+        ]
+    )
 
 
 def test_localize_then_evaluate(simulated, tmp_path, capsys):
@@ -41,8 +51,12 @@ def test_localize_then_evaluate(simulated, tmp_path, capsys):
     assert "exists" in capsys.readouterr().err
     assert cells.read_bytes() == before
     # --force replaces the file: positions on the grids (--no-refine) differ from the fit's
-    assert _localize(simulated, cells, "--white", str(simulated / "white.tif"), "--no-refine",
-                     "--force") == 0  # fmt: skip
+    assert (
+        _localize(
+            simulated, cells, "--white", str(simulated / "white.tif"), "--no-refine", "--force"
+        )
+        == 0
+    )
     again = lio.read_table(cells)
     assert cells.read_bytes() != before and "x_sig_um" not in again
     assert len(again["x_um"]) >= 2
@@ -55,8 +69,21 @@ def test_stack_is_localized_frame_by_frame_with_a_report(simulated, tmp_path, ca
     tifffile.imwrite(stack, np.stack([raw, raw, raw]), photometric="minisblack")
     cells = tmp_path / "cells.csv"
     rep = tmp_path / "report"
-    args = ["localize", str(stack), "--grid", str(simulated / "grid.json"), "--out", str(cells),
-            "--depths", "-20", "20", "1", "--quiet", "--report", str(rep)]  # fmt: skip
+    args = [
+        "localize",
+        str(stack),
+        "--grid",
+        str(simulated / "grid.json"),
+        "--out",
+        str(cells),
+        "--depths",
+        "-20",
+        "20",
+        "1",
+        "--quiet",
+        "--report",
+        str(rep),
+    ]
     assert main(args) == 0
     t = lio.read_table(cells)
     assert sorted(set(t["frame"].astype(int))) == [0, 1, 2]
@@ -81,12 +108,32 @@ def test_stack_is_localized_frame_by_frame_with_a_report(simulated, tmp_path, ca
 def test_cli_errors_are_one_line(simulated, tmp_path, capsys):
     cells = tmp_path / "c.csv"
     assert _localize(simulated, cells) == 2  # neither --grid nor --white
-    assert _localize(simulated, cells, "--grid", str(simulated / "grid.json"),
-                     "--depths", "-20", "20", "0") == 2  # fmt: skip
+    assert (
+        _localize(
+            simulated, cells, "--grid", str(simulated / "grid.json"), "--depths", "-20", "20", "0"
+        )
+        == 2
+    )
     noise = tmp_path / "noise.tif"
     tifffile.imwrite(noise, np.random.default_rng(0).poisson(200, (384, 384)).astype(np.uint16))
-    assert main(["localize", str(noise), "--grid", str(simulated / "grid.json"), "--out",
-                 str(cells), "--depths", "-20", "20", "1", "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "localize",
+                str(noise),
+                "--grid",
+                str(simulated / "grid.json"),
+                "--out",
+                str(cells),
+                "--depths",
+                "-20",
+                "20",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert all(line.startswith("lfmloc: error:") for line in err) and len(err) == 3
     assert "no micro-images" in err[-1]
@@ -95,8 +142,20 @@ def test_cli_errors_are_one_line(simulated, tmp_path, capsys):
 def test_dictionary_command(tmp_path, capsys):
     out = tmp_path / "d.npz"
     png = tmp_path / "d.png"
-    args = ["dictionary", "--kind", "ray", "--depths", "-30", "30", "5", "--out", str(out),
-            "--png", str(png), "--quiet"]  # fmt: skip
+    args = [
+        "dictionary",
+        "--kind",
+        "ray",
+        "--depths",
+        "-30",
+        "30",
+        "5",
+        "--out",
+        str(out),
+        "--png",
+        str(png),
+        "--quiet",
+    ]
     assert main(args) == 0
     from lfmloc.localize.dictionary import Dictionary
 
@@ -112,12 +171,41 @@ def test_localize_with_a_saved_dictionary(simulated, tmp_path, capsys):
     a, b = tmp_path / "a.csv", tmp_path / "b.csv"
     grid = ["--grid", str(simulated / "grid.json")]
     assert _localize(simulated, a, *grid) == 0
-    assert main(["localize", str(simulated / "raw.tif"), *grid, "--dictionary", str(d),
-                 "--out", str(b), "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "localize",
+                str(simulated / "raw.tif"),
+                *grid,
+                "--dictionary",
+                str(d),
+                "--out",
+                str(b),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     ta, tb = lio.read_table(a), lio.read_table(b)
     assert np.allclose(np.sort(ta["z_um"]), np.sort(tb["z_um"]), atol=1e-3)
     capsys.readouterr()
-    assert main(["localize", str(simulated / "raw.tif"), *grid, "--dictionary", str(d),
-                 "--depths", "-30", "30", "1", "--out", str(tmp_path / "c.csv"),
-                 "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "localize",
+                str(simulated / "raw.tif"),
+                *grid,
+                "--dictionary",
+                str(d),
+                "--depths",
+                "-30",
+                "30",
+                "1",
+                "--out",
+                str(tmp_path / "c.csv"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert "outside the dictionary" in capsys.readouterr().err

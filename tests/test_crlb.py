@@ -56,9 +56,12 @@ def test_crlb_poisson_scaling_and_symmetry(frame256, session_cache):
     # read noise and background only lose information
     noisy = crlb(o, Scene([0.0], [0.0], [0.0], [5.0], [1e4]), grid=g, camera=Camera(read_noise_e=3))
     bg = crlb(
-        o, Scene([0.0], [0.0], [0.0], [5.0], [1e4]), grid=g, camera=quiet,
+        o,
+        Scene([0.0], [0.0], [0.0], [5.0], [1e4]),
+        grid=g,
+        camera=quiet,
         background_photons_per_px=5.0,
-    )  # fmt: skip
+    )
     assert np.all(noisy.std_xyz_um > lo.std_xyz_um) and np.all(bg.std_xyz_um > lo.std_xyz_um)
 
 

@@ -63,9 +63,12 @@ def test_source_stack_interpolates_balls(scope, points):
 
 def test_ray_atoms_follow_the_wave_optics_parallax(scope, far_points):
     """Geometric ray shifts vs the centroid per angular sample of the point-source atoms."""
-    pts = dc.build_dictionary(scope, np.array([-20.0, 20.0]), kind="point",
-                              stack=forward.source_stack(scope, np.array([-20.0, 20.0]), 0.0,
-                                                    points=far_points))  # fmt: skip
+    pts = dc.build_dictionary(
+        scope,
+        np.array([-20.0, 20.0]),
+        kind="point",
+        stack=forward.source_stack(scope, np.array([-20.0, 20.0]), 0.0, points=far_points),
+    )
     for m, z in enumerate(pts.depths_um):
         a = pts.atoms[m].astype(float)
         w = np.arange(a.shape[1]) - pts.centre

@@ -73,10 +73,12 @@ def test_tolerance_follows_the_spread_over_tiles(nominal, grid):
     """A fill difference inside the tolerance (0.5 %) is left alone, one outside it (4 %) is
     not; the tolerance is at least two tile-to-tile spreads, and a noisier white image (fewer
     photons: a larger spread) has the larger one."""
-    near = effective_optics(white_of(nominal.replace(lenslet_focal_length_um=1256.0), grid),
-                            grid, nominal)
-    far = effective_optics(white_of(nominal.replace(lenslet_focal_length_um=1300.0), grid),
-                           grid, nominal)
+    near = effective_optics(
+        white_of(nominal.replace(lenslet_focal_length_um=1256.0), grid), grid, nominal
+    )
+    far = effective_optics(
+        white_of(nominal.replace(lenslet_focal_length_um=1300.0), grid), grid, nominal
+    )
     assert near.changed is None and far.changed == "lenslet_focal_length_um"
     for e in (near, far):
         assert e.tolerance >= max(2 * e.fill_spread / e.measured_fill, MIN_TOLERANCE) - 1e-12
@@ -138,8 +140,9 @@ def test_bad_input_is_refused_in_one_line(nominal, grid):
 
 
 def _offsets_from_nodes(grid, shape):
-    rr, cc = np.meshgrid(np.arange(shape[0], dtype=float), np.arange(shape[1], dtype=float),
-                         indexing="ij")
+    rr, cc = np.meshgrid(
+        np.arange(shape[0], dtype=float), np.arange(shape[1], dtype=float), indexing="ij"
+    )
     k, l = grid.sensor_to_lenslet(rr, cc)
     nr, nc = grid.lenslet_to_sensor(np.round(k), np.round(l))
     return rr - nr, cc - nc

@@ -124,12 +124,21 @@ def test_efficiency_uses_decodes_lateral_and_axial_rmse_in_nm():
 
 def test_evaluate_prints_the_efficiencies_and_json_has_them(tmp_path, capsys):
     a, b, far = tmp_path / "a.csv", tmp_path / "b.csv", tmp_path / "far.csv"
-    lio.write_table(a, {"x_um": np.array([0.0, 20.0]), "y_um": np.array([0.0, 0.0]),
-                        "z_um": np.array([0.0, 0.0])})  # fmt: skip
-    lio.write_table(b, {"x_um": np.array([0.01, 20.0]), "y_um": np.array([0.0, 0.0]),
-                        "z_um": np.array([0.02, 0.0])})  # fmt: skip
-    lio.write_table(far, {"x_um": np.array([99.0]), "y_um": np.array([0.0]),
-                          "z_um": np.array([0.0])})  # fmt: skip
+    lio.write_table(
+        a,
+        {"x_um": np.array([0.0, 20.0]), "y_um": np.array([0.0, 0.0]), "z_um": np.array([0.0, 0.0])},
+    )
+    lio.write_table(
+        b,
+        {
+            "x_um": np.array([0.01, 20.0]),
+            "y_um": np.array([0.0, 0.0]),
+            "z_um": np.array([0.02, 0.0]),
+        },
+    )
+    lio.write_table(
+        far, {"x_um": np.array([99.0]), "y_um": np.array([0.0]), "z_um": np.array([0.0])}
+    )
     assert main(["evaluate", str(a), str(b)]) == 0
     assert "efficiency lat, ax, mean (%)" in capsys.readouterr().out
 

@@ -30,8 +30,13 @@ def test_to_sensor_inverts_rectification_on_smooth_images(small_case):
 
 
 def test_the_answers_model_explains_an_exact_model_frame(small_case):
-    res = lz.localize(small_case["sim"].raw, small_case["models"], small_case["grid"],
-                      small_case["camera"], keep_intermediate=True)  # fmt: skip
+    res = lz.localize(
+        small_case["sim"].raw,
+        small_case["models"],
+        small_case["grid"],
+        small_case["camera"],
+        keep_intermediate=True,
+    )
     c = res.correlation
     assert c["cells"] > 0.97 and c["cells_and_background"] >= c["cells"] - 1e-3, c
     fm = res.frame_model
@@ -50,8 +55,13 @@ def test_split_aperture_halves_agree_within_their_errors(small_case):
     """On the model the fit shares the halves' disagreement is noise: its normalised rms is
     of order one (three cells, three axes: 9 samples), and half the difference is far
     below a micrometre."""
-    res = lz.localize(small_case["sim"].raw, small_case["models"], small_case["grid"],
-                      small_case["camera"], split=True)  # fmt: skip
+    res = lz.localize(
+        small_case["sim"].raw,
+        small_case["models"],
+        small_case["grid"],
+        small_case["camera"],
+        split=True,
+    )
     e = np.column_stack([res.split_x_um, res.split_y_um, res.split_z_um])
     assert np.all(np.abs(e) < 0.3), e
     z = res.split_normalised
@@ -65,8 +75,9 @@ def test_a_wrong_model_explains_the_frame_less(small_case):
     wrong = small_case["optics"].replace(lenslet_focal_length_um=1375.0)
     models = lz.prepare(wrong, small_case["settings"])
     bad = lz.localize(small_case["sim"].raw, models, small_case["grid"], small_case["camera"])
-    good = lz.localize(small_case["sim"].raw, small_case["models"], small_case["grid"],
-                       small_case["camera"])  # fmt: skip
+    good = lz.localize(
+        small_case["sim"].raw, small_case["models"], small_case["grid"], small_case["camera"]
+    )
     assert bad.correlation["cells"] < good.correlation["cells"] - 0.01
     assert np.median(bad.explained) < np.median(good.explained)
 
@@ -82,8 +93,23 @@ def test_render_reproduces_the_frame_of_its_table(cli_sim, tmp_path, capsys):
     """Rendering the truth table gives the frame's expected photons: it correlates with the
     noisy frame as the noise allows, and holds the cells' photons; points render too."""
     out = tmp_path / "model.tif"
-    assert main(["render", str(cli_sim / "truth.csv"), "--grid", str(cli_sim / "grid.json"),
-                 "--shape", "384", "384", "--out", str(out), "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "render",
+                str(cli_sim / "truth.csv"),
+                "--grid",
+                str(cli_sim / "grid.json"),
+                "--shape",
+                "384",
+                "384",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     model = tifffile.imread(out)
     raw = tifffile.imread(cli_sim / "raw.tif").astype(float) - 100.0
     assert np.corrcoef(model.ravel(), raw.ravel())[0, 1] > 0.95  # 0.967: the noise
@@ -94,13 +120,43 @@ def test_render_reproduces_the_frame_of_its_table(cli_sim, tmp_path, capsys):
     t = (cli_sim / "truth.csv").read_text().splitlines()
     (tmp_path / "pts.csv").write_text("\n".join([t[0].replace("radius_um", "r")] + t[1:]) + "\n")
     pts = tmp_path / "pts.tif"
-    assert main(["render", str(tmp_path / "pts.csv"), "--grid", str(cli_sim / "grid.json"),
-                 "--shape", "384", "384", "--radius-um", "0", "--out", str(pts),
-                 "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "render",
+                str(tmp_path / "pts.csv"),
+                "--grid",
+                str(cli_sim / "grid.json"),
+                "--shape",
+                "384",
+                "384",
+                "--radius-um",
+                "0",
+                "--out",
+                str(pts),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     p = tifffile.imread(pts)
     assert p.max() > 1.5 * model.max()
     assert p.sum() == pytest.approx(model.sum(), rel=0.02)
     capsys.readouterr()
-    assert main(["render", str(tmp_path / "pts.csv"), "--grid", str(cli_sim / "grid.json"),
-                 "--shape", "200", "200", "--out", str(tmp_path / "x.tif")]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "render",
+                str(tmp_path / "pts.csv"),
+                "--grid",
+                str(cli_sim / "grid.json"),
+                "--shape",
+                "200",
+                "200",
+                "--out",
+                str(tmp_path / "x.tif"),
+            ]
+        )
+        == 2
+    )
     assert "lenslets" in capsys.readouterr().err

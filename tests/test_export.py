@@ -16,12 +16,32 @@ from lfmloc.cli import main
 
 h5py = pytest.importorskip("h5py")
 
-TS_HEADER = ["id", "frame", "x [nm]", "y [nm]", "z [nm]", "intensity [photon]",
-             "uncertainty_xy [nm]", "uncertainty_z [nm]"]  # fmt: skip
+TS_HEADER = [
+    "id",
+    "frame",
+    "x [nm]",
+    "y [nm]",
+    "z [nm]",
+    "intensity [photon]",
+    "uncertainty_xy [nm]",
+    "uncertainty_z [nm]",
+]
 #: The keywords of DECODE's ``EmitterSet(...)``, which its ``load`` fills from ``data/*`` and
 #: ``meta`` attributes: anything else there would break DECODE's loader.
-DECODE_DATA = {"xyz", "phot", "frame_ix", "id", "prob", "bg", "xyz_cr", "phot_cr", "bg_cr",
-               "xyz_sig", "phot_sig", "bg_sig"}  # fmt: skip
+DECODE_DATA = {
+    "xyz",
+    "phot",
+    "frame_ix",
+    "id",
+    "prob",
+    "bg",
+    "xyz_cr",
+    "phot_cr",
+    "bg_cr",
+    "xyz_sig",
+    "phot_sig",
+    "bg_sig",
+}
 DECODE_META = {"xy_unit", "px_size"}
 
 
@@ -32,18 +52,24 @@ def _cells(n=7, frames=True, sigmas=True, seed=3):
     if frames:
         cols["frame"] = np.sort(rng.integers(0, 4, n))
     cols.update(
-        x_um=rng.uniform(-180, 180, n), y_um=rng.uniform(-180, 180, n),
-        z_um=rng.uniform(-60, 60, n), brightness=rng.uniform(2e4, 1e5, n),
+        x_um=rng.uniform(-180, 180, n),
+        y_um=rng.uniform(-180, 180, n),
+        z_um=rng.uniform(-60, 60, n),
+        brightness=rng.uniform(2e4, 1e5, n),
         score=rng.uniform(5, 200, n),
-    )  # fmt: skip
+    )
     if sigmas:
         cols.update(
-            x_sig_um=rng.uniform(0.01, 0.5, n), y_sig_um=rng.uniform(0.01, 0.5, n),
-            z_sig_um=rng.uniform(0.05, 2, n), brightness_sig=rng.uniform(100, 900, n),
-            explained=rng.uniform(0, 1, n), model_radius_um=np.full(n, 5.0),
-            split_x_um=rng.normal(0, 0.1, n), split_y_um=rng.normal(0, 0.1, n),
+            x_sig_um=rng.uniform(0.01, 0.5, n),
+            y_sig_um=rng.uniform(0.01, 0.5, n),
+            z_sig_um=rng.uniform(0.05, 2, n),
+            brightness_sig=rng.uniform(100, 900, n),
+            explained=rng.uniform(0, 1, n),
+            model_radius_um=np.full(n, 5.0),
+            split_x_um=rng.normal(0, 0.1, n),
+            split_y_um=rng.normal(0, 0.1, n),
             split_z_um=rng.normal(0, 0.5, n),
-        )  # fmt: skip
+        )
     cols["x_um"][0] = 12.3456  # 12.3456 * 1000 == 12345.599999999999 in floats
     return cols
 
@@ -60,8 +86,9 @@ def _export(src, to, out, *extra):
 
 def _one_error_line(capsys) -> str:
     """The one error line on standard error (warnings said before it are separate lines)."""
-    err = [ln for ln in capsys.readouterr().err.strip().splitlines()
-           if not ln.startswith("warning: ")]  # fmt: skip
+    err = [
+        ln for ln in capsys.readouterr().err.strip().splitlines() if not ln.startswith("warning: ")
+    ]
     assert len(err) == 1 and err[0].startswith("lfmloc: error:"), err
     return err[0]
 
@@ -176,9 +203,16 @@ def test_missing_sigmas_are_nan_with_a_warning(tmp_path, capsys):
 
 def test_a_truth_table_exports_too(tmp_path, capsys):
     src = tmp_path / "truth.csv"  # lfmloc simulate's columns
-    lio.write_table(src, {"x_um": np.array([1.0, -2.5]), "y_um": np.array([0.5, 3.0]),
-                          "z_um": np.array([-10.0, 12.0]), "radius_um": np.array([5.0, 5.0]),
-                          "brightness": np.array([3e4, 5e4])})  # fmt: skip
+    lio.write_table(
+        src,
+        {
+            "x_um": np.array([1.0, -2.5]),
+            "y_um": np.array([0.5, 3.0]),
+            "z_um": np.array([-10.0, 12.0]),
+            "radius_um": np.array([5.0, 5.0]),
+            "brightness": np.array([3e4, 5e4]),
+        },
+    )
     assert _export(src, "decode", tmp_path / "t.h5") == 0
     with h5py.File(tmp_path / "t.h5", "r") as f:
         np.testing.assert_array_equal(f["data/xyz"][:, 2], [-10000.0, 12000.0])
@@ -240,16 +274,27 @@ def test_decode_without_h5py_names_the_extra(tmp_path, capsys, monkeypatch):
     assert _export(src, "thunderstorm", tmp_path / "ts.csv") == 0  # needs nothing extra
 
 
-_cell = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-3, 3),
-                  st.text(max_size=3))  # fmt: skip
+_cell = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-3, 3), st.text(max_size=3)
+)
 
 
-@settings(max_examples=40, deadline=None,
-          suppress_health_check=[HealthCheck.function_scoped_fixture])  # fmt: skip
-@given(st.lists(st.lists(_cell, min_size=0, max_size=5), max_size=4),
-       st.sampled_from(["x_um,y_um,z_um,brightness", "frame,x_um,y_um,z_um,brightness",
-                        "x_um,y_um,z_um,brightness,x_sig_um", "x_um,y_um", ""]),
-       st.sampled_from([("thunderstorm", "o.csv"), ("decode", "o.h5")]))  # fmt: skip
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    st.lists(st.lists(_cell, min_size=0, max_size=5), max_size=4),
+    st.sampled_from(
+        [
+            "x_um,y_um,z_um,brightness",
+            "frame,x_um,y_um,z_um,brightness",
+            "x_um,y_um,z_um,brightness,x_sig_um",
+            "x_um,y_um",
+            "",
+        ]
+    ),
+    st.sampled_from([("thunderstorm", "o.csv"), ("decode", "o.h5")]),
+)
 def test_no_table_makes_export_crash(tmp_path, capsys, rows, header, fmt):
     src, out = tmp_path / "cells.csv", tmp_path / fmt[1]
     src.write_text("\n".join([header] + [",".join(map(str, r)) for r in rows]) + "\n")

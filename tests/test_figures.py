@@ -105,8 +105,15 @@ def test_atoms_figure_ticks_its_sample_axis_at_whole_numbers(captured):
     from lfmloc.optics import Microscope
 
     atoms = np.random.default_rng(1).random((5, 7, 9)).astype(np.float32)
-    d = SimpleNamespace(n_atoms=5, centre=4, optics=Microscope.preset(), atoms=atoms,
-                        depths_um=np.linspace(-10, 10, 5), kind="point", radius_um=0.0)
+    d = SimpleNamespace(
+        n_atoms=5,
+        centre=4,
+        optics=Microscope.preset(),
+        atoms=atoms,
+        depths_um=np.linspace(-10, 10, 5),
+        kind="point",
+        radius_um=0.0,
+    )
     figures.atoms_figure(d, "unused.png")
     ax = captured[0].axes[0]
     ticks = [t for t in ax.get_yticks() if ax.get_ylim()[1] <= t <= ax.get_ylim()[0]]
@@ -126,8 +133,16 @@ def test_views_draws_the_chosen_frame_of_a_stack_and_says_which(
     stack = np.stack([np.zeros(SHAPE), raw, 2 * raw]).astype(np.float32)
     tifffile.imwrite(tmp_path / "stack.tif", stack, imagej=True, metadata={"axes": "TYX"})
     lio.write_json(tmp_path / "grid.json", grid.to_dict())
-    argv = ["views", str(tmp_path / "stack.tif"), "--grid", str(tmp_path / "grid.json"),
-            "--out", str(tmp_path / "v.png"), "--preset", "song2020"]
+    argv = [
+        "views",
+        str(tmp_path / "stack.tif"),
+        "--grid",
+        str(tmp_path / "grid.json"),
+        "--out",
+        str(tmp_path / "v.png"),
+        "--preset",
+        "song2020",
+    ]
     assert main([*argv, "--frame", "2"]) == 0
     assert "frame 2 of 3" in capsys.readouterr().out
     assert "frame 2 of 3" in captured[-1]._suptitle.get_text()
@@ -145,8 +160,13 @@ def test_report_figures_name_beads_for_point_sources_and_use_the_depth_map(
 
     from lfmloc import localize as lz
 
-    res = lz.localize(small_case["sim"].raw, small_case["models"], small_case["grid"],
-                      small_case["camera"], keep_intermediate=True)
+    res = lz.localize(
+        small_case["sim"].raw,
+        small_case["models"],
+        small_case["grid"],
+        small_case["camera"],
+        keep_intermediate=True,
+    )
     figures.report_figures(res, tmp_path)
     titles = " ".join(a.get_title() for f in captured for a in f.axes)
     assert "cells" in titles and "beads" not in titles

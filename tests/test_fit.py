@@ -20,8 +20,9 @@ def planted(small_case):
     fitter = CellFitter(lf0, models.stack, 2.56, 5.0)
     p = lf0.optics.lenslet_pitch_specimen_um
     k, l = 9, 11  # a lenslet of the light field well inside it
-    theta = np.array([(l + lf0.first_lenslet[1]) * p + 0.37, (k + lf0.first_lenslet[0]) * p - 0.22,
-                      3.41])  # fmt: skip
+    theta = np.array(
+        [(l + lf0.first_lenslet[1]) * p + 0.37, (k + lf0.first_lenslet[0]) * p - 0.22, 3.41]
+    )
     prob = fitter.problem(*theta)
     k0, k1, l0, l1 = prob.box
     q = lf0.n_angular
@@ -31,8 +32,9 @@ def planted(small_case):
     data[k0 * q : k1 * q, l0 * q : l1 * q] = beta * src
     kk, ll = lf0.mask.shape
     data += 3.0 * np.tile(fitter.profile, (kk, ll))  # a flat background everywhere
-    lf = LightField.from_rectified_image(data, q, lf0.optics, lf0.grid, lf0.first_lenslet,
-                                         np.ones_like(lf0.mask))  # fmt: skip
+    lf = LightField.from_rectified_image(
+        data, q, lf0.optics, lf0.grid, lf0.first_lenslet, np.ones_like(lf0.mask)
+    )
     fitter_profile = fitter.profile
     fitter = CellFitter(lf, models.stack, 2.56, 5.0)
     fitter.profile = fitter_profile  # the background's micro-image, as planted
@@ -90,8 +92,9 @@ def test_standard_errors_shrink_as_one_over_root_photons(planted):
     quiet = CellFitter(lf, fitter.stack, 0.0, 5.0)
     quiet.profile = fitter.profile
     a = quiet.problem(*theta).result(theta)
-    bright = LightField.from_rectified_image(4 * lf.rectified_image(), lf.n_angular, lf.optics,
-                                             lf.grid, lf.first_lenslet, lf.mask)  # fmt: skip
+    bright = LightField.from_rectified_image(
+        4 * lf.rectified_image(), lf.n_angular, lf.optics, lf.grid, lf.first_lenslet, lf.mask
+    )
     other = CellFitter(bright, fitter.stack, 0.0, 5.0)
     other.profile = fitter.profile
     b = other.problem(*theta).result(theta)
@@ -113,8 +116,9 @@ def test_standard_errors_cover_the_errors_on_the_exact_model(planted):
     ratios = []
     for _ in range(30):
         counts = rng.poisson(clean) + rng.normal(0.0, 1.6, clean.shape)
-        noisy = LightField.from_rectified_image(counts, lf.n_angular, lf.optics, lf.grid,
-                                                lf.first_lenslet, lf.mask)  # fmt: skip
+        noisy = LightField.from_rectified_image(
+            counts, lf.n_angular, lf.optics, lf.grid, lf.first_lenslet, lf.mask
+        )
         f = CellFitter(noisy, fitter.stack, 2.56, 5.0)
         f.profile = fitter.profile
         fit = f.fit(*theta)

@@ -33,9 +33,28 @@ def bead_frame(tmp_path_factory, session_cache):
 def test_fit_psf_recovers_the_lenslet_focal_length_and_spherical_aberration(bead_frame, capsys):
     d = bead_frame
     out = d / "fitted.toml"
-    assert main(["fit-psf", str(d / "raw.tif"), "--grid", str(d / "grid.json"),
-                 "--depths-um", "-20", "20", "1", "--min-snr", "30", "--max-evaluations", "25",
-                 "--out", str(out), "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "fit-psf",
+                str(d / "raw.tif"),
+                "--grid",
+                str(d / "grid.json"),
+                "--depths-um",
+                "-20",
+                "20",
+                "1",
+                "--min-snr",
+                "30",
+                "--max-evaluations",
+                "25",
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     fitted = Microscope.from_toml(out)
     report = json.loads(out.with_suffix(".json").read_text())
     assert fitted.lenslet_focal_length_um == pytest.approx(1150.0, rel=0.02), report
@@ -46,19 +65,48 @@ def test_fit_psf_recovers_the_lenslet_focal_length_and_spherical_aberration(bead
     assert expl["fitted"] > expl["nominal"]
     # the TOML is refused a second time without --force, and is left as it was
     before = out.read_bytes()
-    assert main(["fit-psf", str(d / "raw.tif"), "--grid", str(d / "grid.json"),
-                 "--out", str(out), "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "fit-psf",
+                str(d / "raw.tif"),
+                "--grid",
+                str(d / "grid.json"),
+                "--out",
+                str(out),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     assert out.read_bytes() == before
 
 
-@pytest.mark.parametrize(("params", "message"), [
-    ("lenslet_focal_length_um,numerical_aperture", "fit one of the two"),
-    ("focal", "choose from"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("params", "message"),
+    [
+        ("lenslet_focal_length_um,numerical_aperture", "fit one of the two"),
+        ("focal", "choose from"),
+    ],
+)
 def test_fit_psf_refuses_parameters_it_cannot_fit(bead_frame, params, message, capsys):
     d = bead_frame
-    assert main(["fit-psf", str(d / "raw.tif"), "--grid", str(d / "grid.json"),
-                 "--parameters", params, "--out", str(d / "x.toml"), "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "fit-psf",
+                str(d / "raw.tif"),
+                "--grid",
+                str(d / "grid.json"),
+                "--parameters",
+                params,
+                "--out",
+                str(d / "x.toml"),
+                "--quiet",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1
     assert not (d / "x.toml").exists()

@@ -161,7 +161,8 @@ def test_cli_demo_small(tmp_path, capsys):
     assert err < 0.25  # a small sensor; accuracy itself is tested in test_calibrate
     assert (out / "views.png").exists() and (out / "raw.tif").exists()
     # the whole job: both cells found, positions against the truth
-    assert re.search(r"^recall +1\.000$", text, re.M) and re.search(r"^precision +1\.000$", text,
-                                                                    re.M)  # fmt: skip
+    assert re.search(r"^recall +1\.000$", text, re.M) and re.search(
+        r"^precision +1\.000$", text, re.M
+    )
     rmse = float(text.split("RMSE 3D (um)")[1].split()[0])
     assert rmse < 1.0

@@ -18,9 +18,13 @@ def _truth(scene):
 
 def _run(case, raw=None, settings=None, **kw):
     return lz.localize(
-        case["sim"].raw if raw is None else raw, case["models"], case["grid"], case["camera"],
-        settings=settings, **kw,
-    )  # fmt: skip
+        case["sim"].raw if raw is None else raw,
+        case["models"],
+        case["grid"],
+        case["camera"],
+        settings=settings,
+        **kw,
+    )
 
 
 def test_recovers_every_cell_to_well_below_a_micrometre(small_case):
@@ -93,9 +97,13 @@ def test_scattering_background_does_not_make_cells(small_case):
     from lfmloc.forward.simulate import Scattering, simulate
 
     sim = simulate(
-        small_case["optics"], small_case["scene"], 11, grid=small_case["grid"],
-        camera=Camera(), scattering=Scattering(),
-    )  # fmt: skip
+        small_case["optics"],
+        small_case["scene"],
+        11,
+        grid=small_case["grid"],
+        camera=Camera(),
+        scattering=Scattering(),
+    )
     res = _run(small_case, raw=sim.raw)
     ev = evaluate(res.positions, _truth(small_case["scene"]))
     assert ev.recall == 1.0 and ev.precision == 1.0, ev.table()
@@ -132,9 +140,12 @@ def test_empty_field_is_refused_as_showing_no_micro_images(small_case):
     from lfmloc.forward.simulate import Scene, simulate
 
     sim = simulate(
-        small_case["optics"], Scene([], [], [], [], []), 3, grid=small_case["grid"],
+        small_case["optics"],
+        Scene([], [], [], [], []),
+        3,
+        grid=small_case["grid"],
         camera=Camera(),
-    )  # fmt: skip
+    )
     with pytest.raises(InputError, match="micro-images|pupil|no light"):
         _run(small_case, raw=sim.raw)
 
@@ -151,10 +162,12 @@ def test_empty_field_is_refused_as_showing_no_micro_images(small_case):
         (lambda r: np.stack([r, r]), "2-D"),
         (lambda r: r.astype(float) - 130.0, "below the camera offset"),  # all of them
         (lambda r: -np.abs(r.astype(float)) - 1, "no positive pixels"),
-        (lambda r: np.random.default_rng(0).poisson(300, r.shape).astype(np.uint16),
-         "no micro-images"),
+        (
+            lambda r: np.random.default_rng(0).poisson(300, r.shape).astype(np.uint16),
+            "no micro-images",
+        ),
     ],
-)  # fmt: skip
+)
 def test_bad_frames_are_refused_in_one_line(small_case, make, match):
     raw = np.asarray(small_case["sim"].raw)
     bad = make(raw.astype(float) if "nan" in match.lower() else raw)
@@ -239,9 +252,21 @@ def test_detect_suppresses_weaker_peaks_of_the_same_cell():
 def _fit(**kw):
     from lfmloc.localize.fit import CellFit
 
-    base = dict(x_lenslet_um=0.0, y_lenslet_um=0.0, z_um=0.0, brightness=1e4,
-                brightness_sig=100.0, x_sig_um=0.1, y_sig_um=0.1, z_sig_um=0.2, snr=100.0,
-                explained=0.95, radius_um=5.0, box=(0, 1, 0, 1), model=np.zeros((1, 1)))
+    base = dict(
+        x_lenslet_um=0.0,
+        y_lenslet_um=0.0,
+        z_um=0.0,
+        brightness=1e4,
+        brightness_sig=100.0,
+        x_sig_um=0.1,
+        y_sig_um=0.1,
+        z_sig_um=0.2,
+        snr=100.0,
+        explained=0.95,
+        radius_um=5.0,
+        box=(0, 1, 0, 1),
+        model=np.zeros((1, 1)),
+    )
     base.update(kw)
     return CellFit(**base)
 
@@ -265,8 +290,12 @@ def test_acceptance_keeps_significant_explained_distinct_fits():
 def test_models_are_checked_against_the_settings_they_serve(small_case):
     """Models prepared for one ball radius or depth range refuse other settings in one line;
     per-frame settings (purification, threshold) may change freely."""
-    for change in (dict(radius_um=4.0), dict(kind="point"), dict(small_radius_um=None),
-                   dict(depth_min_um=-10.0)):  # fmt: skip
+    for change in (
+        dict(radius_um=4.0),
+        dict(kind="point"),
+        dict(small_radius_um=None),
+        dict(depth_min_um=-10.0),
+    ):
         st = dataclasses.replace(small_case["settings"], **change)
         with pytest.raises(InputError, match="prepared for other settings") as exc:
             _run(small_case, settings=st)
@@ -338,8 +367,9 @@ def test_the_command_lines_defaults_are_the_settings_defaults():
     assert localize_cli.settings_from(flags) == lz.Settings()
     flags = parser.parse_args(["localize", "RAW.tif", "--out", "c.csv", "--kind", "point"])
     assert localize_cli.settings_from(flags) == lz.Settings(kind="point", radius_um=0.0)
-    flags = parser.parse_args(["localize", "RAW.tif", "--out", "c.csv", "--radius-um", "1.5",
-                               "--fixed-radius"])  # fmt: skip
+    flags = parser.parse_args(
+        ["localize", "RAW.tif", "--out", "c.csv", "--radius-um", "1.5", "--fixed-radius"]
+    )
     assert localize_cli.settings_from(flags) == lz.Settings(radius_um=1.5, radius_range_rel=None)
 
 
@@ -357,8 +387,9 @@ def test_a_stacks_rows_are_each_frame_localized_alone(small_case):
     raw = case["sim"].raw
     bad = np.zeros_like(raw)
     stack = np.stack([raw, bad, np.roll(raw, 0, axis=0)])
-    results = list(lz.localize_stack(stack, case["models"], case["grid"], case["camera"],
-                                     keep_first=True))  # fmt: skip
+    results = list(
+        lz.localize_stack(stack, case["models"], case["grid"], case["camera"], keep_first=True)
+    )
     assert [r.index for r in results] == [0, 1, 2]
     assert results[1].localization is None and "all zero" in results[1].error
     alone = _run(case)
@@ -370,5 +401,8 @@ def test_a_stacks_rows_are_each_frame_localized_alone(small_case):
     assert results[0].localization.lightfield is not None  # the first frame's kept
     assert results[2].localization.lightfield is None
     with pytest.raises(InputError, match="all zero"):
-        list(lz.localize_stack(stack, case["models"], case["grid"], case["camera"],
-                               skip_failed=False))  # fmt: skip
+        list(
+            lz.localize_stack(
+                stack, case["models"], case["grid"], case["camera"], skip_failed=False
+            )
+        )

@@ -50,7 +50,7 @@ def test_no_import_cycles_and_parallel_is_a_leaf():
     def visit(n):
         on_path.append(n)
         for d in graph[n]:
-            assert d not in on_path, f"import cycle: {' -> '.join(on_path[on_path.index(d):])}"
+            assert d not in on_path, f"import cycle: {' -> '.join(on_path[on_path.index(d) :])}"
             if d not in done:
                 visit(d)
         on_path.pop()
@@ -76,17 +76,26 @@ def test_moved_patterns_equal_clipped_additions(stack):
     q, r = stack.samples_per_lenslet, int(stack.radius_lenslets.max())
     big = r + 2
     rng = np.random.default_rng(3)
-    entries = [((int(a), int(b), int(k), int(l)), float(v)) for a, b, k, l, v in zip(
-        rng.integers(0, 3, 12), rng.integers(0, 3, 12), rng.integers(-2, 3, 12),
-        rng.integers(-2, 3, 12), rng.uniform(0.1, 2.0, 12), strict=True)]  # fmt: skip
+    entries = [
+        ((int(a), int(b), int(k), int(l)), float(v))
+        for a, b, k, l, v in zip(
+            rng.integers(0, 3, 12),
+            rng.integers(0, 3, 12),
+            rng.integers(-2, 3, 12),
+            rng.integers(-2, 3, 12),
+            rng.uniform(0.1, 2.0, 12),
+            strict=True,
+        )
+    ]
     for m in range(2):
         fused = Canvas((2 * big + 1, 2 * big + 1), q, (-big, -big))
         fused.add_moved(stack, m, entries, 2)
         plain = Canvas((2 * big + 1, 2 * big + 1), q, (-big, -big))
         plain.add(stack, [forward.BallWeight(m, a, b, k, l, v) for (a, b, k, l), v in entries])
         assert np.abs(plain.image).max() > 0
-        np.testing.assert_allclose(fused.image, plain.image, rtol=1e-5,
-                                   atol=1e-6 * plain.image.max())  # fmt: skip
+        np.testing.assert_allclose(
+            fused.image, plain.image, rtol=1e-5, atol=1e-6 * plain.image.max()
+        )
         # the guard rows take what wraps: nothing leaks past the image
         assert fused._buf[: fused.cols].max() == 0 and fused._buf[-fused.cols :].max() == 0
         with pytest.raises(ValueError, match="outside"):

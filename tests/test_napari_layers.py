@@ -20,11 +20,15 @@ from lfmloc.napari._layers import MIN_POINT_SIZE_UM, UNCERTAINTY_SIGMAS
 def _cells_table(n=4, frames=False):
     rng = np.random.default_rng(3)
     t = {
-        "x_um": rng.uniform(-30, 30, n), "y_um": rng.uniform(-30, 30, n),
-        "z_um": np.linspace(-10, 10, n), "brightness": rng.uniform(1e4, 5e4, n),
-        "score": rng.uniform(50, 200, n), "x_sig_um": [0.02, 0.5, 1.0, 0.01][:n],
-        "y_sig_um": [0.02, 0.5, 1.0, 0.01][:n], "z_sig_um": np.full(n, 0.05),
-    }  # fmt: skip
+        "x_um": rng.uniform(-30, 30, n),
+        "y_um": rng.uniform(-30, 30, n),
+        "z_um": np.linspace(-10, 10, n),
+        "brightness": rng.uniform(1e4, 5e4, n),
+        "score": rng.uniform(50, 200, n),
+        "x_sig_um": [0.02, 0.5, 1.0, 0.01][:n],
+        "y_sig_um": [0.02, 0.5, 1.0, 0.01][:n],
+        "z_sig_um": np.full(n, 0.05),
+    }
     if frames:
         t = {"frame": np.arange(n) % 2, **t}
     return {k: np.asarray(v, dtype=float) for k, v in t.items()}
@@ -105,14 +109,20 @@ def test_reader_opens_a_stack_as_frames_and_skips_a_grid_of_another_sensor(tmp_p
 def test_reader_opens_cells_and_truth_tables_as_points_in_um(tmp_path):
     t = _cells_table(frames=True)
     lio.write_table(tmp_path / "cells.csv", t)
-    truth = {"x_um": [1.0, 2.0], "y_um": [3.0, 4.0], "z_um": [-5.0, 6.0],
-             "radius_um": [5.0, 4.0], "brightness": [1e4, 2e4]}  # fmt: skip
+    truth = {
+        "x_um": [1.0, 2.0],
+        "y_um": [3.0, 4.0],
+        "z_um": [-5.0, 6.0],
+        "radius_um": [5.0, 4.0],
+        "brightness": [1e4, 2e4],
+    }
     lio.write_table(tmp_path / "truth.csv", {k: np.asarray(v) for k, v in truth.items()})
     cells_csv = str(tmp_path / "cells.csv")
     [(data, kw, kind)] = _reader.get_reader(cells_csv)(cells_csv)
     assert kind == "points" and kw["name"] == "cells (um)" and data.shape == (4, 4)
-    np.testing.assert_allclose(data[:, 1:], np.column_stack([t["z_um"], t["y_um"], t["x_um"]]),
-                               rtol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        data[:, 1:], np.column_stack([t["z_um"], t["y_um"], t["x_um"]]), rtol=1e-5
+    )
     [(tdata, tkw, _)] = _reader.read_table(str(tmp_path / "truth.csv"))
     assert tkw["name"] == "truth (um)" and tkw["symbol"] == "ring"
     np.testing.assert_allclose(tdata, [[-5.0, 3.0, 1.0], [6.0, 4.0, 2.0]])
@@ -125,8 +135,7 @@ def test_reader_declines_what_it_does_not_read(tmp_path):
     (tmp_path / "broken.tif").write_bytes(b"not a tiff at all")
     tifffile.imwrite(tmp_path / "colour.tif", np.zeros((32, 32, 3), np.uint8), photometric="rgb")
     (tmp_path / "grid.json").write_text("{}")
-    for name in ("notes.txt", "other.csv", "broken.tif", "colour.tif", "grid.json",
-                 "missing.tif"):  # fmt: skip
+    for name in ("notes.txt", "other.csv", "broken.tif", "colour.tif", "grid.json", "missing.tif"):
         assert _reader.get_reader(str(tmp_path / name)) is None, name
     assert _reader.get_reader([str(tmp_path / "notes.txt")]) is None
     assert _reader.get_reader(str(tmp_path)) is None  # a directory
@@ -140,13 +149,25 @@ def test_reader_opens_an_ome_zarr_recording_lazily(tmp_path):
     assert kind == "image" and kw["name"] == "tyx-v04 (px)"
     assert kw["axis_labels"] == ("frame", "y", "x") and data.shape == (6, 12, 16)
     assert not isinstance(data, np.ndarray)  # lazy: napari decodes the frames it shows
-    assert np.array_equal(np.asarray(data[4]), 4000 + 16 * np.arange(12)[:, None]
-                          + np.arange(16) + 1)  # fmt: skip
+    assert np.array_equal(
+        np.asarray(data[4]), 4000 + 16 * np.arange(12)[:, None] + np.arange(16) + 1
+    )
     group = zarr.open_group(str(tmp_path / "c2.zarr"), mode="w")  # two channels: declined
     group.create_array("0", shape=(2, 2, 8, 8), dtype=np.uint16)
-    group.attrs["ome"] = {"version": "0.5", "multiscales": [{"datasets": [{"path": "0"}], "axes": [
-        {"name": "t", "type": "time"}, {"name": "c", "type": "channel"}, {"name": "y"},
-        {"name": "x"}]}]}  # fmt: skip
+    group.attrs["ome"] = {
+        "version": "0.5",
+        "multiscales": [
+            {
+                "datasets": [{"path": "0"}],
+                "axes": [
+                    {"name": "t", "type": "time"},
+                    {"name": "c", "type": "channel"},
+                    {"name": "y"},
+                    {"name": "x"},
+                ],
+            }
+        ],
+    }
     assert _reader.get_reader(str(tmp_path / "c2.zarr")) is None
 
 
@@ -173,7 +194,7 @@ def _write_recording(tmp_path, stem="cells"):
     traces_name = "traces.csv" if stem == "cells" else f"{stem}_traces.csv"
     lio.write_table(tmp_path / f"{stem}.csv", cells)
     lio.write_table(tmp_path / traces_name, traces)
-    return tmp_path / f"{stem}.csv", tmp_path / traces_name, traces  # fmt: skip
+    return tmp_path / f"{stem}.csv", tmp_path / traces_name, traces
 
 
 def test_cells_with_ids_carry_the_traces_beside_them(tmp_path):
@@ -210,8 +231,7 @@ def test_sample_is_a_simulated_frame_with_its_truth(session_cache):
     assert raw.shape == white.shape == _sample.SAMPLE_SHAPE_PX and raw.dtype == np.uint16
     assert raw.max() > 200 and not layers[1][1]["visible"]
     scene = _sample.sample_scene()
-    np.testing.assert_allclose(layers[3][0], np.column_stack([scene.z_um, scene.y_um,
-                                                              scene.x_um]))  # fmt: skip
+    np.testing.assert_allclose(layers[3][0], np.column_stack([scene.z_um, scene.y_um, scene.x_um]))
     # the same seed, the same frame
     np.testing.assert_array_equal(_sample.simulate_sample()["raw"], raw)
 
@@ -222,9 +242,7 @@ def test_manifest_is_valid_and_its_commands_import():
     pm = npe2.PluginManifest.from_distribution("lfmloc")
     assert pm.name == "lfmloc"
     pm.validate_imports()
-    assert {w.display_name for w in pm.contributions.widgets} == {
-        "Calibrate", "Localize", "Traces"
-    }  # fmt: skip
+    assert {w.display_name for w in pm.contributions.widgets} == {"Calibrate", "Localize", "Traces"}
     assert [s.key for s in pm.contributions.sample_data] == ["three_cells"]
 
 

@@ -53,8 +53,11 @@ _GL_PROBE = (
 def _start_xvfb() -> str | None:
     """Start Xvfb, return its display once OpenGL works there (None if it does not)."""
     read, write = os.pipe()
-    subprocess.Popen(["sh", "-c", _XVFB, "sh", str(write), str(os.getpid())],
-                     pass_fds=(write,), start_new_session=True)  # fmt: skip
+    subprocess.Popen(
+        ["sh", "-c", _XVFB, "sh", str(write), str(os.getpid())],
+        pass_fds=(write,),
+        start_new_session=True,
+    )
     os.close(write)
     number = b""
     deadline = time.monotonic() + 20
@@ -68,8 +71,13 @@ def _start_xvfb() -> str | None:
         return None
     display = f":{number.strip().decode()}"
     env = {**os.environ, "DISPLAY": display, "QT_QPA_PLATFORM": "offscreen"}
-    probe = subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, timeout=60,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    probe = subprocess.run(
+        [sys.executable, "-c", _GL_PROBE],
+        env=env,
+        timeout=60,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     return display if probe.returncode == 0 else None
 
 
@@ -126,8 +134,9 @@ def _sample_layers():
 
 
 def _wait(qtbot, widget):
-    qtbot.waitUntil(lambda: widget.run_button.enabled and widget.worker is not None,
-                    timeout=WORKER_TIMEOUT_MS)  # fmt: skip
+    qtbot.waitUntil(
+        lambda: widget.run_button.enabled and widget.worker is not None, timeout=WORKER_TIMEOUT_MS
+    )
 
 
 # ----------------------------------------------------------------------------- opening files
@@ -137,8 +146,13 @@ def test_opening_a_raw_frame_and_cells_shows_px_and_um_layers(window, sample, tm
     tifffile.imwrite(tmp_path / "raw.tif", sample["raw"])
     lio.write_json(tmp_path / "grid.json", sample["grid"].to_dict())
     table = {k: np.asarray(v) for k, v in sample["scene"].table().items()}
-    cells = {**table, "score": np.full(3, 100.0), "x_sig_um": np.full(3, 0.1),
-             "y_sig_um": np.full(3, 0.1), "z_sig_um": np.full(3, 0.2)}  # fmt: skip
+    cells = {
+        **table,
+        "score": np.full(3, 100.0),
+        "x_sig_um": np.full(3, 0.1),
+        "y_sig_um": np.full(3, 0.1),
+        "z_sig_um": np.full(3, 0.2),
+    }
     lio.write_table(tmp_path / "cells.csv", cells)
     window.open(str(tmp_path / "raw.tif"), plugin="lfmloc")
     window.open(str(tmp_path / "cells.csv"), plugin="lfmloc")
@@ -153,14 +167,19 @@ def test_opening_a_raw_frame_and_cells_shows_px_and_um_layers(window, sample, tm
     assert window.dims.axis_labels == ("z", "y", "x")
     np.testing.assert_allclose(pts.features["z_um"], cells["z_um"], rtol=1e-5)
     # depth as colour: the deepest and the shallowest cell differ in colour
-    assert not np.allclose(pts.face_color[np.argmin(cells["z_um"])],
-                           pts.face_color[np.argmax(cells["z_um"])])  # fmt: skip
+    assert not np.allclose(
+        pts.face_color[np.argmin(cells["z_um"])], pts.face_color[np.argmax(cells["z_um"])]
+    )
 
 
 def test_a_recording_opens_with_a_time_axis(window, tmp_path):
-    t = {"frame": np.array([0.0, 0.0, 1.0, 2.0]), "x_um": np.array([1.0, 2.0, 3.0, 4.0]),
-         "y_um": np.zeros(4), "z_um": np.array([-1.0, 0.0, 1.0, 2.0]),
-         "score": np.full(4, 50.0)}  # fmt: skip
+    t = {
+        "frame": np.array([0.0, 0.0, 1.0, 2.0]),
+        "x_um": np.array([1.0, 2.0, 3.0, 4.0]),
+        "y_um": np.zeros(4),
+        "z_um": np.array([-1.0, 0.0, 1.0, 2.0]),
+        "score": np.full(4, 50.0),
+    }
     lio.write_table(tmp_path / "cells.csv", t)
     [layer] = window.open(str(tmp_path / "cells.csv"), plugin="lfmloc")
     assert layer.ndim == 4 and window.dims.axis_labels[0] == "frame"

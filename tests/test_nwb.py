@@ -14,11 +14,13 @@ from lfmloc.traces.nwb import VOXEL_UM, write_nwb  # noqa: E402
 def _cells():
     return {
         "id": np.array([3.0, 0.0, 7.0]),  # not 0..n-1: the ids are cells.csv's
-        "x_um": np.array([-31.25, 4.5, 40.0]), "y_um": np.array([12.0, -8.75, 0.5]),
-        "z_um": np.array([-20.5, 0.25, 33.0]), "z_sig_um": np.array([0.4, 0.2, 0.9]),
+        "x_um": np.array([-31.25, 4.5, 40.0]),
+        "y_um": np.array([12.0, -8.75, 0.5]),
+        "z_um": np.array([-20.5, 0.25, 33.0]),
+        "z_sig_um": np.array([0.4, 0.2, 0.9]),
         "brightness": np.array([1.5e3, 2.5e3, 600.0]),
         "model_radius_um": np.array([5.0, 3.0, 1.0]),
-    }  # fmt: skip
+    }
 
 
 def test_cells_traces_and_dff_round_trip_and_the_masks_sit_on_the_cells(tmp_path, rng):
@@ -27,8 +29,12 @@ def test_cells_traces_and_dff_round_trip_and_the_masks_sit_on_the_cells(tmp_path
     traces[11] = np.nan  # a frame that could not be used
     dff = traces / 400.0 - 1.0
     path = tmp_path / "r.nwb"
-    md = {"session_description": "three cells", "optics": Microscope.preset("song2020").to_dict(),
-          "indicator": "GCaMP6s", "stack": "raw.tif"}  # fmt: skip
+    md = {
+        "session_description": "three cells",
+        "optics": Microscope.preset("song2020").to_dict(),
+        "indicator": "GCaMP6s",
+        "stack": "raw.tif",
+    }
     spikes = np.where(rng.random((40, 3)) < 0.1, rng.random((40, 3)) * 300, 0.0)
     spikes[11] = np.nan
     write_nwb(path, cells, traces, dff, 12.5, md, spikes=spikes)

@@ -29,8 +29,11 @@ META = {
 
 
 def _write(path, session):
-    cells = {"x_um": np.array([0.0, 10.0]), "y_um": np.array([0.0, -5.0]),
-             "z_um": np.array([0.0, 12.0])}  # fmt: skip
+    cells = {
+        "x_um": np.array([0.0, 10.0]),
+        "y_um": np.array([0.0, -5.0]),
+        "z_um": np.array([0.0, 12.0]),
+    }
     t = np.random.default_rng(0).random((20, 2)) * 100
     return write_nwb(path, cells, t, t / 50 - 1, 10.0, {"stack": "raw.tif"}, session=session)
 
@@ -90,8 +93,14 @@ def test_bad_metadata_is_refused_in_one_line(bad, match):
 def test_yaml_and_nwb_conversion_layout(tmp_path):
     yaml = pytest.importorskip("yaml")
     p = tmp_path / "s.yaml"
-    p.write_text(yaml.safe_dump({"NWBFile": {"lab": "L", "experimenter": "Doe, Jane"},
-                                 "Subject": {"subject_id": "m1", "species": "Mus musculus"}}))
+    p.write_text(
+        yaml.safe_dump(
+            {
+                "NWBFile": {"lab": "L", "experimenter": "Doe, Jane"},
+                "Subject": {"subject_id": "m1", "species": "Mus musculus"},
+            }
+        )
+    )
     meta = read_session_metadata(p)
     assert isinstance(meta, SessionMetadata)
     assert meta.lab == "L" and meta.experimenter == ("Doe, Jane",)

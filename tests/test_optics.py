@@ -190,12 +190,15 @@ def test_depth_uncertainty_round_trips_and_old_files_get_the_defaults(scope):
     assert forward.optics_key(known) == forward.optics_key(scope)
 
 
-@pytest.mark.parametrize("changes, match", [
-    (dict(depth_offset_sig_um=-0.1), "depth_offset_sig_um must be a number from 0"),
-    (dict(depth_scale_sig_rel=1.5), "depth_scale_sig_rel must be a number from 0 to 1"),
-    (dict(depth_scale_sig_rel=math.nan), "depth_scale_sig_rel must be a number"),
-    (dict(depth_offset_sig_um=True), "depth_offset_sig_um must be a number"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(depth_offset_sig_um=-0.1), "depth_offset_sig_um must be a number from 0"),
+        (dict(depth_scale_sig_rel=1.5), "depth_scale_sig_rel must be a number from 0 to 1"),
+        (dict(depth_scale_sig_rel=math.nan), "depth_scale_sig_rel must be a number"),
+        (dict(depth_offset_sig_um=True), "depth_offset_sig_um must be a number"),
+    ],
+)
 def test_bad_depth_uncertainty_one_line_error(scope, changes, match):
     with pytest.raises(OpticsError, match=match):
         scope.replace(**changes)

@@ -284,22 +284,75 @@ def _fingerprint(pat):
 # Computed with lfmloc before the pupil phase existed (commit 528a546): the ideal model
 # must not move.
 _IDEAL_POINTS = [
-    ((0.0, 0.0, 0.0, 3), [0.16898634113596597, 0.0011160124736722718, 0.001770096967156571,
-                          0.000767983788454081, 9.298565419095315e-09, 1.2559979858310812e-08]),
-    ((0.7, -1.2, 8.0, 5), [0.1686440213456501, 0.0015095679731373314, -0.0014675442656696086,
-                           0.0011026937454350263, 9.875632459580946e-08, 6.893585861982616e-08]),
-    ((-1.9, 0.4, -14.0, 7), [0.16809513046292313, 0.001748378861282135, 0.00269636944469947,
-                             0.0005666866922172762, 1.4278222165253698e-08,
-                             8.698313853186727e-11]),
-]  # fmt: skip
+    (
+        (0.0, 0.0, 0.0, 3),
+        [
+            0.16898634113596597,
+            0.0011160124736722718,
+            0.001770096967156571,
+            0.000767983788454081,
+            9.298565419095315e-09,
+            1.2559979858310812e-08,
+        ],
+    ),
+    (
+        (0.7, -1.2, 8.0, 5),
+        [
+            0.1686440213456501,
+            0.0015095679731373314,
+            -0.0014675442656696086,
+            0.0011026937454350263,
+            9.875632459580946e-08,
+            6.893585861982616e-08,
+        ],
+    ),
+    (
+        (-1.9, 0.4, -14.0, 7),
+        [
+            0.16809513046292313,
+            0.001748378861282135,
+            0.00269636944469947,
+            0.0005666866922172762,
+            1.4278222165253698e-08,
+            8.698313853186727e-11,
+        ],
+    ),
+]
 _IDEAL_STACK = [  # depths (-6, 4) um, 3 offsets: (m, a, b)
-    ((0, 0, 2), [0.16985506559807925, 0.0015768976882100105, 0.041185616667826316,
-                 0.0007628625608049333, 8.376971116774712e-09, 7.009068325736223e-11]),
-    ((1, 1, 1), [0.16972991746713195, 0.0013648886233568192, -0.003251047960070314,
-                 0.0006427382468245924, 2.293674242537236e-06, 3.882969501489697e-10]),
-    ((1, 2, 0), [0.16972174588592315, 0.0013801227323710918, -0.005685668676434862,
-                 0.0009764570277184248, 5.7880210846406044e-08, 2.463868276070258e-10]),
-]  # fmt: skip
+    (
+        (0, 0, 2),
+        [
+            0.16985506559807925,
+            0.0015768976882100105,
+            0.041185616667826316,
+            0.0007628625608049333,
+            8.376971116774712e-09,
+            7.009068325736223e-11,
+        ],
+    ),
+    (
+        (1, 1, 1),
+        [
+            0.16972991746713195,
+            0.0013648886233568192,
+            -0.003251047960070314,
+            0.0006427382468245924,
+            2.293674242537236e-06,
+            3.882969501489697e-10,
+        ],
+    ),
+    (
+        (1, 2, 0),
+        [
+            0.16972174588592315,
+            0.0013801227323710918,
+            -0.005685668676434862,
+            0.0009764570277184248,
+            5.7880210846406044e-08,
+            2.463868276070258e-10,
+        ],
+    ),
+]
 
 
 def test_zero_aberration_reproduces_ideal_patterns(scope, monkeypatch):
@@ -324,10 +377,15 @@ def test_zero_aberration_reproduces_ideal_patterns(scope, monkeypatch):
         assert np.all(np.abs(_fingerprint(pat) - ref) <= 2e-7 * pat.sum())  # float32 storage
 
 
-@pytest.mark.parametrize(("x", "y", "z", "nl", "path"), [
-    (0.3, -0.2, -6.0, 5, "radial"), (0.7, 0.4, 11.0, 9, "radial"), (0.0, 0.0, 60.0, None, "radial"),
-    (0.7, 0.4, 11.0, 9, "pupil"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("x", "y", "z", "nl", "path"),
+    [
+        (0.3, -0.2, -6.0, 5, "radial"),
+        (0.7, 0.4, 11.0, 9, "radial"),
+        (0.0, 0.0, 60.0, None, "radial"),
+        (0.7, 0.4, 11.0, 9, "pupil"),
+    ],
+)
 def test_fast_fft_grids_move_patterns_towards_wider_padding(scope, monkeypatch, x, y, z, nl, path):
     # growing a propagation grid to a fast FFT length adds field the window's padding had
     # cut: the pattern moves towards that of a grid with 4 lenslets of padding, not away
@@ -347,9 +405,20 @@ def test_fast_fft_grids_move_patterns_towards_wider_padding(scope, monkeypatch, 
 
 def test_zernike_polynomials():
     assert [forward.noll_to_nm(j) for j in (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 22, 37)] == [
-        (0, 0), (1, 1), (1, -1), (2, 0), (2, -2), (2, 2), (3, -1), (3, 1), (3, -3), (3, 3),
-        (4, 0), (6, 0), (8, 0),
-    ]  # fmt: skip
+        (0, 0),
+        (1, 1),
+        (1, -1),
+        (2, 0),
+        (2, -2),
+        (2, 2),
+        (3, -1),
+        (3, 1),
+        (3, -3),
+        (3, 3),
+        (4, 0),
+        (6, 0),
+        (8, 0),
+    ]
     rho = np.array([0.0, 0.3, 0.77, 1.0])[:, None]
     phi = np.array([0.1, 1.3, 2.9])[None, :]
     s3, s6, s8 = math.sqrt(3), math.sqrt(6), math.sqrt(8)
@@ -515,9 +584,14 @@ def test_stack_with_non_symmetric_aberrations(scope):
     # a stack that keeps only the symmetric offsets cannot hold these optics
     with pytest.raises(InputError, match="not rotationally symmetric"):
         forward.PatternStack(
-            coma, stack.sampling, "pixel", depths, offs, stack.radius_lenslets,
+            coma,
+            stack.sampling,
+            "pixel",
+            depths,
+            offs,
+            stack.radius_lenslets,
             [u[:3] for u in stack.unique],
-        )  # fmt: skip
+        )
 
 
 def _zernike_radial_test(rho):
@@ -570,9 +644,12 @@ def test_native_plane_offset(scope):
         assert np.array_equal(pat, ref)
     # the light stays in the bead's own micro-image only at the true native plane
     q = sampling.pixels_per_lenslet
-    own = [forward.point_pattern(shifted, 0.0, 0.0, z, sampling, n_lenslets=5)[0][2 * q : 3 * q,
-                                                                              2 * q : 3 * q].sum()
-           for z in (off - 4, off, off + 4)]  # fmt: skip
+    own = [
+        forward.point_pattern(shifted, 0.0, 0.0, z, sampling, n_lenslets=5)[0][
+            2 * q : 3 * q, 2 * q : 3 * q
+        ].sum()
+        for z in (off - 4, off, off + 4)
+    ]
     assert own[1] > 0.95 * scope.collection_efficiency > max(own[0], own[2])
     stack = forward.pattern_stack(shifted, np.array([off]), 3, sampling, cache=False)
     ideal = forward.pattern_stack(scope, np.array([0.0]), 3, sampling, cache=False)

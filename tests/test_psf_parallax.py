@@ -33,10 +33,16 @@ W_PX = 2.0  # half-width of the blob window, pixels
 def _twenty_x_air() -> Microscope:
     # 20x / 0.5 NA in air, 150 um lenslets, micro-image fill 0.8: 23.1 px per lenslet
     return Microscope(
-        magnification=20.0, numerical_aperture=0.5, medium_index=1.0, wavelength_um=0.52,
-        tube_focal_length_mm=180.0, lenslet_pitch_um=150.0, lenslet_focal_length_um=2400.0,
-        pixel_size_um=6.5, sensor_shape_px=(2048, 2048),
-    )  # fmt: skip
+        magnification=20.0,
+        numerical_aperture=0.5,
+        medium_index=1.0,
+        wavelength_um=0.52,
+        tube_focal_length_mm=180.0,
+        lenslet_pitch_um=150.0,
+        lenslet_focal_length_um=2400.0,
+        pixel_size_um=6.5,
+        sensor_shape_px=(2048, 2048),
+    )
 
 
 def ray_centroids(o: Microscope, z: float, kl: np.ndarray, paraxial: bool = False, ns: int = 33):
@@ -89,8 +95,14 @@ def blob_centres(o: Microscope, z: float, pattern: np.ndarray):
     lf = pattern.reshape(nl, q, nl, q).transpose(0, 2, 1, 3)
     rim = abs(z) * math.tan(o.aperture_half_angle_rad) / o.lenslet_pitch_specimen_um - 0.5
     ks = np.arange(nl) - nl // 2
-    kl = np.array([(a, b) for a in ks for b in ks if (a, b) != (0, 0)
-                   and math.hypot(abs(a) + 0.5, abs(b) + 0.5) <= rim])  # fmt: skip
+    kl = np.array(
+        [
+            (a, b)
+            for a in ks
+            for b in ks
+            if (a, b) != (0, 0) and math.hypot(abs(a) + 0.5, abs(b) + 0.5) <= rim
+        ]
+    )
     geo = ray_centroids(o, z, kl)
     keep = np.abs(geo).max(axis=1) < d / 2 - (W_PX + 1) * px
     kl, geo = kl[keep], geo[keep]
@@ -99,8 +111,12 @@ def blob_centres(o: Microscope, z: float, pattern: np.ndarray):
     for a, b in kl:
         m = lf[a + nl // 2, b + nl // 2]
         start = [(m.sum(axis=1) * u).sum() / m.sum(), (m.sum(axis=0) * u).sum() / m.sum()]
-        meas.append([_window_centroid(m.sum(axis=ax), s0, W_PX * px, px)
-                     for ax, s0 in ((1, start[0]), (0, start[1]))])  # fmt: skip
+        meas.append(
+            [
+                _window_centroid(m.sum(axis=ax), s0, W_PX * px, px)
+                for ax, s0 in ((1, start[0]), (0, start[1]))
+            ]
+        )
     return kl, geo, np.array(meas)
 
 
@@ -116,12 +132,16 @@ def parallax_depth(o: Microscope, z0: float, kl, meas, paraxial: bool = False) -
 
 @pytest.mark.parametrize(
     ("which", "z"),
-    [("20x", 50.0), ("20x", -50.0), ("paper", 50.0),
-     # the same check deeper and for the other sign of the paper's optics: make test-all
-     pytest.param("20x", 70.0, marks=pytest.mark.slow),
-     pytest.param("20x", -70.0, marks=pytest.mark.slow),
-     pytest.param("paper", -50.0, marks=pytest.mark.slow)],
-)  # fmt: skip
+    [
+        ("20x", 50.0),
+        ("20x", -50.0),
+        ("paper", 50.0),
+        # the same check deeper and for the other sign of the paper's optics: make test-all
+        pytest.param("20x", 70.0, marks=pytest.mark.slow),
+        pytest.param("20x", -70.0, marks=pytest.mark.slow),
+        pytest.param("paper", -50.0, marks=pytest.mark.slow),
+    ],
+)
 def test_defocused_point_has_the_parallax_of_ray_optics(which, z, scope):
     o = _twenty_x_air() if which == "20x" else scope
     pattern, _ = forward.point_pattern(o, 0.0, 0.0, z)
@@ -131,8 +151,10 @@ def test_defocused_point_has_the_parallax_of_ray_optics(which, z, scope):
     rms_px = float(np.sqrt(np.mean((meas - geo) ** 2)) / px)
     z_par = parallax_depth(o, z, kl, meas)
     z_parax = parallax_depth(o, z, kl, meas, paraxial=True)
-    print(f"{which} z {z:+g}: {len(kl)} lenslets, rms {rms_px:.3f} px, z_par {z_par:+.3f}, "
-          f"paraxial rays {z_parax:+.3f}")  # fmt: skip
+    print(
+        f"{which} z {z:+g}: {len(kl)} lenslets, rms {rms_px:.3f} px, z_par {z_par:+.3f}, "
+        f"paraxial rays {z_parax:+.3f}"
+    )
     assert rms_px < 0.1  # measured 0.02 (20x) / 0.055 (paper)
     assert abs(z_par - z) < 0.01 * abs(z)  # measured 0.1-0.3 %
     # the test can tell: paraxial ray optics explains the same pattern with a depth > 3 % off

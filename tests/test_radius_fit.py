@@ -36,8 +36,9 @@ def _planted(lf0, fitter_of, image_of, theta):
     data[k0 * q : k1 * q, l0 * q : l1 * q] = image_of(prob, (k0, k1, l0, l1))
     kk, ll = lf0.mask.shape
     data += 3.0 * np.tile(probe.profile, (kk, ll))
-    lf = LightField.from_rectified_image(data, q, lf0.optics, lf0.grid, lf0.first_lenslet,
-                                         np.ones_like(lf0.mask))  # fmt: skip
+    lf = LightField.from_rectified_image(
+        data, q, lf0.optics, lf0.grid, lf0.first_lenslet, np.ones_like(lf0.mask)
+    )
     fitter = fitter_of(lf)
     fitter.profile = probe.profile
     return fitter
@@ -104,9 +105,10 @@ def test_fitted_radius_recovers_the_size_of_exact_balls(base, radius_um):
     q = lf0.n_angular
     points = models.stack  # for the lattice geometry only
     pts = forward.PatternComputer(points.optics, points.sampling).stack(
-        forward.stack_depths(np.array([theta[2]]), radius_um), len(points.offsets_um),
+        forward.stack_depths(np.array([theta[2]]), radius_um),
+        len(points.offsets_um),
         level="pixel",
-    )  # fmt: skip
+    )
     first = lf0.first_lenslet
 
     def image(prob, box):
@@ -114,17 +116,18 @@ def test_fitted_radius_recovers_the_size_of_exact_balls(base, radius_um):
         assert k1 - k0 == l1 - l0 and (k1 - k0) % 2 == 1
         n = k1 - k0
         centre = (k0 + first[0] + n // 2, l0 + first[1] + n // 2)
-        lfw, _ = forward.ball_light_field(pts, theta[0], theta[1], theta[2], radius_um, n,
-                                          centre)  # fmt: skip
+        lfw, _ = forward.ball_light_field(pts, theta[0], theta[1], theta[2], radius_um, n, centre)
         return beta * lfw.transpose(2, 0, 3, 1).reshape(n * q, n * q)
 
     fitter = _planted(lf0, lambda lf: make_fitter(lf, models, 2.56), image, theta)
     free = fitter.fit(*theta, radius_um=5.0)
     held = fitter.fit(*theta, radius_um=5.0, free_radius=False)
-    e_free = np.hypot(np.hypot(free.x_lenslet_um - theta[0], free.y_lenslet_um - theta[1]),
-                      free.z_um - theta[2])  # fmt: skip
-    e_held = np.hypot(np.hypot(held.x_lenslet_um - theta[0], held.y_lenslet_um - theta[1]),
-                      held.z_um - theta[2])  # fmt: skip
+    e_free = np.hypot(
+        np.hypot(free.x_lenslet_um - theta[0], free.y_lenslet_um - theta[1]), free.z_um - theta[2]
+    )
+    e_held = np.hypot(
+        np.hypot(held.x_lenslet_um - theta[0], held.y_lenslet_um - theta[1]), held.z_um - theta[2]
+    )
     assert free.radius_um == pytest.approx(radius_um, abs=0.6), free.radius_um
     # the wrong size leaves structure a right-sized model explains: chi-square falls
     # several-fold (0.29 -> 0.009 for 3 um); the held 5 um ball misplaces the 7 um one by
@@ -145,8 +148,15 @@ def test_radius_nodes_and_bad_ranges():
     assert nodes[0] == 2.0 and nodes[-1] == 12.0 and 5.0 in nodes
     assert np.max(np.diff(nodes)) <= 3.0 + 1e-9
     assert Settings(radius_range_rel=(0.4, 2.4)).max_radius_um == 12.0
-    for bad in [(1.2, 1.6), (0.4, 0.9), (0.0, 1.6), (0.5, 0.5), (0.4,), ("a", 1.6),
-                (0.4, float("nan"))]:  # fmt: skip
+    for bad in [
+        (1.2, 1.6),
+        (0.4, 0.9),
+        (0.0, 1.6),
+        (0.5, 0.5),
+        (0.4,),
+        ("a", 1.6),
+        (0.4, float("nan")),
+    ]:
         with pytest.raises(InputError, match="radius_range_rel"):
             Settings(radius_range_rel=bad)
     with pytest.raises(InputError, match="radius_step_rel"):
@@ -174,13 +184,34 @@ def test_a_grown_radius_must_beat_a_diffuse_blob_by_min_snr_standard_errors():
     from lfmloc.localize.fit import CellFit
 
     def fit(radius, blob, x):
-        return CellFit(x, 0.0, 0.0, 1e4, 1.0, 0.1, 0.1, 0.1, 100.0, 0.95, radius, (0, 1, 0, 1),
-                       np.zeros((1, 1)), 1.0, 3, blob)  # fmt: skip
+        return CellFit(
+            x,
+            0.0,
+            0.0,
+            1e4,
+            1.0,
+            0.1,
+            0.1,
+            0.1,
+            100.0,
+            0.95,
+            radius,
+            (0, 1, 0, 1),
+            np.zeros((1, 1)),
+            1.0,
+            3,
+            blob,
+        )
 
     # min_snr 25: the grown fit must beat the blob by 625; 277 is what a scattering blob
     # reached on the small scattering frame (module docstring of lfmloc.localize.accept)
-    fits = [fit(8.0, -100.0, 0.0), fit(8.0, 277.0, 40.0), fit(8.0, 700.0, 60.0),
-            fit(5.0, -100.0, 80.0), fit(7.2, -100.0, 120.0)]  # fmt: skip
+    fits = [
+        fit(8.0, -100.0, 0.0),
+        fit(8.0, 277.0, 40.0),
+        fit(8.0, 700.0, 60.0),
+        fit(5.0, -100.0, 80.0),
+        fit(7.2, -100.0, 120.0),
+    ]
     kept = accept(fits, Settings())
     assert sorted(f.x_lenslet_um for f in kept) == [60.0, 80.0, 120.0]
     # the bar moves with the significance asked of every cell

@@ -85,8 +85,9 @@ def test_a_folder_of_frames_in_natural_order(tmp_path, rng):
 def test_memory_is_one_frame_not_the_recording(tmp_path, rng):
     p = tmp_path / "long.tif"
     n, shape = 400, (64, 64)
-    lio.write_stack(p, (np.full(shape, i % 60000, np.uint16) for i in range(n)), n, shape,
-                    np.uint16)  # fmt: skip
+    lio.write_stack(
+        p, (np.full(shape, i % 60000, np.uint16) for i in range(n)), n, shape, np.uint16
+    )
     tracemalloc.start()
     total = 0.0
     with lio.FrameSource(p) as src:
@@ -116,11 +117,24 @@ def _write_ngff(path, data, axes, chunks):
     group = zarr.open_group(str(path), mode="w", zarr_format=3)
     arr = group.create_array("0", shape=data.shape, chunks=chunks, dtype=data.dtype)
     arr[...] = data
-    group.attrs["ome"] = {"version": "0.5", "multiscales": [{
-        "axes": [{"name": a, "type": {"t": "time", "c": "channel"}.get(a, "space")}
-                 for a in axes],
-        "datasets": [{"path": "0", "coordinateTransformations": [
-            {"type": "scale", "scale": [1.0] * len(axes)}]}]}]}  # fmt: skip
+    group.attrs["ome"] = {
+        "version": "0.5",
+        "multiscales": [
+            {
+                "axes": [
+                    {"name": a, "type": {"t": "time", "c": "channel"}.get(a, "space")} for a in axes
+                ],
+                "datasets": [
+                    {
+                        "path": "0",
+                        "coordinateTransformations": [
+                            {"type": "scale", "scale": [1.0] * len(axes)}
+                        ],
+                    }
+                ],
+            }
+        ],
+    }
     return path
 
 
@@ -168,7 +182,7 @@ def test_ome_zarr_refuses_channels_and_planes_saying_which_axis(tmp_path, monkey
 def test_ome_zarr_memory_is_one_chunk_not_the_recording(tmp_path):
     pytest.importorskip("zarr")
     n, shape = 400, (64, 64)
-    data = (np.arange(n, dtype=np.uint16)[:, None, None] * np.ones(shape, np.uint16))
+    data = np.arange(n, dtype=np.uint16)[:, None, None] * np.ones(shape, np.uint16)
     path = _write_ngff(tmp_path / "long.ome.zarr", data, "tyx", (4, *shape))
     tracemalloc.start()
     total = 0.0
@@ -212,12 +226,23 @@ def test_a_zarr_frame_missing_part_of_its_chunks_fails_alone(tmp_path, sharded):
     data = (np.arange(6, dtype=np.uint16)[:, None, None] + 1) * np.ones((8, 10), np.uint16)
     path = tmp_path / "r.ome.zarr"
     group = zarr.open_group(str(path), mode="w", zarr_format=3)
-    arr = group.create_array("0", shape=data.shape, chunks=(2, 4, 5), dtype=data.dtype,
-                             shards=(2, 8, 10) if sharded else None)  # fmt: skip
+    arr = group.create_array(
+        "0",
+        shape=data.shape,
+        chunks=(2, 4, 5),
+        dtype=data.dtype,
+        shards=(2, 8, 10) if sharded else None,
+    )
     arr[...] = data
-    group.attrs["ome"] = {"version": "0.5", "multiscales": [{
-        "axes": [{"name": a, "type": "time" if a == "t" else "space"} for a in "tyx"],
-        "datasets": [{"path": "0"}]}]}  # fmt: skip
+    group.attrs["ome"] = {
+        "version": "0.5",
+        "multiscales": [
+            {
+                "axes": [{"name": a, "type": "time" if a == "t" else "space"} for a in "tyx"],
+                "datasets": [{"path": "0"}],
+            }
+        ],
+    }
     if sharded:  # the same part left out inside the shard: write it as all fill value
         arr[2:4, 4:8, 0:5] = 0
         assert (path / "0/c/1/0/0").is_file()

@@ -15,9 +15,27 @@ SIDE = 160
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory, session_cache):
     d = tmp_path_factory.mktemp("render")
-    argv = ["simulate", "--out", str(d / "sim"), "--sensor-px", str(SIDE), "--n-cells", "2",
-            "--n-beads", "1", "--min-separation-um", "5", "--depth-range-um", "-5", "5",
-            "--no-noise", "--no-scattering", "--cell-level", "pixel", "--quiet"]
+    argv = [
+        "simulate",
+        "--out",
+        str(d / "sim"),
+        "--sensor-px",
+        str(SIDE),
+        "--n-cells",
+        "2",
+        "--n-beads",
+        "1",
+        "--min-separation-um",
+        "5",
+        "--depth-range-um",
+        "-5",
+        "5",
+        "--no-noise",
+        "--no-scattering",
+        "--cell-level",
+        "pixel",
+        "--quiet",
+    ]
     assert main(argv) == 0
     return d
 
@@ -26,8 +44,19 @@ def _render(sim, table, *extra, name="out.tif"):
     cells = sim / f"{name}.csv"
     lio.write_table(cells, table, overwrite=True)
     out = sim / name
-    rc = main(["render", str(cells), "--grid", str(sim / "sim" / "grid.json"), "--out",
-               str(out), "--quiet", "--force", *extra])
+    rc = main(
+        [
+            "render",
+            str(cells),
+            "--grid",
+            str(sim / "sim" / "grid.json"),
+            "--out",
+            str(out),
+            "--quiet",
+            "--force",
+            *extra,
+        ]
+    )
     return rc, out
 
 
@@ -46,8 +75,20 @@ def test_the_sensor_comes_from_the_simulation_beside_the_grid(sim):
     (lone / "grid.json").write_text((sim / "sim" / "grid.json").read_text())
     cells = sim / "t.csv"
     lio.write_table(cells, truth, overwrite=True)
-    assert main(["render", str(cells), "--grid", str(lone / "grid.json"), "--out",
-                 str(sim / "x.tif"), "--quiet"]) != 0
+    assert (
+        main(
+            [
+                "render",
+                str(cells),
+                "--grid",
+                str(lone / "grid.json"),
+                "--out",
+                str(sim / "x.tif"),
+                "--quiet",
+            ]
+        )
+        != 0
+    )
     assert not (sim / "x.tif").exists()
 
 
@@ -96,13 +137,18 @@ def test_render_cells_is_linear_in_brightness_and_checks_frames(sim, scope):
     truth = lio.read_table(sim / "sim" / "truth.csv")
     grid = LensletGrid.from_dict(lio.read_json(sim / "sim" / "grid.json"))
     one = render_cells(scope, truth, grid, sensor_shape_px=(SIDE, SIDE))
-    two = render_cells(scope, dict(truth, brightness=2 * truth["brightness"]), grid,
-                       sensor_shape_px=(SIDE, SIDE))
+    two = render_cells(
+        scope, dict(truth, brightness=2 * truth["brightness"]), grid, sensor_shape_px=(SIDE, SIDE)
+    )
     np.testing.assert_allclose(two.expected, 2 * one.expected, rtol=1e-5, atol=1e-6)
     assert one.n_sources == 3 and one.n_points == 1 and one.frame is None
     with pytest.warns(OffSensorWarning, match="1 of 3"):
-        render_cells(scope, dict(truth, y_um=truth["y_um"] + [0, 0, 900.0]), grid,
-                     sensor_shape_px=(SIDE, SIDE))
+        render_cells(
+            scope,
+            dict(truth, y_um=truth["y_um"] + [0, 0, 900.0]),
+            grid,
+            sensor_shape_px=(SIDE, SIDE),
+        )
     with pytest.raises(InputError, match="lacks the column"):
         render_cells(scope, {"x_um": truth["x_um"]}, grid, sensor_shape_px=(SIDE, SIDE))
     with pytest.raises(InputError, match="no frame column"):

@@ -56,8 +56,7 @@ def test_pooling_solves_the_convex_problem_exactly():
             lam = 0.0
             w[rng.choice(np.arange(1, n), 12, replace=False)] = 0.0
         yn = np.where(w > 0, y, np.nan)
-        est = deconvolve(yn, FPS, sigma=1.0, s_min=0.0, s_min_fraction=0.0, lam=lam,
-                         baseline=0.0)  # fmt: skip
+        est = deconvolve(yn, FPS, sigma=1.0, s_min=0.0, s_min_fraction=0.0, lam=lam, baseline=0.0)
         if lam > 0:  # 1/2 |y - K x|^2 + lam 1'x[1:] = 1/2 |y - K^-T l - K x|^2 + const
             lv = np.r_[0.0, np.full(n - 1, lam)]
             x, _ = nnls(k, y - np.linalg.solve(k.T, lv), maxiter=50 * n)

@@ -27,10 +27,35 @@ def recording(tmp_path_factory, session_cache):
     """4 cells within -10..10 um on a 256 x 256 sensor, 50 frames at 20 Hz, 3 spikes/s, a
     scattering background; and a copy with a blank frame and a frame of another size."""
     out = tmp_path_factory.mktemp("rec")
-    assert main(["simulate", "--out", str(out), "--sensor-px", "256", "--n-cells", "4",
-                 "--depth-range-um", "-10", "10", "--min-separation-um", "18", "--frames",
-                 str(N_FRAMES), "--spike-rate-hz", "3", "--scattering", "--seed", "5",
-                 "--rotation-deg", "0.7", "--quiet"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "simulate",
+                "--out",
+                str(out),
+                "--sensor-px",
+                "256",
+                "--n-cells",
+                "4",
+                "--depth-range-um",
+                "-10",
+                "10",
+                "--min-separation-um",
+                "18",
+                "--frames",
+                str(N_FRAMES),
+                "--spike-rate-hz",
+                "3",
+                "--scattering",
+                "--seed",
+                "5",
+                "--rotation-deg",
+                "0.7",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     bad = out / "bad.tif"
     with lio.FrameSource(out / "raw.tif") as src, tifffile.TiffWriter(bad) as tw:
         for i in range(len(src)):
@@ -49,9 +74,24 @@ def recording(tmp_path_factory, session_cache):
 
 
 def _traces(rec, out, stack="raw.tif", *extra):
-    return main(["traces", str(rec / stack), "--grid", str(rec / "grid.json"), "--depths-um",
-                 "-12", "12", "1", "--offset-adu", "100", "--out", str(out), "--quiet",
-                 *extra])  # fmt: skip
+    return main(
+        [
+            "traces",
+            str(rec / stack),
+            "--grid",
+            str(rec / "grid.json"),
+            "--depths-um",
+            "-12",
+            "12",
+            "1",
+            "--offset-adu",
+            "100",
+            "--out",
+            str(out),
+            "--quiet",
+            *extra,
+        ]
+    )
 
 
 def _match(rec, out):
@@ -115,15 +155,28 @@ def test_cells_are_found_and_traces_follow_the_truth(recording, serial_bad):
     rec = side["spikes"]
     assert rec["decay_s"] == 0.4 and [c["id"] for c in rec["cells"]] == list(ids)
     assert all(c["g"] == pytest.approx(np.exp(-1 / 8)) and c["s_min"] > 0 for c in rec["cells"])
-    for col in ("id", "x_um", "y_um", "z_um", "x_sig_um", "y_sig_um", "z_sig_um",
-                "brightness", "brightness_sig"):  # fmt: skip
+    for col in (
+        "id",
+        "x_um",
+        "y_um",
+        "z_um",
+        "x_sig_um",
+        "y_sig_um",
+        "z_sig_um",
+        "brightness",
+        "brightness_sig",
+    ):
         assert col in cells and np.all(np.isfinite(cells[col]))
 
 
 def test_a_folder_of_frames_with_the_other_summary_and_solver(recording, tmp_path):
     out = tmp_path / "tr"
-    assert _traces(recording, out, "frames", "--summary", "std", "--solver", "fista",
-                   "--chunk-frames", "7") == 0  # fmt: skip
+    assert (
+        _traces(
+            recording, out, "frames", "--summary", "std", "--solver", "fista", "--chunk-frames", "7"
+        )
+        == 0
+    )
     cells, nearest, dist = _match(recording, out)
     assert np.all(dist < 2.0)
     truth = lio.read_table(recording / "truth_traces.csv")
@@ -163,11 +216,23 @@ def test_outputs_are_checked_before_work(recording, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "--spikes" in err and "> 0 seconds" in err
     assert (s / "spikes.csv").read_text() == "a user's table"
-    assert main(["traces", str(recording / "raw.tif"), "--out", str(tmp_path / "e"),
-                 "--quiet"]) == 2  # fmt: skip
+    assert (
+        main(["traces", str(recording / "raw.tif"), "--out", str(tmp_path / "e"), "--quiet"]) == 2
+    )
     assert "--white" in one_line() and not (tmp_path / "e").exists()
-    assert main(["traces", str(tmp_path / "missing.tif"), "--grid",
-                 str(recording / "grid.json"), "--out", str(tmp_path / "g")]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "traces",
+                str(tmp_path / "missing.tif"),
+                "--grid",
+                str(recording / "grid.json"),
+                "--out",
+                str(tmp_path / "g"),
+            ]
+        )
+        == 2
+    )
     assert "does not exist" in one_line()
 
 
@@ -176,15 +241,35 @@ def _as_ome_zarr(rec, path):
     zarr = pytest.importorskip("zarr")
     with lio.FrameSource(rec / "raw.tif") as src:
         group = zarr.open_group(str(path), mode="w", zarr_format=3)
-        arr = group.create_array("0", shape=(len(src), 1, *src.info.shape),
-                                 chunks=(1, 1, *src.info.shape), dtype=np.uint16)  # fmt: skip
+        arr = group.create_array(
+            "0",
+            shape=(len(src), 1, *src.info.shape),
+            chunks=(1, 1, *src.info.shape),
+            dtype=np.uint16,
+        )
         for i in range(len(src)):
             arr[i, 0] = src[i].astype(np.uint16)
-    group.attrs["ome"] = {"version": "0.5", "multiscales": [{
-        "axes": [{"name": "t", "type": "time"}, {"name": "c", "type": "channel"},
-                 {"name": "y", "type": "space"}, {"name": "x", "type": "space"}],
-        "datasets": [{"path": "0", "coordinateTransformations": [
-            {"type": "scale", "scale": [1.0, 1.0, 1.0, 1.0]}]}]}]}  # fmt: skip
+    group.attrs["ome"] = {
+        "version": "0.5",
+        "multiscales": [
+            {
+                "axes": [
+                    {"name": "t", "type": "time"},
+                    {"name": "c", "type": "channel"},
+                    {"name": "y", "type": "space"},
+                    {"name": "x", "type": "space"},
+                ],
+                "datasets": [
+                    {
+                        "path": "0",
+                        "coordinateTransformations": [
+                            {"type": "scale", "scale": [1.0, 1.0, 1.0, 1.0]}
+                        ],
+                    }
+                ],
+            }
+        ],
+    }
     return path
 
 
@@ -278,8 +363,9 @@ def _same_traces(a, b, rtol=1e-4):
 def test_dask_local_cluster_gives_the_serial_traces(recording, serial_bad, tmp_path):
     pytest.importorskip("distributed")  # in the dev extra, so CI runs this
     out = tmp_path / "dask"
-    assert _traces(recording, out, "bad.tif", "--chunk-frames", str(CHUNK),
-                   "--dask", "local:2") == 0  # fmt: skip
+    assert (
+        _traces(recording, out, "bad.tif", "--chunk-frames", str(CHUNK), "--dask", "local:2") == 0
+    )
     _same_traces(serial_bad, out)
     for name in ("cells.csv", "dff.csv"):
         assert (out / name).read_bytes() == (serial_bad / name).read_bytes(), name
@@ -295,12 +381,23 @@ def test_dask_scheduler_address_with_threaded_workers(recording, serial_bad, tmp
     recording); the same traces."""
     LocalCluster = pytest.importorskip("distributed").LocalCluster
 
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp",
-                      dashboard_address=None) as cluster:  # fmt: skip
+    with LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", dashboard_address=None
+    ) as cluster:
         out = tmp_path / "tcp"
         assert cluster.scheduler_address.startswith("tcp://")
-        assert _traces(recording, out, "bad.tif", "--chunk-frames", "4",
-                       "--dask", cluster.scheduler_address) == 0  # fmt: skip
+        assert (
+            _traces(
+                recording,
+                out,
+                "bad.tif",
+                "--chunk-frames",
+                "4",
+                "--dask",
+                cluster.scheduler_address,
+            )
+            == 0
+        )
     _same_traces(serial_bad, out)
 
 
@@ -308,9 +405,11 @@ def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeyp
     from lfmloc.traces import run as traces_run
 
     out = tmp_path / "d"
-    for address, words in (("local:x", "local:N must be a whole number"),
-                           ("local:0", "local:N must be a whole number"),
-                           ("127.0.0.1:8786", "tcp://HOST:PORT")):  # fmt: skip
+    for address, words in (
+        ("local:x", "local:N must be a whole number"),
+        ("local:0", "local:N must be a whole number"),
+        ("127.0.0.1:8786", "tcp://HOST:PORT"),
+    ):
         assert _traces(recording, out, "raw.tif", "--dask", address) == 2
         assert words in _one_line(capsys)
     monkeypatch.setattr(traces_run, "CONNECT_TIMEOUT_S", 0.5)
@@ -323,12 +422,14 @@ def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeyp
 
 
 def test_the_core_imports_without_dask():
-    code = ("import sys; sys.modules['distributed'] = sys.modules['dask'] = None\n"
-            "import lfmloc.cli, lfmloc.traces, lfmloc.traces.chunks, lfmloc.cli.traces\n"
-            "from lfmloc.cli import build_parser\n"
-            "a = build_parser().parse_args(['traces', 's.tif', '--out', 'o', '--dask', 'local:2'\n"
-            "                               ])\n"
-            "assert a.dask == 'local:2'\n")  # fmt: skip
+    code = (
+        "import sys; sys.modules['distributed'] = sys.modules['dask'] = None\n"
+        "import lfmloc.cli, lfmloc.traces, lfmloc.traces.chunks, lfmloc.cli.traces\n"
+        "from lfmloc.cli import build_parser\n"
+        "a = build_parser().parse_args(['traces', 's.tif', '--out', 'o', '--dask', 'local:2'\n"
+        "                               ])\n"
+        "assert a.dask == 'local:2'\n"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
 
@@ -359,8 +460,7 @@ def test_a_task_reads_its_own_frames_and_says_when_it_cannot(recording, tmp_path
         read_chunk(recording / "bad.tif", 48, 52)
 
 
-def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, capsys,
-                                             monkeypatch):  # fmt: skip
+def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, capsys, monkeypatch):
     import lfmloc.localize
     import lfmloc.traces.chunks as tc
 
@@ -443,8 +543,7 @@ def test_resume_continues_an_interrupted_run(recording, serial_bad, tmp_path, ca
 
 
 # ----------------------------------------------------------------------------- bounded dF/F
-def test_dff_is_written_as_chunks_finish_and_resumes_bit_for_bit(recording, tmp_path,
-                                                                  monkeypatch):  # fmt: skip
+def test_dff_is_written_as_chunks_finish_and_resumes_bit_for_bit(recording, tmp_path, monkeypatch):
     """A baseline window shorter than the recording: dff.csv grows during the run (a lag of
     half the window), holds the whole-array dff() of traces.csv (failed frames, both ends),
     and an interrupted run resumed from the tail of its tables gives the same bytes."""
@@ -522,10 +621,16 @@ def _opened(rec, stack="raw.tif"):
     from lfmloc.data import open_data
     from lfmloc.traces import TracesSettings
 
-    settings = TracesSettings(localize=Settings(depth_min_um=-12.0, depth_max_um=12.0),
-                              chunk_frames=CHUNK)  # fmt: skip
-    data = open_data(rec / stack, Microscope.preset("song2020"), settings.localize,
-                     grid=rec / "grid.json", camera={"offset_adu": 100.0})  # fmt: skip
+    settings = TracesSettings(
+        localize=Settings(depth_min_um=-12.0, depth_max_um=12.0), chunk_frames=CHUNK
+    )
+    data = open_data(
+        rec / stack,
+        Microscope.preset("song2020"),
+        settings.localize,
+        grid=rec / "grid.json",
+        camera={"offset_adu": 100.0},
+    )
     return data, settings
 
 
@@ -543,11 +648,16 @@ def test_extract_traces_in_memory_are_the_tables_of_the_written_run(recording, s
 
     data, settings = _opened(recording, "bad.tif")
     with data:
-        raw = np.stack([np.asarray(data.frames[i]) if i != BAD_SHAPE
-                        else np.zeros(data.shape, np.uint16) for i in range(N_FRAMES)])
+        raw = np.stack(
+            [
+                np.asarray(data.frames[i]) if i != BAD_SHAPE else np.zeros(data.shape, np.uint16)
+                for i in range(N_FRAMES)
+            ]
+        )
     optics, grid, camera = data.optics, data.grid, data.camera
-    res = extract_traces(raw, replace(settings, spikes=0.4), optics=optics, grid=grid,
-                         camera=camera)  # fmt: skip
+    res = extract_traces(
+        raw, replace(settings, spikes=0.4), optics=optics, grid=grid, camera=camera
+    )
     assert res.complete and not res.files and res.traces.shape == (N_FRAMES, res.n_cells)
     written = lio.read_table(serial_bad / "cells.csv")
     for k, v in res.cells.items():  # the table holds 6 digits
@@ -556,16 +666,19 @@ def test_extract_traces_in_memory_are_the_tables_of_the_written_run(recording, s
     assert [f["frame"] for f in res.failed_frames] == [BAD_BLANK, BAD_SHAPE]
     assert np.array_equal(res.traces, _table(serial_bad / "traces.csv"), equal_nan=True)
     assert np.array_equal(res.dff, _table(serial_bad / "dff.csv"), equal_nan=True)
-    np.testing.assert_allclose(res.spikes, _table(serial_bad / "spikes.csv"), rtol=1e-5,
-                               atol=1e-3, equal_nan=True)  # fmt: skip
+    np.testing.assert_allclose(
+        res.spikes, _table(serial_bad / "spikes.csv"), rtol=1e-5, atol=1e-3, equal_nan=True
+    )
     # the recording in one chunk: the traces of its chunks concatenated
-    whole = extract_traces(raw, replace(settings, chunk_frames=N_FRAMES), optics=optics,
-                           grid=grid, camera=camera)  # fmt: skip
+    whole = extract_traces(
+        raw, replace(settings, chunk_frames=N_FRAMES), optics=optics, grid=grid, camera=camera
+    )
     np.testing.assert_allclose(whole.traces, res.traces, rtol=1e-5, equal_nan=True)
 
 
-def test_extract_traces_stops_when_asked_and_resumes_to_the_same_tables(recording, serial_bad,
-                                                                        tmp_path):  # fmt: skip
+def test_extract_traces_stops_when_asked_and_resumes_to_the_same_tables(
+    recording, serial_bad, tmp_path
+):
     from dataclasses import replace
 
     from lfmloc.traces import extract_traces
@@ -573,8 +686,13 @@ def test_extract_traces_stops_when_asked_and_resumes_to_the_same_tables(recordin
     data, settings = _opened(recording, "bad.tif")
     settings = replace(settings, spikes=0.4)
     asked, lines = [], []
-    res = extract_traces(data, settings, out_dir=tmp_path / "tr", log=lines.append,
-                         should_stop=lambda: asked.append(1) or len(asked) >= 2)  # fmt: skip
+    res = extract_traces(
+        data,
+        settings,
+        out_dir=tmp_path / "tr",
+        log=lines.append,
+        should_stop=lambda: asked.append(1) or len(asked) >= 2,
+    )
     assert not res.complete and res.traces is None
     side = lio.read_json(tmp_path / "tr" / "traces.json")
     assert not side["complete"] and side["frames_done"] == 2 * CHUNK
@@ -595,7 +713,12 @@ def test_traces_settings_are_checked_and_give_the_flags_defaults():
 
     flags = build_parser().parse_args(["traces", "s.tif", "--out", "o"])
     assert traces_settings(flags) == TracesSettings()
-    for bad in (dict(solver="lsq"), dict(chunk_frames=0), dict(frame_rate_hz=0.0),
-                dict(summary="median-ish"), dict(spikes=-1.0)):  # fmt: skip
+    for bad in (
+        dict(solver="lsq"),
+        dict(chunk_frames=0),
+        dict(frame_rate_hz=0.0),
+        dict(summary="median-ish"),
+        dict(spikes=-1.0),
+    ):
         with pytest.raises(InputError):
             TracesSettings(**bad)

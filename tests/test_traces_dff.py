@@ -81,8 +81,10 @@ def test_random_recordings_edges_and_settings():
             x[int(rng.integers(0, n))] = 0.0  # baseline 0: NaN
         if rng.random() < 0.1:
             x[int(rng.integers(0, n)), -1] = rng.choice([np.inf, -np.inf])  # not finite: filled
-        kw = {"window_s": float(rng.choice([0.1, 1.0, 2.5, 40.0])),
-              "percentile": float(rng.choice([0.0, 8.0, 50.0, 100.0]))}  # fmt: skip
+        kw = {
+            "window_s": float(rng.choice([0.1, 1.0, 2.5, 40.0])),
+            "percentile": float(rng.choice([0.0, 8.0, 50.0, 100.0])),
+        }
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # nanpercentile of an all-NaN cell
             ref = dff(x, 10.0, **kw)

@@ -38,9 +38,7 @@ def _names(types: type | tuple[type, ...]) -> str:
     return " or ".join(t.__name__ for t in ts)
 
 
-def require_type(
-    value: Any, types: type | tuple[type, ...], name: str, hint: str = ""
-) -> Any:
+def require_type(value: Any, types: type | tuple[type, ...], name: str, hint: str = "") -> Any:
     """Return ``value`` if it is an instance of ``types``, else raise :class:`InputError`.
 
     Parameters
@@ -70,9 +68,7 @@ def require_type(
     raise InputError(f"{msg}: {hint}" if hint else msg)
 
 
-def require_array(
-    value: Any, name: str, *, ndim: int | None = None, hint: str = ""
-) -> np.ndarray:
+def require_array(value: Any, name: str, *, ndim: int | None = None, hint: str = "") -> np.ndarray:
     """``value`` as an ndarray of real numbers (integer or floating) with ``ndim`` axes.
 
     Raises :class:`InputError` for anything that is not already an array-like of

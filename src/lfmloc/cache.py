@@ -47,16 +47,35 @@ from .io.atomic import TEMP_PREFIX
 from .io.atomic import write_atomically as _write_file_atomically
 
 __all__ = [
-    "cache_dir", "source_digest", "entry_key", "load_array", "save_array", "write_atomically",
-    "mark_used", "max_bytes", "apply_cap", "CacheEntry", "entries", "CacheInfo", "info",
-    "clear", "DEFAULT_MAX_GB", "MAX_GB_ENV",
-]  # fmt: skip
+    "cache_dir",
+    "source_digest",
+    "entry_key",
+    "load_array",
+    "save_array",
+    "write_atomically",
+    "mark_used",
+    "max_bytes",
+    "apply_cap",
+    "CacheEntry",
+    "entries",
+    "CacheInfo",
+    "info",
+    "clear",
+    "DEFAULT_MAX_GB",
+    "MAX_GB_ENV",
+]
 
 #: Sub-folders of the cache, one kind of entry each.
 KINDS = (
-    "psf", "sources", "dictionary", "bench", "experiments", "pyolaf_images", "pyolaf_patterns",
+    "psf",
+    "sources",
+    "dictionary",
+    "bench",
+    "experiments",
+    "pyolaf_images",
+    "pyolaf_patterns",
     "rl_pyolaf",
-)  # fmt: skip
+)
 
 #: The environment variable giving the cache's size cap in gigabytes (10^9 bytes); 0 or
 #: ``none``: no cap.
@@ -158,9 +177,12 @@ def source_digest(*modules: str) -> str:
         for node in ast.walk(tree):
             body = getattr(node, "body", None)
             if (
-                isinstance(body, list) and body and isinstance(body[0], ast.Expr)
-                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)
-            ):  # fmt: skip
+                isinstance(body, list)
+                and body
+                and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant)
+                and isinstance(body[0].value.value, str)
+            ):
                 node.body = body[1:] or [ast.Pass()]
         h.update(ast.dump(tree).encode())
     return h.hexdigest()[:16]

@@ -163,6 +163,7 @@ def check_offset(raw: np.ndarray, camera: Camera) -> float:
         )
     return below
 
+
 @dataclass(frozen=True)
 class DarkStatistics:
     """What a dark frame (or stack) says about the camera.

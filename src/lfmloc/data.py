@@ -109,9 +109,10 @@ def camera_from(
         if read is None:
             read = stats.spread_adu * (gain_e_per_adu or default.gain_e_per_adu)
             source["read_noise_e"] = (
-                f"dark frames {dark} (median temporal spread)" if stats.n_frames > 1
+                f"dark frames {dark} (median temporal spread)"
+                if stats.n_frames > 1
                 else f"dark frame {dark} (spatial spread: an upper bound)"
-            )  # fmt: skip
+            )
     elif offset is not None:
         source["offset_adu"] = "--offset-adu"
     gain = gain_e_per_adu
@@ -150,8 +151,7 @@ def check_grid_pitch(grid, optics: Microscope, source: str) -> None:
             )
 
 
-def load_grid(path: str | Path, shape: tuple[int, int], optics: Microscope,
-              what: str = "the data"):  # fmt: skip
+def load_grid(path: str | Path, shape: tuple[int, int], optics: Microscope, what: str = "the data"):
     """A grid.json, checked against the frame size ``(rows, cols)`` px and the optics' pitch
     (one-line errors naming the file)."""
     from .decode.grid import LensletGrid
@@ -225,9 +225,13 @@ class OpenedData:
 
     def record(self) -> dict:
         """The sidecar's record of what the data were read with: grid, optics, camera."""
-        return {"grid_source": self.grid_source, "grid": self.grid.to_dict(),
-                "optics": self.optics.to_dict(), "camera": self.camera.to_dict(),
-                "camera_source": self.camera_source}  # fmt: skip
+        return {
+            "grid_source": self.grid_source,
+            "grid": self.grid.to_dict(),
+            "optics": self.optics.to_dict(),
+            "camera": self.camera.to_dict(),
+            "camera_source": self.camera_source,
+        }
 
     def close(self) -> None:
         self.frames.close()
@@ -273,12 +277,10 @@ def open_data(
     frames = lio.FrameSource(path)
     try:
         if (white is None) == (grid is None):
-            raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the "
-                              "two)")  # fmt: skip
+            raise LfmlocError("give either --white WHITE.tif or --grid grid.json (one of the two)")
         shape = tuple(frames.info.shape)
         sized = optics.replace(sensor_shape_px=shape)
-        reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + \
-            settings.max_radius_um  # fmt: skip
+        reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.max_radius_um
         check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
         if grid is not None:
             lattice, grid_source = load_grid(grid, shape, optics), str(grid)
@@ -289,5 +291,4 @@ def open_data(
     except BaseException:
         frames.close()
         raise
-    return OpenedData(frames, sized, lattice, grid_source, camera.camera, camera.source,
-                      str(path))  # fmt: skip
+    return OpenedData(frames, sized, lattice, grid_source, camera.camera, camera.source, str(path))

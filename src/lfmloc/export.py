@@ -72,9 +72,15 @@ CELL_COLUMNS = ("x_um", "y_um", "z_um", "brightness")
 SIGMA_COLUMNS = ("x_sig_um", "y_sig_um", "z_sig_um", "brightness_sig")
 #: ThunderSTORM's column labels, in the order written.
 THUNDERSTORM_COLUMNS = (
-    "id", "frame", "x [nm]", "y [nm]", "z [nm]", "intensity [photon]",
-    "uncertainty_xy [nm]", "uncertainty_z [nm]",
-)  # fmt: skip
+    "id",
+    "frame",
+    "x [nm]",
+    "y [nm]",
+    "z [nm]",
+    "intensity [photon]",
+    "uncertainty_xy [nm]",
+    "uncertainty_z [nm]",
+)
 _FORMATS_HINT = "pip install 'lfmloc[formats]'"
 
 
@@ -180,10 +186,12 @@ def um_to_nm(values_um) -> np.ndarray:
     """
     a = np.asarray(values_um, dtype=float)
     out = np.array(
-        [float(Decimal(repr(float(v))).scaleb(3)) if math.isfinite(v) else float(v) * 1000
-         for v in a.ravel()],
+        [
+            float(Decimal(repr(float(v))).scaleb(3)) if math.isfinite(v) else float(v) * 1000
+            for v in a.ravel()
+        ],
         dtype=float,
-    ).reshape(a.shape)  # fmt: skip
+    ).reshape(a.shape)
     return out
 
 
@@ -341,16 +349,18 @@ def decode_h5_bytes(cells: dict[str, np.ndarray], *, source: str | None = None) 
         for name, (values, unit) in data.items():
             g.create_dataset(name, data=values).attrs["unit"] = unit
         extra = f.create_group("lfmloc")
-        extra.attrs.update({
-            "lfmloc_version": __version__,
-            "source": "" if source is None else str(source),
-            "z_unit": "nm",
-            "phot_unit": "photon",
-            "frame_ix_base": 0,
-            "coordinates": "lfmloc specimen frame: x along sensor columns, y along rows, origin "
-                           "on the optical axis, z = 0 at the native object plane, z > 0 deeper",
-            "sig": "standard errors from the fit's covariance; NaN where the table had none",
-        })  # fmt: skip
+        extra.attrs.update(
+            {
+                "lfmloc_version": __version__,
+                "source": "" if source is None else str(source),
+                "z_unit": "nm",
+                "phot_unit": "photon",
+                "frame_ix_base": 0,
+                "coordinates": "lfmloc specimen frame: x along sensor columns, y along rows, "
+                "origin on the optical axis, z = 0 at the native object plane, z > 0 deeper",
+                "sig": "standard errors from the fit's covariance; NaN where the table had none",
+            }
+        )
         for name, values in cells.items():
             if name not in done:
                 extra.create_dataset(name, data=np.asarray(values, dtype=float))

@@ -164,8 +164,14 @@ def views_figure(lf: LightField, path: str | Path, *, title: str | None = None) 
     fig, ax = plt.subplots(2, 2, figsize=(14, 11), layout="constrained")
     mosaic = lf.mosaic()
     lo, hi = _display_range(mosaic)
-    mos = ax[0, 0].imshow(mosaic, cmap="gray", extent=[-0.5, n - 0.5, n - 0.5, -0.5],
-                          vmin=lo, vmax=hi, interpolation="nearest")
+    mos = ax[0, 0].imshow(
+        mosaic,
+        cmap="gray",
+        extent=[-0.5, n - 0.5, n - 0.5, -0.5],
+        vmin=lo,
+        vmax=hi,
+        interpolation="nearest",
+    )
     ticks = np.unique(np.linspace(0, n - 1, 5).round().astype(int))
     ax[0, 0].set_xticks(ticks, [f"{th[t]:.0f}" for t in ticks])
     ax[0, 0].set_yticks(ticks, [f"{th[t]:.0f}" for t in ticks])
@@ -187,9 +193,14 @@ def views_figure(lf: LightField, path: str | Path, *, title: str | None = None) 
         (ax[1, 1], lf.epi_vertical(c, int(l0)), y, f"x = {x[l0]:.0f} um", "vertical"),
     ):
         lo, hi = _display_range(epi)
-        im = a.imshow(epi, cmap="gray", aspect="auto", vmin=lo, vmax=hi,
-                      extent=[across[0] - um / 2, across[-1] + um / 2, th[-1] + half,
-                              th[0] - half])
+        im = a.imshow(
+            epi,
+            cmap="gray",
+            aspect="auto",
+            vmin=lo,
+            vmax=hi,
+            extent=[across[0] - um / 2, across[-1] + um / 2, th[-1] + half, th[0] - half],
+        )
         ij = "j" if label == "horizontal" else "i"
         a.set_title(f"{label} EPI E[{ij}, {'l' if ij == 'j' else 'k'}] at {where}")
         a.set_xlabel(X_GRID if label == "horizontal" else Y_GRID)
@@ -210,10 +221,15 @@ def atoms_figure(dictionary, path: str | Path, n_show: int = 9) -> Path:
     um = d.optics.lenslet_pitch_specimen_um
     im = None
     for a, m in zip(ax[0], idx, strict=True):
-        im = a.imshow(d.atoms[m], cmap="magma", aspect="auto", vmin=0,
-                      vmax=float(d.atoms[idx].max()),
-                      extent=[-(h + 0.5) * um, (h + 0.5) * um, d.atoms.shape[1] - 0.5, -0.5])
-        a.set_title(f"z = {d.depths_um[m]:g} um", fontsize=9)  # fmt: skip
+        im = a.imshow(
+            d.atoms[m],
+            cmap="magma",
+            aspect="auto",
+            vmin=0,
+            vmax=float(d.atoms[idx].max()),
+            extent=[-(h + 0.5) * um, (h + 0.5) * um, d.atoms.shape[1] - 0.5, -0.5],
+        )
+        a.set_title(f"z = {d.depths_um[m]:g} um", fontsize=9)
         a.set_xlabel("x (um)")
         if a is ax[0, 0]:
             a.set_ylabel("angular sample j")
@@ -221,8 +237,9 @@ def atoms_figure(dictionary, path: str | Path, n_show: int = 9) -> Path:
         else:
             a.set_yticks([])
     fig.colorbar(im, ax=list(ax[0]), fraction=0.02, label="unit-norm atom")
-    fig.suptitle(f"{d.kind} atoms (r* = {d.radius_um:g} um)" if d.kind == "ball" else
-                 f"{d.kind} atoms")  # fmt: skip
+    fig.suptitle(
+        f"{d.kind} atoms (r* = {d.radius_um:g} um)" if d.kind == "ball" else f"{d.kind} atoms"
+    )
     return _save(fig, path)
 
 
@@ -270,11 +287,28 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     fig, ax = plt.subplots(1, 2, figsize=(15, 6.5), layout="constrained")
     im = ax[0].imshow(lf.view(c, c), cmap="gray", extent=ext, vmax=_robust_max(lf.view(c, c)))
     fig.colorbar(im, ax=ax[0], fraction=0.046, label="photons per rectified pixel")
-    sc = ax[0].scatter(cx, cy, c=result.z_um, cmap=cmap, s=60, marker="X", edgecolors="k",
-                       linewidths=0.5, vmin=zlim[0], vmax=zlim[1],
-                       label=f"{what} (colour: depth)")  # fmt: skip
-    fig.colorbar(sc, ax=ax[0], location="bottom", fraction=0.05, pad=0.02, aspect=40,
-                 label=f"depth z of the {what} (um, > 0 deeper)")  # fmt: skip
+    sc = ax[0].scatter(
+        cx,
+        cy,
+        c=result.z_um,
+        cmap=cmap,
+        s=60,
+        marker="X",
+        edgecolors="k",
+        linewidths=0.5,
+        vmin=zlim[0],
+        vmax=zlim[1],
+        label=f"{what} (colour: depth)",
+    )
+    fig.colorbar(
+        sc,
+        ax=ax[0],
+        location="bottom",
+        fraction=0.05,
+        pad=0.02,
+        aspect=40,
+        label=f"depth z of the {what} (um, > 0 deeper)",
+    )
     ax[0].legend(loc="upper right", fontsize=8)
     ax[0].set_title(f"central view, {len(result)} {what}{_grid_note(lf)}")
     im = ax[1].imshow(fg.view(c, c), cmap="gray", extent=ext, vmax=_robust_max(fg.view(c, c)))
@@ -297,12 +331,23 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     ax[0].set_title(f"horizontal EPI at y = {ys[kr]:.0f} um (purified), angle j x x")
     ax[0].set_ylabel("angular sample j")
     _integer_ticks(ax[0].yaxis)
-    im = ax[1].imshow(coef.T, cmap="magma", aspect="auto", origin="lower",
-                      extent=[xs[0] - um / 2, xs[-1] + um / 2, zlim[0], zlim[1]])  # fmt: skip
+    im = ax[1].imshow(
+        coef.T,
+        cmap="magma",
+        aspect="auto",
+        origin="lower",
+        extent=[xs[0] - um / 2, xs[-1] + um / 2, zlim[0], zlim[1]],
+    )
     fig.colorbar(im, ax=ax[1], fraction=0.03, label="photons")
     on_row = np.abs(kf - kr) < 0.5
-    ax[1].scatter(cx[on_row], result.z_um[on_row], facecolors="none", edgecolors="c", s=80,
-                  label=f"fitted {what} on this row")  # fmt: skip
+    ax[1].scatter(
+        cx[on_row],
+        result.z_um[on_row],
+        facecolors="none",
+        edgecolors="c",
+        s=80,
+        label=f"fitted {what} on this row",
+    )
     if on_row.any():
         ax[1].legend(loc="upper right", fontsize=8)
     ax[1].set_title("sparse code: coefficients over depth")
@@ -315,8 +360,9 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
         x = np.zeros((1, d.n_atoms, width), dtype=np.float32)
         x[0, :, h : h + coef.shape[0]] = (coef * scale[None, :]).T
         fit = reconstruct(d.atoms, x)[0][:, h : h + coef.shape[0]]
-        im = ax[2].imshow(fit, cmap="gray", aspect="auto", vmin=0, vmax=float(sh[kr].max()),
-                          extent=epi_ext)  # fmt: skip
+        im = ax[2].imshow(
+            fit, cmap="gray", aspect="auto", vmin=0, vmax=float(sh[kr].max()), extent=epi_ext
+        )
         fig.colorbar(im, ax=ax[2], fraction=0.03, label="photons")
         ax[2].set_title("the fitted atoms: sum of atoms x coefficients")
         ax[2].set_ylabel("angular sample j")
@@ -342,8 +388,18 @@ def report_figures(result, outdir: str | Path, overwrite: bool = False) -> list[
     # 4. 3D scatter
     fig = plt.figure(figsize=(8, 7))
     a3 = fig.add_subplot(projection="3d")
-    s3 = a3.scatter(result.x_um, result.y_um, result.z_um, c=result.z_um, cmap=cmap,
-                    vmin=zlim[0], vmax=zlim[1], s=60, edgecolors="k", depthshade=False)  # fmt: skip
+    s3 = a3.scatter(
+        result.x_um,
+        result.y_um,
+        result.z_um,
+        c=result.z_um,
+        cmap=cmap,
+        vmin=zlim[0],
+        vmax=zlim[1],
+        s=60,
+        edgecolors="k",
+        depthshade=False,
+    )
     a3.set_xlabel("x (um, sensor frame)")
     a3.set_ylabel("y (um, sensor frame)")
     a3.set_zlabel("z (um, deeper >)")
@@ -387,29 +443,54 @@ def traces_figure(
     if summary is not None and extent_um is not None:
         im = ax_xy.imshow(summary, cmap="gray", extent=extent_um)
         fig.colorbar(im, ax=ax_xy, fraction=0.046, label="mean photons per pixel per frame")
-    sc = ax_xy.scatter(cells["x_um"], cells["y_um"], c=cells["z_um"], cmap=depth_colormap(), s=50,
-                       edgecolors="k", label="cells")  # fmt: skip
+    sc = ax_xy.scatter(
+        cells["x_um"],
+        cells["y_um"],
+        c=cells["z_um"],
+        cmap=depth_colormap(),
+        s=50,
+        edgecolors="k",
+        label="cells",
+    )
     for i, x, y in zip(ids, cells["x_um"], cells["y_um"], strict=True):
-        ax_xy.annotate(str(i), (x, y), xytext=(4, 4), textcoords="offset points", fontsize=8,
-                       color="y" if summary is not None else "k")  # fmt: skip
+        ax_xy.annotate(
+            str(i),
+            (x, y),
+            xytext=(4, 4),
+            textcoords="offset points",
+            fontsize=8,
+            color="y" if summary is not None else "k",
+        )
     if summary is None:
         ax_xy.invert_yaxis()
-    ax_xy.set(xlabel="x (um, sensor frame)", ylabel="y (um, sensor frame)",
-              title="cells over the mean image", aspect="equal")
+    ax_xy.set(
+        xlabel="x (um, sensor frame)",
+        ylabel="y (um, sensor frame)",
+        title="cells over the mean image",
+        aspect="equal",
+    )
     fig.colorbar(sc, ax=ax_xy, fraction=0.046, label="z (um, > 0 deeper)")
-    ax_xz.scatter(cells["x_um"], cells["z_um"], c=cells["z_um"], cmap=depth_colormap(), s=50,
-                  edgecolors="k")  # fmt: skip
+    ax_xz.scatter(
+        cells["x_um"], cells["z_um"], c=cells["z_um"], cmap=depth_colormap(), s=50, edgecolors="k"
+    )
     for i, x, z in zip(ids, cells["x_um"], cells["z_um"], strict=True):
         ax_xz.annotate(str(i), (x, z), xytext=(4, 4), textcoords="offset points", fontsize=8)
     ax_xz.invert_yaxis()
-    ax_xz.set(xlabel="x (um, sensor frame)", ylabel="z (um, > 0 deeper)",
-              title="cells in depth (x-z)")
+    ax_xz.set(
+        xlabel="x (um, sensor frame)", ylabel="z (um, > 0 deeper)", title="cells in depth (x-z)"
+    )
     ax_xz.set_box_aspect(1.0)
     finite = dff[np.isfinite(dff)]
     vmax = float(np.percentile(finite, 99)) if finite.size else 1.0
-    hm = ax_heat.imshow(dff.T, aspect="auto", cmap="magma", vmin=min(0.0, vmax), vmax=vmax,
-                        extent=[t[0], t[-1] + 1 / frame_rate_hz, n_cells - 0.5, -0.5],
-                        interpolation="nearest")  # fmt: skip
+    hm = ax_heat.imshow(
+        dff.T,
+        aspect="auto",
+        cmap="magma",
+        vmin=min(0.0, vmax),
+        vmax=vmax,
+        extent=[t[0], t[-1] + 1 / frame_rate_hz, n_cells - 0.5, -0.5],
+        interpolation="nearest",
+    )
     ax_heat.set(xlabel="time (s)", ylabel="cell (row of cells.csv)", title="ΔF/F of every cell")
     fig.colorbar(hm, ax=ax_heat, label="ΔF/F", shrink=0.9, pad=0.01)
     spread = np.nanstd(dff, axis=0) if n_frames > 1 else np.zeros(n_cells)
@@ -427,8 +508,11 @@ def traces_figure(
         if bad.any():
             ax_tr.plot(t[bad], np.full(int(bad.sum()), offset), "rx", ms=5)
         offset += 1.2
-    ax_tr.set(xlabel="time (s)", ylabel="photons, each trace scaled to its range",
-              title=f"the {len(order)} most active cells (red x: frames that failed)")  # fmt: skip
+    ax_tr.set(
+        xlabel="time (s)",
+        ylabel="photons, each trace scaled to its range",
+        title=f"the {len(order)} most active cells (red x: frames that failed)",
+    )
     ax_tr.set_yticks([])
     ax_tr.legend(loc="upper left", fontsize=8, framealpha=0.8, ncols=min(3, max(1, len(order))))
     ax_tr.set_ylim(-0.2, max(offset, 1.2) + 0.5)

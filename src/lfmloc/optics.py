@@ -66,9 +66,12 @@ MAX_NATIVE_PLANE_OFFSET_UM = 1000.0
 DEPTH_OFFSET_SIG_UM = 0.2
 DEPTH_SCALE_SIG_REL = 0.015
 #: Fields that old TOML files may lack, with the value they then take.
-OPTIONAL_FIELDS = {"zernike_rad": (), "native_plane_offset_um": 0.0,
-                   "depth_offset_sig_um": DEPTH_OFFSET_SIG_UM,
-                   "depth_scale_sig_rel": DEPTH_SCALE_SIG_REL}  # fmt: skip
+OPTIONAL_FIELDS = {
+    "zernike_rad": (),
+    "native_plane_offset_um": 0.0,
+    "depth_offset_sig_um": DEPTH_OFFSET_SIG_UM,
+    "depth_scale_sig_rel": DEPTH_SCALE_SIG_REL,
+}
 
 
 class FNumberMismatchWarning(UserWarning):
@@ -114,20 +117,47 @@ class FieldRange(NamedTuple):
 FIELD_RANGES = {
     "magnification": FieldRange(0.0, 1000.0, False, "an objective magnification", 2.0, 150.0),
     "numerical_aperture": FieldRange(
-        0.0, 1.7, False, "NA = n sin(alpha) is below the immersion index, at most 1.7 for the "
-        "densest immersion media", 0.05, 1.5),
-    "medium_index": FieldRange(1.0, 2.0, True, "no medium has an index below vacuum's 1; "
-                               "immersion media stay below 2", 1.0, 1.6),
-    "wavelength_um": FieldRange(0.3, 2.0, True, "a fluorescence emission wavelength, near-UV "
-                                "to near-IR, in micrometres", 0.38, 1.0),
-    "tube_focal_length_mm": FieldRange(0.0, 5000.0, False, "a tube-lens focal length in "
-                                       "millimetres", 50.0, 500.0),
-    "lenslet_pitch_um": FieldRange(1.0, 10000.0, True, "a microlens must be larger than the "
-                                   "wavelength to focus it", 20.0, 2000.0),
-    "lenslet_focal_length_um": FieldRange(0.0, 1e6, False, "a microlens focal length in "
-                                          "micrometres", 100.0, 1e5),
-    "pixel_size_um": FieldRange(0.2, 1000.0, True, "a camera pixel pitch in micrometres",
-                                1.0, 50.0),
+        0.0,
+        1.7,
+        False,
+        "NA = n sin(alpha) is below the immersion index, at most 1.7 for the "
+        "densest immersion media",
+        0.05,
+        1.5,
+    ),
+    "medium_index": FieldRange(
+        1.0,
+        2.0,
+        True,
+        "no medium has an index below vacuum's 1; immersion media stay below 2",
+        1.0,
+        1.6,
+    ),
+    "wavelength_um": FieldRange(
+        0.3,
+        2.0,
+        True,
+        "a fluorescence emission wavelength, near-UV to near-IR, in micrometres",
+        0.38,
+        1.0,
+    ),
+    "tube_focal_length_mm": FieldRange(
+        0.0, 5000.0, False, "a tube-lens focal length in millimetres", 50.0, 500.0
+    ),
+    "lenslet_pitch_um": FieldRange(
+        1.0,
+        10000.0,
+        True,
+        "a microlens must be larger than the wavelength to focus it",
+        20.0,
+        2000.0,
+    ),
+    "lenslet_focal_length_um": FieldRange(
+        0.0, 1e6, False, "a microlens focal length in micrometres", 100.0, 1e5
+    ),
+    "pixel_size_um": FieldRange(
+        0.2, 1000.0, True, "a camera pixel pitch in micrometres", 1.0, 50.0
+    ),
     "relay_magnification": FieldRange(0.01, 100.0, True, "a relay magnification", 0.1, 10.0),
 }
 
@@ -329,8 +359,10 @@ class Microscope:
                 f"+-{MAX_NATIVE_PLANE_OFFSET_UM:g} um"
             )
         object.__setattr__(self, "native_plane_offset_um", float(off))
-        for name, hi in (("depth_offset_sig_um", MAX_NATIVE_PLANE_OFFSET_UM),
-                         ("depth_scale_sig_rel", 1.0)):  # fmt: skip
+        for name, hi in (
+            ("depth_offset_sig_um", MAX_NATIVE_PLANE_OFFSET_UM),
+            ("depth_scale_sig_rel", 1.0),
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= hi:
                 raise OpticsError(f"{name} must be a number from 0 to {hi:g}, got {v!r}")
@@ -349,8 +381,11 @@ class Microscope:
         [0.5, 0.5]
         """
         dz = np.asarray(z_um, float) - self.native_plane_offset_um
-        return np.sqrt(np.asarray(z_sig_fit_um, float) ** 2 + self.depth_offset_sig_um**2
-                       + (self.depth_scale_sig_rel * dz) ** 2)  # fmt: skip
+        return np.sqrt(
+            np.asarray(z_sig_fit_um, float) ** 2
+            + self.depth_offset_sig_um**2
+            + (self.depth_scale_sig_rel * dz) ** 2
+        )
 
     # ------------------------------------------------------------------ presets, I/O
     @classmethod

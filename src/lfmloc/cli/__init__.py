@@ -31,14 +31,25 @@ from . import (
     simulate,
     traces,
     views,
-)  # fmt: skip
+)
 
 __all__ = ["main", "build_parser"]
 
 COMMANDS = (
-    optics, simulate, calibrate, views, dictionary, localize, traces, render, fit_psf, evaluate,
-    export, cache, demo,
-)  # fmt: skip
+    optics,
+    simulate,
+    calibrate,
+    views,
+    dictionary,
+    localize,
+    traces,
+    render,
+    fit_psf,
+    evaluate,
+    export,
+    cache,
+    demo,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -79,15 +79,20 @@ def decay_time(text: str) -> float | str:
 
 def subcommand(sub, name: str, help: str, description: str | None = None):
     """A command's parser: its help line, its description, every default shown."""
-    return sub.add_parser(name, help=help, description=description or help,
-                          formatter_class=Formatter)  # fmt: skip
+    return sub.add_parser(
+        name, help=help, description=description or help, formatter_class=Formatter
+    )
 
 
 # ----------------------------------------------------------------------------- the optics
 def add_optics(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--preset", choices=PRESETS, default=None,
-                   help="built-in instrument (default: song2020, the paper's)")  # fmt: skip
+    g.add_argument(
+        "--preset",
+        choices=PRESETS,
+        default=None,
+        help="built-in instrument (default: song2020, the paper's)",
+    )
     g.add_argument("--optics", metavar="FILE", help="instrument description (TOML)")
 
 
@@ -110,26 +115,46 @@ def optics_line(args: argparse.Namespace, scope: Microscope) -> str:
 # ----------------------------------------------------------------------------- the camera
 def add_camera(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
-        "camera", "how ADU become photons; without these the simulator's camera is assumed "
-        "(and said so)",
-    )  # fmt: skip
-    g.add_argument("--offset-adu", type=nonnegative_float, default=None,
-                   help="camera offset (ADU); 0 for offset-corrected frames")  # fmt: skip
-    g.add_argument("--dark", metavar="DARK.tif", default=None,
-                   help="a dark frame (or stack): its mean is the offset, its spread the read "
-                        "noise")  # fmt: skip
-    g.add_argument("--gain-e-per-adu", "--gain", dest="gain_e_per_adu", type=positive_float,
-                   default=None, help="photo-electrons per ADU (--gain: old spelling)")  # fmt: skip
-    g.add_argument("--read-noise-e", type=nonnegative_float, default=None,
-                   help="read noise (electrons rms)")  # fmt: skip
-    g.add_argument("--saturation-adu", type=positive_int, default=None,
-                   help="saturation level (ADU; default the file's integer maximum)")
+        "camera",
+        "how ADU become photons; without these the simulator's camera is assumed (and said so)",
+    )
+    g.add_argument(
+        "--offset-adu",
+        type=nonnegative_float,
+        default=None,
+        help="camera offset (ADU); 0 for offset-corrected frames",
+    )
+    g.add_argument(
+        "--dark",
+        metavar="DARK.tif",
+        default=None,
+        help="a dark frame (or stack): its mean is the offset, its spread the read noise",
+    )
+    g.add_argument(
+        "--gain-e-per-adu",
+        "--gain",
+        dest="gain_e_per_adu",
+        type=positive_float,
+        default=None,
+        help="photo-electrons per ADU (--gain: old spelling)",
+    )
+    g.add_argument(
+        "--read-noise-e", type=nonnegative_float, default=None, help="read noise (electrons rms)"
+    )
+    g.add_argument(
+        "--saturation-adu",
+        type=positive_int,
+        default=None,
+        help="saturation level (ADU; default the file's integer maximum)",
+    )
 
 
 def camera_options(args: argparse.Namespace) -> dict:
     """:func:`lfmloc.data.camera_from`'s keyword arguments from the camera flags."""
-    return {k: getattr(args, k) for k in ("offset_adu", "dark", "gain_e_per_adu",
-                                          "read_noise_e", "saturation_adu")}  # fmt: skip
+    return {
+        k: getattr(args, k)
+        for k in ("offset_adu", "dark", "gain_e_per_adu", "read_noise_e", "saturation_adu")
+    }
 
 
 def load_camera(args: argparse.Namespace, dtype: np.dtype | None = None) -> tuple[Camera, dict]:
@@ -145,11 +170,17 @@ def camera_lines(cam: Camera, source: dict) -> list[str]:
 
 # ----------------------------------------------------------------------------- depths
 def add_depths(p: argparse.ArgumentParser, default=(-60.0, 60.0, 1.0), what="of the atoms"):
-    p.add_argument("--depths-um", "--depths", dest="depths", type=finite_float, nargs=3,
-                   default=None if default is None else list(default),
-                   metavar=("LOW", "HIGH", "STEP"),
-                   help=f"depth grid {what} (um, > 0 deeper; --depths: old spelling)"
-                   + ("" if default is not None else "; default -60 60 1"))  # fmt: skip
+    p.add_argument(
+        "--depths-um",
+        "--depths",
+        dest="depths",
+        type=finite_float,
+        nargs=3,
+        default=None if default is None else list(default),
+        metavar=("LOW", "HIGH", "STEP"),
+        help=f"depth grid {what} (um, > 0 deeper; --depths: old spelling)"
+        + ("" if default is not None else "; default -60 60 1"),
+    )
 
 
 def add_radius_fit(p) -> None:
@@ -157,14 +188,22 @@ def add_radius_fit(p) -> None:
     from ..localize.settings import Settings
 
     lo, hi = Settings().radius_range_rel
-    p.add_argument("--radius-range-rel", type=positive_float, nargs=2, default=None,
-                   metavar=("LOW", "HIGH"),
-                   help="the cells' radius is fitted in this range relative to --radius-um "
-                        f"(default {lo:g} {hi:g}: {5 * lo:g}-{5 * hi:g} um for 5 um; a ball "
-                        "stack per 0.6 r* to build once)")  # fmt: skip
-    p.add_argument("--fixed-radius", action="store_true",
-                   help="hold every cell's radius at --radius-um (and try a 2 um ball where "
-                        "that explains a cell poorly) instead of fitting it")
+    p.add_argument(
+        "--radius-range-rel",
+        type=positive_float,
+        nargs=2,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="the cells' radius is fitted in this range relative to --radius-um "
+        f"(default {lo:g} {hi:g}: {5 * lo:g}-{5 * hi:g} um for 5 um; a ball "
+        "stack per 0.6 r* to build once)",
+    )
+    p.add_argument(
+        "--fixed-radius",
+        action="store_true",
+        help="hold every cell's radius at --radius-um (and try a 2 um ball where "
+        "that explains a cell poorly) instead of fitting it",
+    )
 
 
 def radius_fit_changes(args: argparse.Namespace) -> dict:
@@ -213,5 +252,6 @@ def warn(message: str) -> None:
 
 def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings) -> OpenedData:
     """:func:`lfmloc.data.open_data` with the flags ``--grid``, ``--white`` and the camera's."""
-    return data.open_data(path, scope, settings, grid=args.grid, white=args.white,
-                          camera=camera_options(args))  # fmt: skip
+    return data.open_data(
+        path, scope, settings, grid=args.grid, white=args.white, camera=camera_options(args)
+    )

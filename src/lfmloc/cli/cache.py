@@ -10,12 +10,14 @@ from . import _common as c
 
 def add(sub) -> None:
     p = c.subcommand(
-        sub, "cache", "show or clear the on-disk cache of wave-optics patterns",
+        sub,
+        "cache",
+        "show or clear the on-disk cache of wave-optics patterns",
         "Patterns, source stacks and dictionaries are computed once per instrument and kept "
         "in $LFMLOC_CACHE_DIR (default ~/.cache/lfmloc), held to $LFMLOC_CACHE_MAX_GB "
         f"gigabytes (default {cache.DEFAULT_MAX_GB:g}; 0 or none: no cap) by deleting the "
         "least recently used entries.",
-    )  # fmt: skip
+    )
     p.add_argument(
         "action", choices=("info", "clear"), help="show the sizes and the cap, or delete them"
     )

@@ -15,8 +15,9 @@ from . import _common as c
 def add(sub) -> None:
     p = c.subcommand(sub, "calibrate", "estimate the lenslet grid from a white image or data")
     p.add_argument("white", metavar="WHITE.tif", nargs="?", help="white (flat-field) image")
-    p.add_argument("--from-data", metavar="RAW.tif",
-                   help="no white image: use a frame, or the mean of a stack")  # fmt: skip
+    p.add_argument(
+        "--from-data", metavar="RAW.tif", help="no white image: use a frame, or the mean of a stack"
+    )
     c.add_optics(p)
     p.add_argument("--out", required=True, help="grid.json to write")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")

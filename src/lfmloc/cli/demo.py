@@ -21,9 +21,11 @@ from .simulate import OUTPUTS, add_arguments, simulate_to_dir
 
 def add(sub) -> None:
     p = c.subcommand(
-        sub, "demo", "the main job on the built-in default: simulate, calibrate, localize, "
-        "evaluate", __doc__,
-    )  # fmt: skip
+        sub,
+        "demo",
+        "the main job on the built-in default: simulate, calibrate, localize, evaluate",
+        __doc__,
+    )
     add_arguments(p, demo=True)
     p.set_defaults(func=run)
 
@@ -65,8 +67,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"camera: the simulator's, known here ({camera.describe()})")
     lo, hi = args.depth_range
     settings = Settings(  # the atoms reach 10 um beyond the simulated depths
-        depth_min_um=float(np.floor(lo)) - 10.0, depth_max_um=float(np.ceil(hi)) + 10.0,
-    )  # fmt: skip
+        depth_min_um=float(np.floor(lo)) - 10.0,
+        depth_max_um=float(np.ceil(hi)) + 10.0,
+    )
     t0 = time.perf_counter()
     models = prepare(sized, settings, progress=not args.quiet, log=print)
     t_models = time.perf_counter() - t0

@@ -14,8 +14,9 @@ def add(sub) -> None:
     p = c.subcommand(sub, "dictionary", "build the depth dictionary of EPI atoms")
     c.add_optics(p)
     p.add_argument("--kind", choices=("ball", "point", "ray"), default="ball", help="atoms")
-    p.add_argument("--radius-um", type=c.positive_float, default=5.0,
-                   help="ball radius r* of the atoms (um)")  # fmt: skip
+    p.add_argument(
+        "--radius-um", type=c.positive_float, default=5.0, help="ball radius r* of the atoms (um)"
+    )
     c.add_depths(p)
     p.add_argument("--out", required=True, help="dictionary file to write (.npz)")
     p.add_argument("--png", default=None, help="also draw the atoms into this PNG")
@@ -38,8 +39,9 @@ def run(args: argparse.Namespace) -> int:
     if len(depths) > MAX_DEPTHS:
         raise LfmlocError(f"{len(depths)} depths is more than {MAX_DEPTHS}; use a larger step")
     reach = float(max(abs(depths[0]), abs(depths[-1])))
-    forward.check_depths_in_model(scope, [reach + (args.radius_um if args.kind == "ball" else 0)],
-                              "--depths-um")  # fmt: skip
+    forward.check_depths_in_model(
+        scope, [reach + (args.radius_um if args.kind == "ball" else 0)], "--depths-um"
+    )
     print(c.optics_line(args, scope))
     t0 = time.perf_counter()
     d = build_dictionary(

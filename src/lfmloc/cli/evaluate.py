@@ -26,8 +26,9 @@ def add(sub) -> None:
     )
     p.add_argument("estimate", metavar="EST.csv", help="cells.csv from lfmloc localize")
     p.add_argument("truth", metavar="TRUTH.csv", help="truth.csv (x_um, y_um, z_um columns)")
-    p.add_argument("--max-dist-um", type=c.positive_float, default=10.0,
-                   help="matching gate (um, 3D)")  # fmt: skip
+    p.add_argument(
+        "--max-dist-um", type=c.positive_float, default=10.0, help="matching gate (um, 3D)"
+    )
     p.add_argument("--json", action="store_true", help="print JSON (NaN as null)")
     p.set_defaults(func=run)
 
@@ -39,8 +40,11 @@ def run(args: argparse.Namespace) -> int:
     est = lio.read_table(args.estimate, required=cols)
     tru = lio.read_table(args.truth, required=cols)
     ev = evaluate(
-        np.column_stack([est[k] for k in cols]), np.column_stack([tru[k] for k in cols]),
-        args.max_dist_um, estimate_frames=est.get("frame"), truth_frames=tru.get("frame"),
-    )  # fmt: skip
+        np.column_stack([est[k] for k in cols]),
+        np.column_stack([tru[k] for k in cols]),
+        args.max_dist_um,
+        estimate_frames=est.get("frame"),
+        truth_frames=tru.get("frame"),
+    )
     print(lio.dumps(ev.to_dict()) if args.json else ev.table())
     return 0

@@ -43,7 +43,7 @@ def add(sub) -> None:
         help="the file to write: .csv for thunderstorm, .h5 or .hdf5 for decode",
     )
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
-    p.set_defaults(func=run)  # fmt: skip
+    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,8 +71,13 @@ def run(args: argparse.Namespace) -> int:
         c.warn(str(w.message))
     write_export(out, cells, args.to, overwrite=args.force, source=str(src))
     n, frames = len(cells["x_um"]), len(set(cells["frame"].tolist()))
-    what = ("ThunderSTORM CSV (nm, frames from 1)" if args.to == "thunderstorm"
-            else "DECODE HDF5 emitter set (nm, frame_ix from 0)")  # fmt: skip
-    print(f"wrote {out}: {n} cell{'s' if n != 1 else ''} from {frames} "
-          f"frame{'s' if frames != 1 else ''}, {what}")  # fmt: skip
+    what = (
+        "ThunderSTORM CSV (nm, frames from 1)"
+        if args.to == "thunderstorm"
+        else "DECODE HDF5 emitter set (nm, frame_ix from 0)"
+    )
+    print(
+        f"wrote {out}: {n} cell{'s' if n != 1 else ''} from {frames} "
+        f"frame{'s' if frames != 1 else ''}, {what}"
+    )
     return 0

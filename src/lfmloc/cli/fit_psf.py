@@ -31,17 +31,36 @@ def add(sub) -> None:
     c.add_optics(p)
     c.add_camera(p)
     c.add_depths(p, default=(-40.0, 40.0, 1.0), what="searched for beads")
-    p.add_argument("--parameters", default="lenslet_focal_length_um,spherical_rad",
-                   help=f"comma-separated, from: {', '.join(PARAMETERS)}")
-    p.add_argument("--max-beads", type=c.positive_int, default=24,  # at least 3 (checked)
-                   help="at most this many isolated beads, spread over depth")
-    p.add_argument("--min-snr", type=c.positive_float, default=50.0,
-                   help="a bead's brightness over its standard error")
-    p.add_argument("--min-explained", type=c.fraction, default=0.3,
-                   help="acceptance of the beads found with the given optics: lower than "
-                        "localize's, since the optics to correct explain real beads poorly")
-    p.add_argument("--max-evaluations", type=c.positive_int, default=40,
-                   help="evaluations of all beads' residuals by the solver")
+    p.add_argument(
+        "--parameters",
+        default="lenslet_focal_length_um,spherical_rad",
+        help=f"comma-separated, from: {', '.join(PARAMETERS)}",
+    )
+    p.add_argument(
+        "--max-beads",
+        type=c.positive_int,
+        default=24,  # at least 3 (checked)
+        help="at most this many isolated beads, spread over depth",
+    )
+    p.add_argument(
+        "--min-snr",
+        type=c.positive_float,
+        default=50.0,
+        help="a bead's brightness over its standard error",
+    )
+    p.add_argument(
+        "--min-explained",
+        type=c.fraction,
+        default=0.3,
+        help="acceptance of the beads found with the given optics: lower than "
+        "localize's, since the optics to correct explain real beads poorly",
+    )
+    p.add_argument(
+        "--max-evaluations",
+        type=c.positive_int,
+        default=40,
+        help="evaluations of all beads' residuals by the solver",
+    )
     p.add_argument("--out", required=True, help="the fitted optics (TOML)")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -61,16 +80,17 @@ def run(args: argparse.Namespace) -> int:
     if not names or unknown:
         raise LfmlocError(f"--parameters {args.parameters!r}: choose from {', '.join(PARAMETERS)}")
     if "numerical_aperture" in names and "lenslet_focal_length_um" in names:
-        raise LfmlocError("--parameters: numerical_aperture and lenslet_focal_length_um set the "
-                          "same micro-image size; fit one of the two")  # fmt: skip
+        raise LfmlocError(
+            "--parameters: numerical_aperture and lenslet_focal_length_um set the "
+            "same micro-image size; fit one of the two"
+        )
     out = Path(args.out)
     if out.suffix.lower() != ".toml":
         raise LfmlocError(f"--out {out}: the optics are written as TOML; name the file *.toml")
     side = out.with_suffix(".json")
     if args.max_beads < 3:
         raise LfmlocError(f"--max-beads {args.max_beads}: the fit needs at least 3 beads")
-    inputs = {Path(p).resolve() for p in (args.raw, args.grid, getattr(args, "optics", None))
-              if p}  # fmt: skip
+    inputs = {Path(p).resolve() for p in (args.raw, args.grid, getattr(args, "optics", None)) if p}
     for o in (out, side):
         if o.resolve() in inputs:
             raise LfmlocError(f"--out {out} would overwrite the input {o}; choose another name")
@@ -85,9 +105,15 @@ def run(args: argparse.Namespace) -> int:
     forward.check_depths_in_model(sized, [max(abs(lo), abs(hi))], "--depths-um")
     grid = c.load_grid(args.grid, shape, scope)
     camera, camera_source = c.load_camera(args, frames.info.dtype)
-    settings = Settings(kind="point", radius_um=0.0, small_radius_um=None, depth_min_um=lo,
-                        depth_max_um=hi, depth_step_um=step,
-                        min_explained=args.min_explained)  # fmt: skip
+    settings = Settings(
+        kind="point",
+        radius_um=0.0,
+        small_radius_um=None,
+        depth_min_um=lo,
+        depth_max_um=hi,
+        depth_step_um=step,
+        min_explained=args.min_explained,
+    )
     raw = frames[0]
     check_structure(rectify(check_frame(raw, camera), sized, grid))  # before the models
     print(c.optics_line(args, scope))
@@ -95,17 +121,30 @@ def run(args: argparse.Namespace) -> int:
         print(line)
     t0 = time.perf_counter()
     models = prepare(sized, settings, progress=not args.quiet, log=print)
-    res = localize(raw, models, grid, camera, settings=settings, keep_intermediate=True,
-                   progress=not args.quiet)  # fmt: skip
-    beads = select_beads(res.fits or [], res.lightfield, n_max=args.max_beads,
-                         min_snr=args.min_snr)
-    print(f"{len(res)} beads localized with the given optics; {len(beads)} isolated and "
-          f"significant enough to fit to")  # fmt: skip
+    res = localize(
+        raw,
+        models,
+        grid,
+        camera,
+        settings=settings,
+        keep_intermediate=True,
+        progress=not args.quiet,
+    )
+    beads = select_beads(res.fits or [], res.lightfield, n_max=args.max_beads, min_snr=args.min_snr)
+    print(
+        f"{len(res)} beads localized with the given optics; {len(beads)} isolated and "
+        f"significant enough to fit to"
+    )
     if len(beads) < 3:
         raise LfmlocError(too_few_beads(res.fits or [], res.lightfield, args.min_snr))
-    fit = fit_psf(res.lightfield, res.fits or [], beads, parameters=names,
-                  read_variance=camera.read_variance_photons,
-                  max_nfev=args.max_evaluations)  # fmt: skip
+    fit = fit_psf(
+        res.lightfield,
+        res.fits or [],
+        beads,
+        parameters=names,
+        read_variance=camera.read_variance_photons,
+        max_nfev=args.max_evaluations,
+    )
     print(fit.table())
     for note in fit.notes:
         c.warn(note)
@@ -113,17 +152,28 @@ def run(args: argparse.Namespace) -> int:
     header = f"# fitted by lfmloc fit-psf to {len(beads)} beads of {args.raw}\n# {changes}\n"
     lio.write_bytes(out, (header + fit.optics.to_toml()).encode(), overwrite=args.force)
     record = {
-        "raw": str(args.raw), "grid": str(args.grid), "optics_in": c.optics_line(args, scope),
-        "camera": camera.to_dict(), "camera_source": camera_source,
-        "beads_localized": len(res), "beads_fitted": len(beads),
-        "nominal": fit.nominal, "fitted": fit.values, "standard_errors": fit.sigmas,
-        "median_chi2_red": {"nominal": float(_median(fit.chi2_red_nominal)),
-                            "fitted": float(_median(fit.chi2_red_fitted))},
-        "median_explained": {"nominal": float(_median(fit.explained_nominal)),
-                             "fitted": float(_median(fit.explained_fitted))},
-        "evaluations": fit.nfev, "notes": list(fit.notes),
+        "raw": str(args.raw),
+        "grid": str(args.grid),
+        "optics_in": c.optics_line(args, scope),
+        "camera": camera.to_dict(),
+        "camera_source": camera_source,
+        "beads_localized": len(res),
+        "beads_fitted": len(beads),
+        "nominal": fit.nominal,
+        "fitted": fit.values,
+        "standard_errors": fit.sigmas,
+        "median_chi2_red": {
+            "nominal": float(_median(fit.chi2_red_nominal)),
+            "fitted": float(_median(fit.chi2_red_fitted)),
+        },
+        "median_explained": {
+            "nominal": float(_median(fit.explained_nominal)),
+            "fitted": float(_median(fit.explained_fitted)),
+        },
+        "evaluations": fit.nfev,
+        "notes": list(fit.notes),
         "seconds": round(time.perf_counter() - t0, 1),
-    }  # fmt: skip
+    }
     lio.write_json(side, record, overwrite=args.force)
     print(f"wrote {out} and {side}; use it with: lfmloc localize ... --optics {out}")
     return 0

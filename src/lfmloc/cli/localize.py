@@ -25,59 +25,112 @@ def add(sub) -> None:
     p = c.subcommand(
         sub, "localize", "find the cells in a raw image (or every frame of a stack)", __doc__
     )
-    p.add_argument("raw", metavar="RAW.tif",
-                   help="a raw light-field frame or stack (TIFF, a folder of TIFFs, .npy, or an "
-                        "OME-Zarr folder: pip install 'lfmloc[zarr]')")  # fmt: skip
+    p.add_argument(
+        "raw",
+        metavar="RAW.tif",
+        help="a raw light-field frame or stack (TIFF, a folder of TIFFs, .npy, or an "
+        "OME-Zarr folder: pip install 'lfmloc[zarr]')",
+    )
     p.add_argument("--white", default=None, help="white image to calibrate the grid from")
     p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
     c.add_optics(p)
     g = p.add_argument_group("model and pipeline")
-    g.add_argument("--kind", choices=("ball", "point", "ray"), default="ball",
-                   help="atoms of the dictionary")  # fmt: skip
-    g.add_argument("--radius-um", type=c.nonnegative_float, default=None,
-                   help="radius r* of the cells (um) in the atoms and the fit; 0 fits points "
-                        "(default: 5, or 0 with --kind point)")  # fmt: skip
+    g.add_argument(
+        "--kind", choices=("ball", "point", "ray"), default="ball", help="atoms of the dictionary"
+    )
+    g.add_argument(
+        "--radius-um",
+        type=c.nonnegative_float,
+        default=None,
+        help="radius r* of the cells (um) in the atoms and the fit; 0 fits points "
+        "(default: 5, or 0 with --kind point)",
+    )
     c.add_radius_fit(g)
     c.add_depths(g, default=None, what="of the atoms and the fit")
     g.add_argument("--dictionary", default=None, help="a dictionary file from lfmloc dictionary")
-    g.add_argument("--purify", choices=("highpass", "svd", "rpca", "svd+highpass", "none"),
-                   default=None, help="background removal before coding (default highpass)")
+    g.add_argument(
+        "--purify",
+        choices=("highpass", "svd", "rpca", "svd+highpass", "none"),
+        default=None,
+        help="background removal before coding (default highpass)",
+    )
     g.add_argument("--horizontal-only", action="store_true", help="code horizontal EPIs only")
-    g.add_argument("--no-refine", action="store_true",
-                   help="positions from the coefficients (no continuous fit)")  # fmt: skip
-    g.add_argument("--threshold", type=c.fraction, default=None,
-                   help="also a detection threshold relative to the strongest response "
-                        "(the paper's; default none: thresholds follow the noise)")
+    g.add_argument(
+        "--no-refine",
+        action="store_true",
+        help="positions from the coefficients (no continuous fit)",
+    )
+    g.add_argument(
+        "--threshold",
+        type=c.fraction,
+        default=None,
+        help="also a detection threshold relative to the strongest response "
+        "(the paper's; default none: thresholds follow the noise)",
+    )
     from ..localize.settings import DETECT_SIGMA_FIT, DETECT_SIGMA_NO_FIT, Settings
 
     d = Settings()
-    g.add_argument("--lam-sigma", type=c.positive_float, default=None,
-                   help=f"sparsity weight in units of the frame's noise (default {d.lam_sigma:g})")
-    g.add_argument("--detect-sigma", type=c.nonnegative_float, default=None,
-                   help="a candidate's photons over one atom's noise-equivalent photons "
-                        f"(default {DETECT_SIGMA_FIT:g}; {DETECT_SIGMA_NO_FIT:g} with "
-                        "--no-refine)")
-    g.add_argument("--detect-rounds", type=c.positive_int, default=None,
-                   help="detection rounds on the residual of the cells found; more find more "
-                        f"in dense bead fields (default {d.detect_rounds})")
-    g.add_argument("--min-snr", type=c.nonnegative_float, default=None,
-                   help=f"acceptance: brightness over its standard error (default {d.min_snr:g})")
-    g.add_argument("--min-explained", type=c.fraction, default=None,
-                   help="acceptance: the fraction of the light around a cell its model explains "
-                        f"(default {d.min_explained:g})")
-    g.add_argument("--min-blob-delta", type=float, default=None,
-                   help="acceptance: how much better a cell explains its window than a diffuse "
-                        "blob, in chi-square units; 0 suits beads (default: not applied)")
-    g.add_argument("--paper", action="store_true",
-                   help="the paper's configuration: rank-1 SVD, horizontal EPIs, no fit")
+    g.add_argument(
+        "--lam-sigma",
+        type=c.positive_float,
+        default=None,
+        help=f"sparsity weight in units of the frame's noise (default {d.lam_sigma:g})",
+    )
+    g.add_argument(
+        "--detect-sigma",
+        type=c.nonnegative_float,
+        default=None,
+        help="a candidate's photons over one atom's noise-equivalent photons "
+        f"(default {DETECT_SIGMA_FIT:g}; {DETECT_SIGMA_NO_FIT:g} with "
+        "--no-refine)",
+    )
+    g.add_argument(
+        "--detect-rounds",
+        type=c.positive_int,
+        default=None,
+        help="detection rounds on the residual of the cells found; more find more "
+        f"in dense bead fields (default {d.detect_rounds})",
+    )
+    g.add_argument(
+        "--min-snr",
+        type=c.nonnegative_float,
+        default=None,
+        help=f"acceptance: brightness over its standard error (default {d.min_snr:g})",
+    )
+    g.add_argument(
+        "--min-explained",
+        type=c.fraction,
+        default=None,
+        help="acceptance: the fraction of the light around a cell its model explains "
+        f"(default {d.min_explained:g})",
+    )
+    g.add_argument(
+        "--min-blob-delta",
+        type=float,
+        default=None,
+        help="acceptance: how much better a cell explains its window than a diffuse "
+        "blob, in chi-square units; 0 suits beads (default: not applied)",
+    )
+    g.add_argument(
+        "--paper",
+        action="store_true",
+        help="the paper's configuration: rank-1 SVD, horizontal EPIs, no fit",
+    )
     c.add_camera(p)
     p.add_argument("--out", required=True, help="cells.csv to write (and cells.json beside it)")
-    p.add_argument("--report", default=None, metavar="DIR",
-                   help="write figures, model.tif and residual.tif (the answer's forward model "
-                        "and what it leaves) into DIR; implies --split-aperture")  # fmt: skip
-    p.add_argument("--split-aperture", action="store_true",
-                   help="also fit every cell from each half of the aperture: half their "
-                        "disagreement (split_*_um columns) is a truth-free error estimate")
+    p.add_argument(
+        "--report",
+        default=None,
+        metavar="DIR",
+        help="write figures, model.tif and residual.tif (the answer's forward model "
+        "and what it leaves) into DIR; implies --split-aperture",
+    )
+    p.add_argument(
+        "--split-aperture",
+        action="store_true",
+        help="also fit every cell from each half of the aperture: half their "
+        "disagreement (split_*_um columns) is a truth-free error estimate",
+    )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -101,14 +154,30 @@ def settings_from(args: argparse.Namespace):
     fixed = "radius_range_rel" in changes and changes.pop("radius_range_rel") is None
     if not args.paper:
         changes.update(
-            purify=args.purify, epis="horizontal" if args.horizontal_only else None,
+            purify=args.purify,
+            epis="horizontal" if args.horizontal_only else None,
             refine=False if args.no_refine else None,
-            **{name: getattr(args, name) for name in (
-                "threshold", "lam_sigma", "detect_sigma", "detect_rounds", "min_snr",
-                "min_explained", "min_blob_delta")},
-        )  # fmt: skip
-    return settings_from_options(kind=args.kind, radius_um=args.radius_um, depths_um=args.depths,
-                                 paper=args.paper, fixed_radius=fixed, **changes)  # fmt: skip
+            **{
+                name: getattr(args, name)
+                for name in (
+                    "threshold",
+                    "lam_sigma",
+                    "detect_sigma",
+                    "detect_rounds",
+                    "min_snr",
+                    "min_explained",
+                    "min_blob_delta",
+                )
+            },
+        )
+    return settings_from_options(
+        kind=args.kind,
+        radius_um=args.radius_um,
+        depths_um=args.depths,
+        paper=args.paper,
+        fixed_radius=fixed,
+        **changes,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -126,8 +195,12 @@ def run(args: argparse.Namespace) -> int:
         dic = Dictionary.load(args.dictionary)
         if args.depths is None:  # the dictionary's own grid
             d = dic.depths_um
-            settings = replace(settings, depth_min_um=float(d[0]), depth_max_um=float(d[-1]),
-                               depth_step_um=dic.depth_step_um or 1.0)  # fmt: skip
+            settings = replace(
+                settings,
+                depth_min_um=float(d[0]),
+                depth_max_um=float(d[-1]),
+                depth_step_um=dic.depth_step_um or 1.0,
+            )
         settings = replace(settings, kind=dic.kind, radius_um=dic.radius_um or settings.radius_um)
     # everything is checked before the work starts
     out = Path(args.out)
@@ -162,8 +235,13 @@ def run(args: argparse.Namespace) -> int:
         gaps = camera_source.get("gaps_median_adu")
         c.warn(
             f"the frame's darkest 0.1 % of pixels read {camera_source['frame_darkest_0.1%_adu']:g}"
-            " ADU" + (f" and the gaps between its micro-images {gaps:g} ADU (stray light makes "
-                      "that an upper bound on the offset)" if gaps is not None else "")
+            " ADU"
+            + (
+                f" and the gaps between its micro-images {gaps:g} ADU (stray light makes "
+                "that an upper bound on the offset)"
+                if gaps is not None
+                else ""
+            )
             + f", against the assumed offset of {camera.offset_adu:g} ADU"
         )
     t0 = time.perf_counter()
@@ -171,12 +249,23 @@ def run(args: argparse.Namespace) -> int:
     t_models = time.perf_counter() - t0
     n_frames = len(frames)
     split = bool(args.split_aperture or args.report) and settings.refine
-    cols = (["frame"] if n_frames > 1 else []) + [
-        "x_um", "y_um", "z_um", "brightness", "score",
-    ] + (["x_sig_um", "y_sig_um", "z_sig_um", "brightness_sig", "explained", "model_radius_um"]
-         if settings.refine else []) + (["radius_sig_um"] if settings.refine
-                                        and settings.fits_radius else []) + (
-        ["split_x_um", "split_y_um", "split_z_um"] if split else [])  # fmt: skip
+    cols = (
+        (["frame"] if n_frames > 1 else [])
+        + [
+            "x_um",
+            "y_um",
+            "z_um",
+            "brightness",
+            "score",
+        ]
+        + (
+            ["x_sig_um", "y_sig_um", "z_sig_um", "brightness_sig", "explained", "model_radius_um"]
+            if settings.refine
+            else []
+        )
+        + (["radius_sig_um"] if settings.refine and settings.fits_radius else [])
+        + (["split_x_um", "split_y_um", "split_z_um"] if split else [])
+    )
     sidecar = {
         "lfmloc_version": __version__,
         "command": "localize",
@@ -195,9 +284,16 @@ def run(args: argparse.Namespace) -> int:
     timings = []
     correlations: list[dict] = []
     n_cells = 0
-    results = localize_stack(frames, models, grid, camera, progress=not args.quiet,
-                             keep_first=bool(args.report), split=split,
-                             skip_failed=n_frames > 1)  # fmt: skip
+    results = localize_stack(
+        frames,
+        models,
+        grid,
+        camera,
+        progress=not args.quiet,
+        keep_first=bool(args.report),
+        split=split,
+        skip_failed=n_frames > 1,
+    )
     with lio.TableWriter(out, cols, overwrite=True) as table:
         try:
             for r in results:
@@ -226,9 +322,12 @@ def run(args: argparse.Namespace) -> int:
             raise
     elapsed = time.perf_counter() - t0
     sidecar.update(
-        complete=True, solver=first.csc_info if first is not None else {},
-        elapsed_s=round(elapsed, 3), timings_s=timings, model_correlation=correlations,
-    )  # fmt: skip
+        complete=True,
+        solver=first.csc_info if first is not None else {},
+        elapsed_s=round(elapsed, 3),
+        timings_s=timings,
+        model_correlation=correlations,
+    )
     if first is not None and first.split_x_um is not None and len(first):
         e = np.column_stack([first.split_x_um, first.split_y_um, first.split_z_um])
         # the fit's own sigmas: the halves share the instrument's depth error
@@ -237,8 +336,7 @@ def run(args: argparse.Namespace) -> int:
             "frame": first_index,
             "rms_um": np.sqrt(np.mean(e**2, axis=0)).round(4).tolist(),
             "median_sigma_um": np.median(sig, axis=0).round(4).tolist(),
-            "normalised_rms": np.sqrt(np.mean(first.split_normalised**2, axis=0)).round(3)
-            .tolist(),
+            "normalised_rms": np.sqrt(np.mean(first.split_normalised**2, axis=0)).round(3).tolist(),
         }
     lio.write_json(side, sidecar, overwrite=True)
     failed = len(sidecar["failed_frames"])
@@ -251,11 +349,15 @@ def run(args: argparse.Namespace) -> int:
         cc = correlations[0]
         where = " (first frame)" if n_frames > 1 else ""
         if np.isfinite(cc["cells"]):
-            print(f"the reported cells' model correlates {cc['cells']:.3f} with the frame "
-                  f"({cc['cells_and_background']:.3f} with a smooth background){where}")
+            print(
+                f"the reported cells' model correlates {cc['cells']:.3f} with the frame "
+                f"({cc['cells_and_background']:.3f} with a smooth background){where}"
+            )
         else:
-            print(f"no cells to model{where}: a smooth background alone correlates "
-                  f"{cc['cells_and_background']:.3f} with the frame")
+            print(
+                f"no cells to model{where}: a smooth background alone correlates "
+                f"{cc['cells_and_background']:.3f} with the frame"
+            )
     if "split_aperture" in sidecar:
         sa = sidecar["split_aperture"]
         print(

@@ -15,8 +15,12 @@ def add(sub) -> None:
         sub, "optics", "print the instrument's derived numbers (or write a TOML to edit)"
     )
     c.add_optics(p)
-    p.add_argument("--wavelength-um", type=c.positive_float, default=None,
-                   help="evaluate at another wavelength (default: the optics')")  # fmt: skip
+    p.add_argument(
+        "--wavelength-um",
+        type=c.positive_float,
+        default=None,
+        help="evaluate at another wavelength (default: the optics')",
+    )
     p.add_argument("--write", metavar="FILE", help="also write the instrument as TOML")
     p.add_argument("--force", action="store_true", help="overwrite an existing --write file")
     p.set_defaults(func=run)

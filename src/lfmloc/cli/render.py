@@ -27,18 +27,34 @@ def add(sub) -> None:
     p = c.subcommand(
         sub, "render", "the noise-free expected image (photons) of a table of cells", __doc__
     )
-    p.add_argument("cells", metavar="CELLS.csv",
-                   help="x_um, y_um, z_um (sensor frame), brightness [, radius_um, frame]")
+    p.add_argument(
+        "cells",
+        metavar="CELLS.csv",
+        help="x_um, y_um, z_um (sensor frame), brightness [, radius_um, frame]",
+    )
     p.add_argument("--grid", required=True, help="grid.json of the sensor")
     c.add_optics(p)
-    p.add_argument("--shape", type=c.positive_int, nargs=2, default=None,
-                   metavar=("ROWS", "COLS"),
-                   help="sensor size (px); default: the optics' sensor, or that of the "
-                        "simulation.json beside the grid when the grid was made for it")
-    p.add_argument("--radius-um", type=c.nonnegative_float, default=5.0,
-                   help="radius of cells without a radius_um column (um; 0: points)")
-    p.add_argument("--frame", type=c.nonnegative_int, default=None,
-                   help="the frame of the table to render; needed when it holds several")
+    p.add_argument(
+        "--shape",
+        type=c.positive_int,
+        nargs=2,
+        default=None,
+        metavar=("ROWS", "COLS"),
+        help="sensor size (px); default: the optics' sensor, or that of the "
+        "simulation.json beside the grid when the grid was made for it",
+    )
+    p.add_argument(
+        "--radius-um",
+        type=c.nonnegative_float,
+        default=5.0,
+        help="radius of cells without a radius_um column (um; 0: points)",
+    )
+    p.add_argument(
+        "--frame",
+        type=c.nonnegative_int,
+        default=None,
+        help="the frame of the table to render; needed when it holds several",
+    )
     p.add_argument("--out", required=True, help="TIFF to write (float32 photons per pixel)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -82,8 +98,16 @@ def run(args: argparse.Namespace) -> int:
     table = lio.read_table(args.cells, required=("x_um", "y_um", "z_um", "brightness"))
     print(c.optics_line(args, scope))
     t0 = time.perf_counter()
-    r = render_cells(scope, table, grid, sensor_shape_px=shape, radius_um=args.radius_um,
-                     frame=args.frame, source=str(args.cells), progress=not args.quiet)
+    r = render_cells(
+        scope,
+        table,
+        grid,
+        sensor_shape_px=shape,
+        radius_um=args.radius_um,
+        frame=args.frame,
+        source=str(args.cells),
+        progress=not args.quiet,
+    )
     lio.write_tiff(out, r.expected, scope.pixel_size_um, overwrite=args.force)
     which = "" if r.frame is None else f" of frame {r.frame}"
     print(

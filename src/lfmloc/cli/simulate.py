@@ -44,8 +44,14 @@ class Needs(NamedTuple):
     memory_bytes: int
 
 
-def simulation_needs(n_frames: int, n_sources: int, shape: tuple[int, int], noise: bool,
-                     spike_rate_hz: float = 0.0, frame_rate_hz: float = 1.0) -> Needs:
+def simulation_needs(
+    n_frames: int,
+    n_sources: int,
+    shape: tuple[int, int],
+    noise: bool,
+    spike_rate_hz: float = 0.0,
+    frame_rate_hz: float = 1.0,
+) -> Needs:
     """Bytes of the outputs and peak memory of a simulation, estimated before any work.
 
     Disk: the raw frames (uint16 with noise, float32 without) and the white image, and
@@ -102,45 +108,91 @@ def _size(n: float) -> str:
         n /= 1000
     return f"{n:.3g} TB"
 
+
 RECORDING_OUTPUTS = ("traces", "spikes")
 
 
 def add_arguments(p: argparse.ArgumentParser, demo: bool = False) -> None:
     c.add_optics(p)
-    p.add_argument("--out", required=not demo, default="demo_output" if demo else None,
-                   help="output directory")  # fmt: skip
+    p.add_argument(
+        "--out", required=not demo, default="demo_output" if demo else None, help="output directory"
+    )
     p.add_argument("--n-cells", type=c.nonnegative_int, default=20, help="cells (balls)")
     p.add_argument("--n-beads", type=c.nonnegative_int, default=0, help="point-like beads")
-    p.add_argument("--depth-range-um", "--depth-range", dest="depth_range", type=c.finite_float,
-                   nargs=2, default=[-40.0, 40.0], metavar=("LOW", "HIGH"),
-                   help="depths of the sources (um, > 0 deeper)")  # fmt: skip
+    p.add_argument(
+        "--depth-range-um",
+        "--depth-range",
+        dest="depth_range",
+        type=c.finite_float,
+        nargs=2,
+        default=[-40.0, 40.0],
+        metavar=("LOW", "HIGH"),
+        help="depths of the sources (um, > 0 deeper)",
+    )
     p.add_argument("--radius-um", type=c.positive_float, default=5.0, help="cell radius (um)")
-    p.add_argument("--brightness-photons", "--brightness", dest="brightness",
-                   type=c.positive_float, nargs=2, default=[2e4, 1e5], metavar=("LOW", "HIGH"),
-                   help="detected photons per cell, uniform in [LOW, HIGH]")  # fmt: skip
-    p.add_argument("--min-separation-um", type=c.nonnegative_float, default=15.0,
-                   help="smallest distance between sources (um, 3D)")  # fmt: skip
+    p.add_argument(
+        "--brightness-photons",
+        "--brightness",
+        dest="brightness",
+        type=c.positive_float,
+        nargs=2,
+        default=[2e4, 1e5],
+        metavar=("LOW", "HIGH"),
+        help="detected photons per cell, uniform in [LOW, HIGH]",
+    )
+    p.add_argument(
+        "--min-separation-um",
+        type=c.nonnegative_float,
+        default=15.0,
+        help="smallest distance between sources (um, 3D)",
+    )
     p.add_argument("--seed", type=c.nonnegative_int, default=1, help="random seed")
-    p.add_argument("--sensor-px", type=c.positive_int, default=1024 if demo else None,
-                   help="square sensor of this many pixels"
-                        + ("" if demo else " (default: the optics' sensor)"))
-    p.add_argument("--rotation-deg", type=c.finite_float, default=-1.32 if demo else 0.0,
-                   help="rotation of the lenslet grid on the sensor (deg)")  # fmt: skip
-    p.add_argument("--offset-px", type=c.finite_float, nargs=2,
-                   default=[0.31, -0.17] if demo else [0.0, 0.0], metavar=("ROW", "COL"),
-                   help="sub-pixel offset of the central lenslet (px)")  # fmt: skip
-    p.add_argument("--no-noise", action="store_true",
-                   help="write the noise-free expected photons (float32)")  # fmt: skip
-    p.add_argument("--scattering", action=argparse.BooleanOptionalAction, default=demo,
-                   help="tissue scattering: ballistic loss, halos and a random background "
-                        "(--no-scattering: a clear specimen)")  # fmt: skip
-    p.add_argument("--background-photons-per-px", "--background", dest="background",
-                   type=c.nonnegative_float, default=None,
-                   help="scattering background, photons per pixel (with --scattering; "
-                        "default 5)")  # fmt: skip
-    p.add_argument("--cell-level", choices=("fine", "pixel"), default="fine",
-                   help="render cells on the wave-optics grid (fine) or, 9x faster and "
-                        "blurrier, on the lenslet-aligned pixel grid")  # fmt: skip
+    p.add_argument(
+        "--sensor-px",
+        type=c.positive_int,
+        default=1024 if demo else None,
+        help="square sensor of this many pixels"
+        + ("" if demo else " (default: the optics' sensor)"),
+    )
+    p.add_argument(
+        "--rotation-deg",
+        type=c.finite_float,
+        default=-1.32 if demo else 0.0,
+        help="rotation of the lenslet grid on the sensor (deg)",
+    )
+    p.add_argument(
+        "--offset-px",
+        type=c.finite_float,
+        nargs=2,
+        default=[0.31, -0.17] if demo else [0.0, 0.0],
+        metavar=("ROW", "COL"),
+        help="sub-pixel offset of the central lenslet (px)",
+    )
+    p.add_argument(
+        "--no-noise", action="store_true", help="write the noise-free expected photons (float32)"
+    )
+    p.add_argument(
+        "--scattering",
+        action=argparse.BooleanOptionalAction,
+        default=demo,
+        help="tissue scattering: ballistic loss, halos and a random background "
+        "(--no-scattering: a clear specimen)",
+    )
+    p.add_argument(
+        "--background-photons-per-px",
+        "--background",
+        dest="background",
+        type=c.nonnegative_float,
+        default=None,
+        help="scattering background, photons per pixel (with --scattering; default 5)",
+    )
+    p.add_argument(
+        "--cell-level",
+        choices=("fine", "pixel"),
+        default="fine",
+        help="render cells on the wave-optics grid (fine) or, 9x faster and "
+        "blurrier, on the lenslet-aligned pixel grid",
+    )
     if not demo:
         add_recording_arguments(p)
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
@@ -152,23 +204,45 @@ def add_recording_arguments(p: argparse.ArgumentParser) -> None:
 
     d = Activity()
     g = p.add_argument_group(
-        "recording", "with --frames N > 1: a stack of N frames of spiking cells (GCaMP6f-like "
+        "recording",
+        "with --frames N > 1: a stack of N frames of spiking cells (GCaMP6f-like "
         "defaults; see lfmloc.forward.activity)",
-    )  # fmt: skip
+    )
     g.add_argument("--frames", type=c.positive_int, default=1, help="frames to record")
-    g.add_argument("--frame-rate-hz", type=c.positive_float, default=d.frame_rate_hz,
-                   help="frames per second")  # fmt: skip
-    g.add_argument("--spike-rate-hz", type=c.nonnegative_float, default=d.spike_rate_hz,
-                   help="mean Poisson firing rate of every cell (spikes/s)")  # fmt: skip
-    g.add_argument("--dff-per-spike", type=c.nonnegative_float, default=d.dff_per_spike,
-                   help="dF/F of one spike at its peak")  # fmt: skip
-    g.add_argument("--tau-rise-s", type=c.positive_float, default=d.tau_rise_s,
-                   help="the indicator's rise time constant (s)")  # fmt: skip
-    g.add_argument("--tau-decay-s", type=c.positive_float, default=d.tau_decay_s,
-                   help="the indicator's decay time constant (s)")  # fmt: skip
-    g.add_argument("--background-drift", type=c.nonnegative_float, default=0.1,
-                   help="relative standard deviation of the background's slow drift (10 s "
-                        "time scale; with --scattering)")  # fmt: skip
+    g.add_argument(
+        "--frame-rate-hz", type=c.positive_float, default=d.frame_rate_hz, help="frames per second"
+    )
+    g.add_argument(
+        "--spike-rate-hz",
+        type=c.nonnegative_float,
+        default=d.spike_rate_hz,
+        help="mean Poisson firing rate of every cell (spikes/s)",
+    )
+    g.add_argument(
+        "--dff-per-spike",
+        type=c.nonnegative_float,
+        default=d.dff_per_spike,
+        help="dF/F of one spike at its peak",
+    )
+    g.add_argument(
+        "--tau-rise-s",
+        type=c.positive_float,
+        default=d.tau_rise_s,
+        help="the indicator's rise time constant (s)",
+    )
+    g.add_argument(
+        "--tau-decay-s",
+        type=c.positive_float,
+        default=d.tau_decay_s,
+        help="the indicator's decay time constant (s)",
+    )
+    g.add_argument(
+        "--background-drift",
+        type=c.nonnegative_float,
+        default=0.1,
+        help="relative standard deviation of the background's slow drift (10 s "
+        "time scale; with --scattering)",
+    )
 
 
 def add(sub) -> None:
@@ -179,9 +253,12 @@ def add(sub) -> None:
 
 def output_names(out: Path, recording: bool = False) -> dict[str, Path]:
     names = {
-        "raw": out / "raw.tif", "white": out / "white.tif", "truth": out / "truth.csv",
-        "grid": out / "grid.json", "sidecar": out / "simulation.json",
-    }  # fmt: skip
+        "raw": out / "raw.tif",
+        "white": out / "white.tif",
+        "truth": out / "truth.csv",
+        "grid": out / "grid.json",
+        "sidecar": out / "simulation.json",
+    }
     if recording:
         names.update(traces=out / "truth_traces.csv", spikes=out / "truth_spikes.csv")
     return names
@@ -208,10 +285,12 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
 
         try:
             activity = Activity(
-                frame_rate_hz=args.frame_rate_hz, spike_rate_hz=args.spike_rate_hz,
-                dff_per_spike=args.dff_per_spike, tau_rise_s=args.tau_rise_s,
+                frame_rate_hz=args.frame_rate_hz,
+                spike_rate_hz=args.spike_rate_hz,
+                dff_per_spike=args.dff_per_spike,
+                tau_rise_s=args.tau_rise_s,
                 tau_decay_s=args.tau_decay_s,
-            )  # fmt: skip
+            )
         except InputError as exc:
             raise LfmlocError(f"--tau-rise-s / --tau-decay-s: {exc}") from None
     if args.background is not None and not args.scattering:
@@ -227,8 +306,12 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
     if lo > hi:
         raise LfmlocError(f"--depth-range-um {lo:g} {hi:g}: need LOW <= HIGH")
     needs = simulation_needs(
-        n_frames, args.n_cells + args.n_beads, shape, not args.no_noise,
-        getattr(args, "spike_rate_hz", 0.0), getattr(args, "frame_rate_hz", 1.0),
+        n_frames,
+        args.n_cells + args.n_beads,
+        shape,
+        not args.no_noise,
+        getattr(args, "spike_rate_hz", 0.0),
+        getattr(args, "frame_rate_hz", 1.0),
     )
     check_resources(needs, out, f"{n_frames} frames of {shape[0]} x {shape[1]} px")
     reach = max(abs(lo), abs(hi)) + (args.radius_um if args.n_cells else 0.0)
@@ -237,23 +320,36 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
         raise LfmlocError("--brightness-photons LOW HIGH: need LOW <= HIGH")
     rng = np.random.default_rng(args.seed)
     scene = random_scene(
-        sized, rng, args.n_cells, n_beads=args.n_beads, depth_range_um=(lo, hi),
-        radius_um=args.radius_um, brightness_range=tuple(args.brightness),
+        sized,
+        rng,
+        args.n_cells,
+        n_beads=args.n_beads,
+        depth_range_um=(lo, hi),
+        radius_um=args.radius_um,
+        brightness_range=tuple(args.brightness),
         min_separation_um=args.min_separation_um,
-    )  # fmt: skip
+    )
     grid = LensletGrid.from_optics(sized, args.rotation_deg, tuple(args.offset_px))
     camera = None if args.no_noise else Camera()
     background = 5.0 if args.background is None else args.background
     scattering = Scattering(background_photons_per_px=background) if args.scattering else None
     t0 = time.perf_counter()
     if recording:
-        parameters, record = _recording(args, sized, scene, grid, camera, scattering, activity,
-                                        rng, names)  # fmt: skip
+        parameters, record = _recording(
+            args, sized, scene, grid, camera, scattering, activity, rng, names
+        )
     else:
         result = simulate(
-            scope, scene, rng, grid=grid, sensor_shape_px=tuple(shape), camera=camera,
-            scattering=scattering, cell_level=args.cell_level, progress=not args.quiet,
-        )  # fmt: skip
+            scope,
+            scene,
+            rng,
+            grid=grid,
+            sensor_shape_px=tuple(shape),
+            camera=camera,
+            scattering=scattering,
+            cell_level=args.cell_level,
+            progress=not args.quiet,
+        )
         parameters = result.parameters
     white = white_image(scope, grid, rng, sensor_shape_px=tuple(shape), camera=camera)
     out.mkdir(parents=True, exist_ok=True)
@@ -282,8 +378,11 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
         },
         "noise": not args.no_noise,
         "simulation": parameters,
-        "recording": None if activity is None else {
-            "frames": n_frames, **activity.to_dict(),
+        "recording": None
+        if activity is None
+        else {
+            "frames": n_frames,
+            **activity.to_dict(),
             "background_drift": args.background_drift if scattering is not None else None,
             "background_timescale_s": BACKGROUND_TIMESCALE_S,
         },
@@ -292,8 +391,10 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
     }
     lio.write_json(names["sidecar"], sidecar, overwrite=args.force)
     what = f"{n_frames} frames of " if recording else ""
-    print(f"simulated {what}{len(scene)} sources on a {shape[0]} x {shape[1]} sensor in "
-          f"{elapsed:.1f} s")  # fmt: skip
+    print(
+        f"simulated {what}{len(scene)} sources on a {shape[0]} x {shape[1]} sensor in "
+        f"{elapsed:.1f} s"
+    )
     return names
 
 
@@ -319,21 +420,32 @@ def _recording(args, sized, scene, grid, camera, scattering, activity, rng, name
     dff = activity.dff(spikes, n_frames)
     traces = activity.traces(scene.brightness, dff)
     footprints = cell_footprints(
-        sized, scene, grid=grid, scattering=scattering, cell_level=args.cell_level,
+        sized,
+        scene,
+        grid=grid,
+        scattering=scattering,
+        cell_level=args.cell_level,
         progress=not args.quiet,
-    )  # fmt: skip
+    )
     background, drift = None, np.ones(n_frames)
-    params = {"sensor_shape_px": list(shape), "cell_level": args.cell_level,
-              "camera": None if camera is None else camera.to_dict()}  # fmt: skip
+    params = {
+        "sensor_shape_px": list(shape),
+        "cell_level": args.cell_level,
+        "camera": None if camera is None else camera.to_dict(),
+    }
     if scattering is not None:
         slab = scattering.slab_um
         if slab is None and len(scene):
             slab = (float(np.min(scene.z_um)) - 20.0, float(np.max(scene.z_um)) + 20.0)
         scat = replace(scattering, slab_um=slab) if slab is not None else scattering
         background = background_image(sized, scat, rng, grid=grid)
-        drift = slow_background(n_frames, activity.frame_rate_hz, rng,
-                                timescale_s=BACKGROUND_TIMESCALE_S,
-                                amplitude=args.background_drift)  # fmt: skip
+        drift = slow_background(
+            n_frames,
+            activity.frame_rate_hz,
+            rng,
+            timescale_s=BACKGROUND_TIMESCALE_S,
+            amplitude=args.background_drift,
+        )
         params["scattering"] = {k: v for k, v in vars(scat).items()}
     else:
         params["scattering"] = None
@@ -350,16 +462,26 @@ def _recording(args, sized, scene, grid, camera, scattering, activity, rng, name
 
     def record() -> None:
         dtype = np.float32 if camera is None else np.uint16
-        lio.write_stack(names["raw"], frames(), n_frames, shape, dtype, sized.pixel_size_um,
-                        overwrite=args.force)  # fmt: skip
+        lio.write_stack(
+            names["raw"],
+            frames(),
+            n_frames,
+            shape,
+            dtype,
+            sized.pixel_size_um,
+            overwrite=args.force,
+        )
         cols = {"frame": np.arange(n_frames)}
         cols.update({f"cell_{i}": traces[:, i] for i in range(len(scene))})
         lio.write_table(names["traces"], cols, overwrite=args.force)
         cell = np.concatenate([np.full(len(s), i) for i, s in enumerate(spikes)] or [[]])
         ts = np.concatenate(spikes or [[]]).astype(float)
         frame = np.ceil(ts * activity.frame_rate_hz - 1e-9).astype(int)
-        lio.write_table(names["spikes"], {"cell": cell.astype(int), "time_s": ts,
-                                          "frame": frame}, overwrite=args.force)  # fmt: skip
+        lio.write_table(
+            names["spikes"],
+            {"cell": cell.astype(int), "time_s": ts, "frame": frame},
+            overwrite=args.force,
+        )
         params["background_factor_min_max"] = [float(drift.min()), float(drift.max())]
 
     return params, record

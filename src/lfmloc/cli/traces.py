@@ -60,62 +60,120 @@ def add(sub) -> None:
     p = c.subcommand(
         sub, "traces", "every cell's position and activity trace from a recording", __doc__
     )
-    p.add_argument("stack", metavar="STACK",
-                   help="the recording: a TIFF stack (multi-page, ImageJ, OME-TIFF), a folder "
-                        "of single-frame TIFFs, or a .npy")  # fmt: skip
+    p.add_argument(
+        "stack",
+        metavar="STACK",
+        help="the recording: a TIFF stack (multi-page, ImageJ, OME-TIFF), a folder "
+        "of single-frame TIFFs, or a .npy",
+    )
     p.add_argument("--white", default=None, help="white image to calibrate the grid from")
     p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
     c.add_optics(p)
     g = p.add_argument_group("positions")
-    g.add_argument("--radius-um", type=c.positive_float, default=None,
-                   help="radius r* of the cells (um) in the atoms, the fit and the footprints "
-                        f"(default {d.localize.radius_um:g})")  # fmt: skip
+    g.add_argument(
+        "--radius-um",
+        type=c.positive_float,
+        default=None,
+        help="radius r* of the cells (um) in the atoms, the fit and the footprints "
+        f"(default {d.localize.radius_um:g})",
+    )
     c.add_radius_fit(g)
     c.add_depths(g, default=None, what="of the atoms and the fit")
-    g.add_argument("--summary", choices=SUMMARIES, default=d.summary,
-                   help="the image of the recording the cells are localized on")  # fmt: skip
-    g.add_argument("--threshold", type=c.fraction, default=None,
-                   help="also a detection threshold relative to the strongest response, as "
-                        "for lfmloc localize (default: lfmloc localize's)")
+    g.add_argument(
+        "--summary",
+        choices=SUMMARIES,
+        default=d.summary,
+        help="the image of the recording the cells are localized on",
+    )
+    g.add_argument(
+        "--threshold",
+        type=c.fraction,
+        default=None,
+        help="also a detection threshold relative to the strongest response, as "
+        "for lfmloc localize (default: lfmloc localize's)",
+    )
     g = p.add_argument_group("traces")
-    g.add_argument("--background-spacing-lenslets", type=c.nonnegative_float,
-                   default=d.background_spacing_lenslets,
-                   help="lattice of the smooth background's bumps (lenslets; 0: one flat "
-                        "component; 4 measured best of 2, 4, 8: lfmloc.traces.demix)")  # fmt: skip
-    g.add_argument("--nonnegative-background", action="store_true",
-                   help="constrain the background's weights to >= 0 too (default: only the "
-                        "cells'; measured no better, and slower)")  # fmt: skip
-    g.add_argument("--solver", choices=SOLVERS, default=d.solver,
-                   help="per-frame bounded least squares (nnls: exact; fista: projected "
-                        "gradient over a chunk)")  # fmt: skip
-    g.add_argument("--frame-rate-hz", type=c.positive_float, default=d.frame_rate_hz,
-                   help="frames per second (the baseline's window and the time axis)")
-    g.add_argument("--baseline-window-s", type=c.positive_float, default=d.baseline_window_s,
-                   help="window of the running baseline of dF/F (s)")  # fmt: skip
-    g.add_argument("--baseline-percentile", type=c.nonnegative_float, default=d.baseline_percentile,
-                   help="percentile of the running baseline")  # fmt: skip
-    g.add_argument("--chunk-frames", type=c.positive_int, default=d.chunk_frames,
-                   help="frames demixed and written together (memory: this many frames, with "
-                        "the dF/F baseline's window of traces)")
-    g.add_argument("--spikes", nargs="?", const=DECAY_S, default=None, type=c.decay_time,
-                   metavar="DECAY_S",
-                   help="also infer each cell's spikes into spikes.csv (AR(1) deconvolution, "
-                        f"lfmloc.traces.spikes) with the indicator's decay time (s; default "
-                        f"{DECAY_S:g}, GCaMP6f-like) or 'estimate' (from each trace)")  # fmt: skip
+    g.add_argument(
+        "--background-spacing-lenslets",
+        type=c.nonnegative_float,
+        default=d.background_spacing_lenslets,
+        help="lattice of the smooth background's bumps (lenslets; 0: one flat "
+        "component; 4 measured best of 2, 4, 8: lfmloc.traces.demix)",
+    )
+    g.add_argument(
+        "--nonnegative-background",
+        action="store_true",
+        help="constrain the background's weights to >= 0 too (default: only the "
+        "cells'; measured no better, and slower)",
+    )
+    g.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default=d.solver,
+        help="per-frame bounded least squares (nnls: exact; fista: projected "
+        "gradient over a chunk)",
+    )
+    g.add_argument(
+        "--frame-rate-hz",
+        type=c.positive_float,
+        default=d.frame_rate_hz,
+        help="frames per second (the baseline's window and the time axis)",
+    )
+    g.add_argument(
+        "--baseline-window-s",
+        type=c.positive_float,
+        default=d.baseline_window_s,
+        help="window of the running baseline of dF/F (s)",
+    )
+    g.add_argument(
+        "--baseline-percentile",
+        type=c.nonnegative_float,
+        default=d.baseline_percentile,
+        help="percentile of the running baseline",
+    )
+    g.add_argument(
+        "--chunk-frames",
+        type=c.positive_int,
+        default=d.chunk_frames,
+        help="frames demixed and written together (memory: this many frames, with "
+        "the dF/F baseline's window of traces)",
+    )
+    g.add_argument(
+        "--spikes",
+        nargs="?",
+        const=DECAY_S,
+        default=None,
+        type=c.decay_time,
+        metavar="DECAY_S",
+        help="also infer each cell's spikes into spikes.csv (AR(1) deconvolution, "
+        f"lfmloc.traces.spikes) with the indicator's decay time (s; default "
+        f"{DECAY_S:g}, GCaMP6f-like) or 'estimate' (from each trace)",
+    )
     c.add_camera(p)
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
-    p.add_argument("--nwb", metavar="FILE", default=None,
-                   help="also write the cells, traces and dF/F (and the spikes, with "
-                        "--spikes) as a Neurodata Without Borders file (pip install "
-                        "'lfmloc[nwb]'; layout: lfmloc.traces.nwb)")  # fmt: skip
+    p.add_argument(
+        "--nwb",
+        metavar="FILE",
+        default=None,
+        help="also write the cells, traces and dF/F (and the spikes, with "
+        "--spikes) as a Neurodata Without Borders file (pip install "
+        "'lfmloc[nwb]'; layout: lfmloc.traces.nwb)",
+    )
     g = p.add_argument_group("runs")
-    g.add_argument("--dask", metavar="ADDRESS", default=None,
-                   help="demix the chunks with dask.distributed: local:N (N worker processes "
-                        "here, one thread each) or tcp://HOST:PORT (a running scheduler whose "
-                        "workers see STACK at the same path); pip install 'lfmloc[dask]'")
-    g.add_argument("--resume", action="store_true",
-                   help="continue an interrupted run in --out: the same command, the rows "
-                        "already written kept, no new localization")  # fmt: skip
+    g.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        default=None,
+        help="demix the chunks with dask.distributed: local:N (N worker processes "
+        "here, one thread each) or tcp://HOST:PORT (a running scheduler whose "
+        "workers see STACK at the same path); pip install 'lfmloc[dask]'",
+    )
+    g.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run in --out: the same command, the rows "
+        "already written kept, no new localization",
+    )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -132,18 +190,27 @@ def traces_settings(args: argparse.Namespace):
         c.check_depth_grid(args.depths)
     changes = c.radius_fit_changes(args)
     fixed = "radius_range_rel" in changes and changes.pop("radius_range_rel") is None
-    loc = settings_from_options(radius_um=args.radius_um, depths_um=args.depths,
-                                fixed_radius=fixed, threshold=args.threshold,
-                                **changes)  # fmt: skip
+    loc = settings_from_options(
+        radius_um=args.radius_um,
+        depths_um=args.depths,
+        fixed_radius=fixed,
+        threshold=args.threshold,
+        **changes,
+    )
     if args.baseline_percentile > 100:
         raise LfmlocError(f"--baseline-percentile {args.baseline_percentile:g}: at most 100")
     return TracesSettings(
-        localize=loc, summary=args.summary,
-        background_spacing_lenslets=args.background_spacing_lenslets, solver=args.solver,
-        nonnegative_background=args.nonnegative_background, frame_rate_hz=args.frame_rate_hz,
-        baseline_window_s=args.baseline_window_s, baseline_percentile=args.baseline_percentile,
-        chunk_frames=args.chunk_frames, spikes=args.spikes,
-    )  # fmt: skip
+        localize=loc,
+        summary=args.summary,
+        background_spacing_lenslets=args.background_spacing_lenslets,
+        solver=args.solver,
+        nonnegative_background=args.nonnegative_background,
+        frame_rate_hz=args.frame_rate_hz,
+        baseline_window_s=args.baseline_window_s,
+        baseline_percentile=args.baseline_percentile,
+        chunk_frames=args.chunk_frames,
+        spikes=args.spikes,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -151,8 +218,9 @@ def run(args: argparse.Namespace) -> int:
 
     # ---- everything is checked before the work starts
     settings = traces_settings(args)
-    where = dict(out_dir=args.out, resume=args.resume, overwrite=args.force, dask=args.dask,
-                 nwb=args.nwb)  # fmt: skip
+    where = dict(
+        out_dir=args.out, resume=args.resume, overwrite=args.force, dask=args.dask, nwb=args.nwb
+    )
     check_traces_run(settings, **where)
     scope = c.load_optics(args)
     opened = c.open_data(args, args.stack, scope, settings.localize)
@@ -165,11 +233,21 @@ def run(args: argparse.Namespace) -> int:
         print(f"recording: {args.stack}, {plan['frames']} frames of {shape[0]} x {shape[1]} px")
 
     try:
-        res = extract_traces(opened, settings, progress=not args.quiet, log=print, warn=c.warn,
-                             on_ready=ready, **where)  # fmt: skip
+        res = extract_traces(
+            opened,
+            settings,
+            progress=not args.quiet,
+            log=print,
+            warn=c.warn,
+            on_ready=ready,
+            **where,
+        )
     except TracesInterrupted as stop:
-        print(f"lfmloc: {stop.frames_done} frames are written in {stop.traces_path}; the same "
-              "command with --resume continues", file=sys.stderr)  # fmt: skip
+        print(
+            f"lfmloc: {stop.frames_done} frames are written in {stop.traces_path}; the same "
+            "command with --resume continues",
+            file=sys.stderr,
+        )
         raise
     side = res.sidecar
     timings = side["timings"]
@@ -178,8 +256,10 @@ def run(args: argparse.Namespace) -> int:
     rate = timings["demix_frames_per_s"]
     on = ""
     if side["dask"] is not None:
-        on = (f" per worker, {timings['traces_frames_per_s']:.0f} frames/s on "
-              f"{side['dask']['workers']} dask worker(s)")  # fmt: skip
+        on = (
+            f" per worker, {timings['traces_frames_per_s']:.0f} frames/s on "
+            f"{side['dask']['workers']} dask worker(s)"
+        )
     print(
         f"traces of {res.n_cells} cells over {n_frames} frames"
         + (f" ({failed} failed, NaN rows, listed in traces.json)" if failed else "")

@@ -17,8 +17,12 @@ def add(sub) -> None:
     p.add_argument("raw", metavar="RAW.tif", help="a raw light-field frame or stack")
     p.add_argument("--grid", required=True, help="grid.json (from lfmloc calibrate)")
     c.add_optics(p)
-    p.add_argument("--frame", type=c.nonnegative_int, default=0,
-                   help="the frame of a stack to draw (0: the first)")
+    p.add_argument(
+        "--frame",
+        type=c.nonnegative_int,
+        default=0,
+        help="the frame of a stack to draw (0: the first)",
+    )
     p.add_argument("--out", required=True, help="PNG to write")
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.set_defaults(func=run)

@@ -330,9 +330,7 @@ def _refine_with_footprints(
     return g, n_used, rms
 
 
-def _calibrate_sparse(
-    clipped: np.ndarray, pitch0: float
-) -> tuple[LensletGrid, CalibrationReport]:
+def _calibrate_sparse(clipped: np.ndarray, pitch0: float) -> tuple[LensletGrid, CalibrationReport]:
     """The grid of a clear frame that lights only some lenslets (see module doc)."""
     rows, cols = clipped.shape
     smooth = ndimage.uniform_filter(clipped, size=int(round(3 * pitch0)) | 1)

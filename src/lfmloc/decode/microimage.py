@@ -241,11 +241,15 @@ def measure_micro_images(
     if edges and np.isfinite(edges).any():  # per tile: the field-dependent shift blurs the mean
         edge = float(np.nanmedian(edges))
     return MicroImages(
-        fill=d_px / pitch, diameter_px=d_px, edge_px=edge,
-        predicted_fill=optics.micro_image_fill, tile_centres_px=centres_a,
-        centre_offset_px=offsets_a, telecentricity_px=slope,
+        fill=d_px / pitch,
+        diameter_px=d_px,
+        edge_px=edge,
+        predicted_fill=optics.micro_image_fill,
+        tile_centres_px=centres_a,
+        centre_offset_px=offsets_a,
+        telecentricity_px=slope,
         vignetting=levels_a / max(float(levels_a.max()), 1e-30) if levels_a.size else levels_a,
-    )  # fmt: skip
+    )
 
 
 def lightfield_fill(lf: LightField) -> float:

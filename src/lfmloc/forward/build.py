@@ -172,8 +172,13 @@ class PatternComputer:
         for m, z in enumerate(depths):
             side = (2 * int(radii[m]) + 1) * q
             key = _depth_key(optics, sampling, level, n_offsets, float(z))
-            arr = _cache_load(_depth_path(optics, sampling, level, n_offsets, float(z)), key,
-                              len(pairs), side) if cache else None  # fmt: skip
+            arr = (
+                _cache_load(
+                    _depth_path(optics, sampling, level, n_offsets, float(z)), key, len(pairs), side
+                )
+                if cache
+                else None
+            )
             if arr is None:
                 missing.append(m)
             unique[m] = arr
@@ -203,8 +208,15 @@ class PatternComputer:
 
         def compute(group: list[list[int]], prop: Propagator) -> None:
             for unit in group:
-                arrs = self._depths([float(depths[m]) for m in unit], int(radii[unit[0]]),
-                                    n_offsets, level, cache, engine, prop)  # fmt: skip
+                arrs = self._depths(
+                    [float(depths[m]) for m in unit],
+                    int(radii[unit[0]]),
+                    n_offsets,
+                    level,
+                    cache,
+                    engine,
+                    prop,
+                )
                 for m, arr in zip(unit, arrs, strict=True):
                     unique[m] = arr
                 if bar is not None:
@@ -232,8 +244,16 @@ class PatternComputer:
                 bar.close()
         return PatternStack(optics, sampling, level, depths, offsets, radii, unique)  # type: ignore
 
-    def _depths(self, zs: list[float], radius: int, n_offsets: int, level: str, cache: bool,
-                engine: DebyeEngine | None, prop: Propagator) -> list[np.ndarray]:  # fmt: skip
+    def _depths(
+        self,
+        zs: list[float],
+        radius: int,
+        n_offsets: int,
+        level: str,
+        cache: bool,
+        engine: DebyeEngine | None,
+        prop: Propagator,
+    ) -> list[np.ndarray]:
         """The patterns (every stored offset pair) at one depth, or at two whose model depths
         are opposite on an aberration-free instrument; computed and cached.
 
@@ -260,8 +280,9 @@ class PatternComputer:
         if engine is not None:
             grid = prop.wide_window(nl) if shift else prop.window(nl)
             half = grid / sampling.samples_per_lenslet / 2.0  # lenslets
-            r, u = engine.profile(abs(z_model) if conj else z_model,
-                                  math.sqrt(2.0) * (half * p + p / 2.0) + 1.0)  # fmt: skip
+            r, u = engine.profile(
+                abs(z_model) if conj else z_model, math.sqrt(2.0) * (half * p + p / 2.0) + 1.0
+            )
         arrs = [np.empty((len(pairs), side, side), dtype=np.float32) for _ in zs]
         pixs: list[np.ndarray | None] = [None] * len(zs)
         if level == "fine" and cache:

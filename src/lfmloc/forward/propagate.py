@@ -194,7 +194,7 @@ class Propagator:
             full = np.empty((n, n), dtype=field.dtype)
             full[h:, h:] = field
             full[h:, :h] = field[:, :0:-1]
-            full[:h, :] = full[: h : -1, :]
+            full[:h, :] = full[:h:-1, :]
             field = full
         return field
 
@@ -220,7 +220,7 @@ class Propagator:
         ey = np.exp(-2j * math.pi * f * y_um).astype(self.dtype)
         moved = spectrum * ey[:, None]
         moved *= ex[None, :]
-        return scipy.fft.ifft2(moved, workers=fft_workers(), overwrite_x=True)[c:n - c, c:n - c]
+        return scipy.fft.ifft2(moved, workers=fft_workers(), overwrite_x=True)[c : n - c, c : n - c]
 
     def _planes(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """The lenslet phase and the transfer function on the ``n x n`` grid, as 2-D arrays
@@ -386,7 +386,6 @@ def bin_samples(image: np.ndarray, factor: int) -> np.ndarray:
         return image
     h, w = image.shape
     return image.reshape(h // factor, factor, w // factor, factor).sum(axis=(1, 3))
-
 
 
 def binning_factor(sampling: Sampling, level: str) -> int:

@@ -198,8 +198,10 @@ def max_depth_um(optics: Microscope, sampling: Sampling | None = None) -> float:
     spread = transverse_aberration_um(optics)
     if spread:
         reach -= spread / optics.lenslet_pitch_specimen_um
-    return max(reach, 0.0) * optics.lenslet_pitch_specimen_um / math.tan(
-        optics.aperture_half_angle_rad
+    return (
+        max(reach, 0.0)
+        * optics.lenslet_pitch_specimen_um
+        / math.tan(optics.aperture_half_angle_rad)
     )
 
 

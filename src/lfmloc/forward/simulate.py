@@ -450,13 +450,25 @@ def simulate(
     computer = PatternComputer(optics, sampling)
     canvases = _SensorCanvases(grid, shape, sampling)
     sources = _Sources(x_l, y_l, fb)
-    _render_cells(computer, scene, sources, canvases, cell_level, n_offsets, depth_step_um,
-                  cache, progress)  # fmt: skip
+    _render_cells(
+        computer, scene, sources, canvases, cell_level, n_offsets, depth_step_um, cache, progress
+    )
     _render_beads(optics, sampling, scene, sources, canvases)
     params: dict = {}
     if scattering is not None and (len(scene) or scattering.background_photons_per_px > 0):
-        slices = _render_scattering(computer, scattering, scene, sources, canvases("pixel"),
-                                    grid, shape, rng, n_offsets, cache, progress)  # fmt: skip
+        slices = _render_scattering(
+            computer,
+            scattering,
+            scene,
+            sources,
+            canvases("pixel"),
+            grid,
+            shape,
+            rng,
+            n_offsets,
+            cache,
+            progress,
+        )
         params["background_slices_um"] = slices.tolist()
     expected = canvases.integrate().astype(np.float32)
     raw = expected if camera is None else camera.record(expected, rng)
@@ -542,9 +554,15 @@ def _render_cells(
     by_depth: dict[int, list[BallWeight]] = {}
     for i in cells:
         for w in ball_weights(
-            optics, depths, n_offsets, sources.x_um[i], sources.y_um[i], scene.z_um[i],
-            scene.radius_um[i], tuple(scene.axes[i]),
-        ):  # fmt: skip
+            optics,
+            depths,
+            n_offsets,
+            sources.x_um[i],
+            sources.y_um[i],
+            scene.z_um[i],
+            scene.radius_um[i],
+            tuple(scene.axes[i]),
+        ):
             scaled = w._replace(weight=w.weight * scene.brightness[i] * sources.ballistic[i] / eff)
             by_depth.setdefault(w.depth_index, []).append(scaled)
     used = sorted(by_depth)
@@ -578,8 +596,9 @@ def _render_beads(
     eff = optics.collection_efficiency
     q_fine = sampling.samples_per_lenslet
     for i in np.nonzero(scene.radius_um == 0)[0]:
-        pat, kl = point_pattern(optics, sources.x_um[i], sources.y_um[i], scene.z_um[i],
-                                sampling, level="fine")  # fmt: skip
+        pat, kl = point_pattern(
+            optics, sources.x_um[i], sources.y_um[i], scene.z_um[i], sampling, level="fine"
+        )
         nl = pat.shape[0] // q_fine
         one = PatternStack(
             optics,
@@ -623,18 +642,12 @@ def _render_scattering(
     bstack = computer.stack(slices, n_offsets, level="pixel", cache=cache, progress=progress)
     reach = int(bstack.radius_lenslets.max())
     nk, nlen = cv.shape_lenslets
-    vol = _background_volume(
-        optics, scattering, rng, len(slices), nk + 2 * reach, nlen + 2 * reach
-    )
+    vol = _background_volume(optics, scattering, rng, len(slices), nk + 2 * reach, nlen + 2 * reach)
     # scale: mean background per camera pixel over the sensor's own lenslets
     inner = vol[:, reach : reach + nk, reach : reach + nlen]
     n_px = shape[0] * shape[1]
     n_lens_sensor = n_px / (grid.pitch_px[0] * grid.pitch_px[1])
-    vol *= (
-        scattering.background_photons_per_px
-        * n_px
-        / (inner.sum() / (nk * nlen) * n_lens_sensor)
-    )
+    vol *= scattering.background_photons_per_px * n_px / (inner.sum() / (nk * nlen) * n_lens_sensor)
     p = optics.lenslet_pitch_specimen_um
     kc = np.arange(nk + 2 * reach) + cv.origin[0] - reach
     lc = np.arange(nlen + 2 * reach) + cv.origin[1] - reach
@@ -754,13 +767,25 @@ def cell_footprints(
         if scene.brightness[i] <= 0:
             continue
         one = Scene(
-            [scene.x_um[i]], [scene.y_um[i]], [scene.z_um[i]], [scene.radius_um[i]], [1.0],
+            [scene.x_um[i]],
+            [scene.y_um[i]],
+            [scene.z_um[i]],
+            [scene.radius_um[i]],
+            [1.0],
             axes=scene.axes[i : i + 1],
-        )  # fmt: skip
+        )
         sim = simulate(
-            optics, one, 0, grid=grid, sensor_shape_px=shape, camera=None, scattering=scattering,
-            cell_level=cell_level, sampling=sampling, cache=cache,
-        )  # fmt: skip
+            optics,
+            one,
+            0,
+            grid=grid,
+            sensor_shape_px=shape,
+            camera=None,
+            scattering=scattering,
+            cell_level=cell_level,
+            sampling=sampling,
+            cache=cache,
+        )
         out[i] = sim.expected
     return out
 
@@ -780,7 +805,14 @@ def background_image(
     projected as in :func:`simulate`."""
     empty = Scene(np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0))
     sim = simulate(
-        optics, empty, rng, grid=grid, sensor_shape_px=sensor_shape_px, camera=None,
-        scattering=scattering, sampling=sampling, cache=cache,
-    )  # fmt: skip
+        optics,
+        empty,
+        rng,
+        grid=grid,
+        sensor_shape_px=sensor_shape_px,
+        camera=None,
+        scattering=scattering,
+        sampling=sampling,
+        cache=cache,
+    )
     return sim.expected

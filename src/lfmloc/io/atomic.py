@@ -15,7 +15,11 @@ from pathlib import Path
 from ..errors import InputError
 
 __all__ = [
-    "TEMP_PREFIX", "check_writable", "check_outputs", "default_file_mode", "write_atomically",
+    "TEMP_PREFIX",
+    "check_writable",
+    "check_outputs",
+    "default_file_mode",
+    "write_atomically",
     "write_bytes",
 ]
 

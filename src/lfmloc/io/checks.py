@@ -16,7 +16,11 @@ from ..errors import InputError
 from ..optics import MAX_SENSOR_PX
 
 __all__ = [
-    "MAX_FRAME_PX", "ImageInfo", "short_error", "check_frame_size", "check_frame_array",
+    "MAX_FRAME_PX",
+    "ImageInfo",
+    "short_error",
+    "check_frame_size",
+    "check_frame_array",
     "checked_frame",
 ]
 
@@ -86,7 +90,6 @@ def check_frame_array(arr: np.ndarray, source: str) -> None:
         raise InputError(f"{source} is empty")
     if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
         raise InputError(f"{source} has dtype {arr.dtype}; expected integer or real pixels")
-
 
 
 def checked_frame(arr: np.ndarray, source: str) -> np.ndarray:

@@ -40,11 +40,11 @@ def folder_frames(path: str | Path) -> list[Path]:
     files are skipped."""
     path = Path(path)
     files = [
-        p for p in path.iterdir()
+        p
+        for p in path.iterdir()
         if p.is_file() and p.suffix.lower() in TIFF_SUFFIXES and not p.name.startswith(".")
-    ]  # fmt: skip
+    ]
     return sorted(files, key=lambda p: _natural_key(p.name))
-
 
 
 def read_image(path: str | Path) -> tuple[np.ndarray, ImageInfo]:
@@ -56,7 +56,6 @@ def read_image(path: str | Path) -> tuple[np.ndarray, ImageInfo]:
     except StopIteration:
         raise InputError(f"{path} holds no frames") from None
     return first, image_info(path)
-
 
 
 def image_info(path: str | Path) -> ImageInfo:
@@ -135,9 +134,7 @@ class FrameSource:
         if self.info.n_frames == 0:
             raise InputError(f"{self.path} holds no frames")
         self._npy = self.path.suffix.lower() == ".npy" and not self.path.is_dir()
-        self._files = (
-            folder_frames(self.path) if self.path.is_dir() and not self._is_zarr else None
-        )
+        self._files = folder_frames(self.path) if self.path.is_dir() and not self._is_zarr else None
         self._tif: tifffile.TiffFile | None = None
         self._pagewise = False
 

@@ -18,8 +18,14 @@ from ..errors import InputError
 from .checks import ImageInfo, check_frame_size, short_error
 
 __all__ = [
-    "ZARR_SUFFIX", "ZARR_BLOCK_BYTES", "ZarrLayout", "is_zarr", "open_ome_zarr", "zarr_info",
-    "read_zarr_frames", "incomplete_frames",
+    "ZARR_SUFFIX",
+    "ZARR_BLOCK_BYTES",
+    "ZarrLayout",
+    "is_zarr",
+    "open_ome_zarr",
+    "zarr_info",
+    "read_zarr_frames",
+    "incomplete_frames",
 ]
 
 #: A folder read as OME-Zarr: its name ends with this (``.ome.zarr`` does too), or it holds
@@ -35,10 +41,20 @@ ZARR_BLOCK_BYTES = 64 * 2**20
 #: Micrometres per unit of the OME-NGFF length units a microscope image is given in (and a few
 #: spellings writers use instead of the specification's names).
 _NGFF_UM = {
-    "angstrom": 1e-4, "picometer": 1e-6, "nanometer": 1e-3, "micrometer": 1.0,
-    "millimeter": 1e3, "centimeter": 1e4, "decimeter": 1e5, "meter": 1e6,
-    "um": 1.0, "µm": 1.0, "micron": 1.0, "nm": 1e-3, "mm": 1e3,
-}  # fmt: skip
+    "angstrom": 1e-4,
+    "picometer": 1e-6,
+    "nanometer": 1e-3,
+    "micrometer": 1.0,
+    "millimeter": 1e3,
+    "centimeter": 1e4,
+    "decimeter": 1e5,
+    "meter": 1e6,
+    "um": 1.0,
+    "µm": 1.0,
+    "micron": 1.0,
+    "nm": 1e-3,
+    "mm": 1e3,
+}
 
 
 def is_zarr(path: str | Path) -> bool:
@@ -114,8 +130,10 @@ def _ngff_pixel_size(dataset: dict, multiscale: dict, x_axis: dict, ndim: int) -
             return None
         value = 1.0
         found = False
-        for transforms in (dataset.get("coordinateTransformations"),
-                           multiscale.get("coordinateTransformations")):  # fmt: skip
+        for transforms in (
+            dataset.get("coordinateTransformations"),
+            multiscale.get("coordinateTransformations"),
+        ):
             for t in transforms or []:
                 if isinstance(t, dict) and t.get("type") == "scale" and "scale" in t:
                     scale = t["scale"]
@@ -203,10 +221,15 @@ def open_ome_zarr(path: str | Path):
         raise no_ngff
     m = multiscales[0]
     datasets = m.get("datasets")
-    if not (isinstance(datasets, list) and datasets and isinstance(datasets[0], dict)
-            and "path" in datasets[0]):  # fmt: skip
-        raise InputError(f"{path}: the multiscales metadata lists no datasets; the image is "
-                         "incomplete")  # fmt: skip
+    if not (
+        isinstance(datasets, list)
+        and datasets
+        and isinstance(datasets[0], dict)
+        and "path" in datasets[0]
+    ):
+        raise InputError(
+            f"{path}: the multiscales metadata lists no datasets; the image is incomplete"
+        )
     dataset = str(datasets[0]["path"])
     try:
         arr = group[dataset]
@@ -224,8 +247,10 @@ def open_ome_zarr(path: str | Path):
     for i, (name, a) in enumerate(zip(names[:-2], meta[:-2], strict=True)):
         if name == "t" or a.get("type") == "time":
             if frame_axis is not None:
-                raise InputError(f"{path} has two time axes ({names[frame_axis]}, {name}); "
-                                 "write the frames along one axis t")  # fmt: skip
+                raise InputError(
+                    f"{path} has two time axes ({names[frame_axis]}, {name}); "
+                    "write the frames along one axis t"
+                )
             frame_axis = i
         elif shape[i] != 1:
             raise _refuse_axis(path, name, str(a.get("type", "")), shape[i])
@@ -239,10 +264,10 @@ def zarr_info(path: Path, arr: Any, layout: ZarrLayout) -> ImageInfo:
     try:
         dtype = np.dtype(arr.dtype)
     except TypeError:  # a Zarr v3 data type numpy does not know (strings, structs)
-        raise InputError(f"{path} has pixels of type {arr.dtype}; expected integer or real "
-                         "pixels") from None  # fmt: skip
+        raise InputError(
+            f"{path} has pixels of type {arr.dtype}; expected integer or real pixels"
+        ) from None
     return ImageInfo(path, layout.n_frames, tuple(layout.shape[-2:]), dtype, layout.pixel_size_um)
-
 
 
 #: An inner chunk a shard's index marks as absent (offset and length both this value).

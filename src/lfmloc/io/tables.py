@@ -17,8 +17,13 @@ from ..errors import InputError
 from .atomic import check_writable, write_atomically
 
 __all__ = [
-    "RESUME_BLOCK_ROWS", "write_table", "format_row", "as_written", "read_table",
-    "read_table_blocks", "TableWriter",
+    "RESUME_BLOCK_ROWS",
+    "write_table",
+    "format_row",
+    "as_written",
+    "read_table",
+    "read_table_blocks",
+    "TableWriter",
 ]
 
 #: Rows :meth:`TableWriter.resume` hands its ``sink`` at a time.
@@ -100,7 +105,6 @@ def read_table(path: str | Path, required: tuple[str, ...] = ()) -> dict[str, np
     return {h: np.array(v, dtype=float) for h, v in out.items()}
 
 
-
 def read_table_blocks(
     path: str | Path, columns: list[str], block_rows: int = RESUME_BLOCK_ROWS
 ) -> Iterator[np.ndarray]:
@@ -124,9 +128,11 @@ def read_table_blocks(
         reader = csv.reader(fh)
         header = [h.strip() for h in next(reader, [])]
         if header != list(columns):
-            raise InputError(f"{path} has columns {', '.join(header[:4])}"
-                             f"{', ...' if len(header) > 4 else ''}, not the {len(columns)} "
-                             "expected")  # fmt: skip
+            raise InputError(
+                f"{path} has columns {', '.join(header[:4])}"
+                f"{', ...' if len(header) > 4 else ''}, not the {len(columns)} "
+                "expected"
+            )
         buf: list[list[float]] = []
         for i, row in enumerate(reader, start=2):
             if not row:
@@ -153,9 +159,13 @@ class TableWriter:
     """
 
     def __init__(
-        self, path: str | Path, columns: list[str], *, overwrite: bool = False,
+        self,
+        path: str | Path,
+        columns: list[str],
+        *,
+        overwrite: bool = False,
         _append_rows: int | None = None,
-    ):  # fmt: skip
+    ):
         self.columns = list(columns)
         if _append_rows is not None:  # TableWriter.resume: the file holds that many rows
             self.path = Path(path)
@@ -173,9 +183,12 @@ class TableWriter:
 
     @classmethod
     def resume(
-        cls, path: str | Path, columns: list[str], rows: int,
+        cls,
+        path: str | Path,
+        columns: list[str],
+        rows: int,
         sink: Callable[[np.ndarray], None] | None = None,
-    ) -> tuple[TableWriter, np.ndarray]:  # fmt: skip
+    ) -> tuple[TableWriter, np.ndarray]:
         """Continue a table an interrupted run wrote: keep its first ``rows`` rows, drop
         what follows them (rows written after the run last recorded its progress, or a
         line cut short), and append after them.
@@ -219,8 +232,9 @@ class TableWriter:
                     line = fh.readline()
                     fields = line.decode("utf-8", "replace").strip().split(",")
                     if not line.endswith(b"\n") or len(fields) != len(columns):
-                        raise InputError(f"{path} holds {i} complete rows, not the {rows} the "
-                                         "run recorded")  # fmt: skip
+                        raise InputError(
+                            f"{path} holds {i} complete rows, not the {rows} the run recorded"
+                        )
                     try:
                         values[i % block] = [float(v) for v in fields]
                     except ValueError:

@@ -22,7 +22,12 @@ from .atomic import check_writable, write_atomically
 from .checks import ImageInfo, check_frame_size, short_error
 
 __all__ = [
-    "TIFF_SUFFIXES", "TiffLayout", "open_tiff", "tiff_layout", "tiff_info", "write_tiff",
+    "TIFF_SUFFIXES",
+    "TiffLayout",
+    "open_tiff",
+    "tiff_layout",
+    "tiff_info",
+    "write_tiff",
     "write_stack",
 ]
 
@@ -32,9 +37,20 @@ TIFF_SUFFIXES = (".tif", ".tiff")
 #: What tifffile's axis letters stand for, in the message refusing a series with several
 #: axes of planes.
 _AXIS_NAMES = {
-    "T": "time", "Z": "z", "C": "channel", "S": "sample", "Q": "unlabelled", "I": "unlabelled",
-    "R": "tile", "A": "angle", "P": "phase", "H": "lifetime", "E": "lambda", "L": "exposure",
-    "V": "view", "M": "mosaic",
+    "T": "time",
+    "Z": "z",
+    "C": "channel",
+    "S": "sample",
+    "Q": "unlabelled",
+    "I": "unlabelled",
+    "R": "tile",
+    "A": "angle",
+    "P": "phase",
+    "H": "lifetime",
+    "E": "lambda",
+    "L": "exposure",
+    "V": "view",
+    "M": "mosaic",
 }
 
 
@@ -127,8 +143,10 @@ def tiff_layout(tif: tifffile.TiffFile, path: Path) -> TiffLayout:
         axes = "Q" * (len(shape) - 2) + "YX"
     _refuse_plane_axes(path, axes, shape)
     n_series = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
-    pagewise = n_pages > 1 and len(getattr(page, "shape", ())) == 2 and (
-        n_series == n_pages or len(tif.series) > 1
+    pagewise = (
+        n_pages > 1
+        and len(getattr(page, "shape", ())) == 2
+        and (n_series == n_pages or len(tif.series) > 1)
     )
     return TiffLayout(n_pages if pagewise else n_series, shape, dtype, pagewise)
 
@@ -228,8 +246,16 @@ def write_stack(
                 raise InputError(f"frame {i} has shape {f.shape}, not {tuple(shape)}")
             yield f.astype(dtype, copy=False)
 
-    _write_tiff_atomically(path, lambda tmp: tifffile.imwrite(
-        tmp, checked(), shape=(n_frames, *shape), dtype=dtype, imagej=True, metadata=md,
-        **kwargs))  # fmt: skip
+    _write_tiff_atomically(
+        path,
+        lambda tmp: tifffile.imwrite(
+            tmp,
+            checked(),
+            shape=(n_frames, *shape),
+            dtype=dtype,
+            imagej=True,
+            metadata=md,
+            **kwargs,
+        ),
+    )
     return path
-

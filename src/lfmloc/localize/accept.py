@@ -51,12 +51,15 @@ def accept(fits: list[CellFit], settings: Settings) -> list[CellFit]:
     nodes = settings.radius_nodes_um
     grown = nodes[-1] - BIG_RADIUS_MARGIN_UM if settings.fits_radius else np.inf
     good = [
-        f for f in fits
-        if f.snr >= settings.min_snr and f.brightness > 0 and f.explained >= settings.min_explained
+        f
+        for f in fits
+        if f.snr >= settings.min_snr
+        and f.brightness > 0
+        and f.explained >= settings.min_explained
         and (settings.min_blob_delta is None or f.blob_delta > settings.min_blob_delta)
         and (f.radius_um <= grown or f.blob_delta >= settings.min_snr**2)
         and settings.depth_min_um + edge < f.z_um < settings.depth_max_um - edge
-    ]  # fmt: skip
+    ]
     good.sort(key=lambda f: -f.brightness)
     if not good:
         return []

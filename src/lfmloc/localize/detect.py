@@ -67,9 +67,12 @@ class Candidates:
     def take(self, index: np.ndarray) -> Candidates:
         """The candidates at ``index`` (an integer or boolean array)."""
         return Candidates(
-            self.row_lenslet[index], self.col_lenslet[index], self.z_um[index],
-            self.score_rel[index], self.brightness[index],
-        )  # fmt: skip
+            self.row_lenslet[index],
+            self.col_lenslet[index],
+            self.z_um[index],
+            self.score_rel[index],
+            self.brightness[index],
+        )
 
 
 def epi_signals(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

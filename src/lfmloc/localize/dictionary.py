@@ -167,10 +167,13 @@ def _half_width(optics: Microscope, depths: np.ndarray, radius_um: float) -> int
 
 def _cache_key(optics: Microscope, payload: dict) -> str:
     payload = dict(payload)
-    payload.update({"version": _DICT_VERSION,
-                    "code": _cache.source_digest(*PATTERN_MODULES, *BALL_MODULES,
-                                                 "localize/dictionary.py"),
-                    "optics": forward.optics_key(optics)})  # fmt: skip
+    payload.update(
+        {
+            "version": _DICT_VERSION,
+            "code": _cache.source_digest(*PATTERN_MODULES, *BALL_MODULES, "localize/dictionary.py"),
+            "optics": forward.optics_key(optics),
+        }
+    )
     return _cache.entry_key(payload)
 
 
@@ -294,9 +297,7 @@ def build_dictionary(
         raise InputError("an atom is empty; widen half_width_lenslets")
     if kind != "ray":
         norms = nrm
-    d = Dictionary(
-        (atoms / nrm[:, None, None]).astype(np.float32), depths, norms, kind, r, optics
-    )
+    d = Dictionary((atoms / nrm[:, None, None]).astype(np.float32), depths, norms, kind, r, optics)
     if cache:
         _save_cached(d, path)
     return d

@@ -316,9 +316,7 @@ def evaluate(
     """
     e = _points(estimate, "estimate")
     t = _points(truth, "truth")
-    m = match_frames(
-        e, t, max_dist_um, estimate_frames=estimate_frames, truth_frames=truth_frames
-    )
+    m = match_frames(e, t, max_dist_um, estimate_frames=estimate_frames, truth_frames=truth_frames)
     ie, it, n_e, n_t = m.est_index, m.true_index, m.n_estimated, m.n_true
     tp = len(ie)
     fp = n_e - tp
@@ -339,8 +337,25 @@ def evaluate(
     eff_lat = efficiency(jac, 1000.0 * lateral, LATERAL_ALPHA_PER_NM)
     eff_ax = efficiency(jac, 1000.0 * float(rmse[2]), AXIAL_ALPHA_PER_NM)
     return Evaluation(
-        n_e, n_t, tp, fp, fn, precision, recall, f1, jac,
-        float(rmse[0]), float(rmse[1]), float(rmse[2]), r3,
-        float(bias[0]), float(bias[1]), float(bias[2]), float(max_dist_um),
-        lateral, eff_lat, eff_ax, (eff_lat + eff_ax) / 2,
-    )  # fmt: skip
+        n_e,
+        n_t,
+        tp,
+        fp,
+        fn,
+        precision,
+        recall,
+        f1,
+        jac,
+        float(rmse[0]),
+        float(rmse[1]),
+        float(rmse[2]),
+        r3,
+        float(bias[0]),
+        float(bias[1]),
+        float(bias[2]),
+        float(max_dist_um),
+        lateral,
+        eff_lat,
+        eff_ax,
+        (eff_lat + eff_ax) / 2,
+    )

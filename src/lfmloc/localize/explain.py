@@ -188,8 +188,14 @@ def split_aperture(
                 fitter.add(f.model, f.box, 1.0)
             for i in members:
                 f = fits[i]
-                g = fitter.fit(f.x_lenslet_um, f.y_lenslet_um, f.z_um, f,
-                               radius_um=f.radius_um, free_radius=False)  # fmt: skip
+                g = fitter.fit(
+                    f.x_lenslet_um,
+                    f.y_lenslet_um,
+                    f.z_um,
+                    f,
+                    radius_um=f.radius_um,
+                    free_radius=False,
+                )
                 positions.append((i, (g.x_lenslet_um, g.y_lenslet_um, g.z_um)))
                 sigmas.append((i, (g.x_sig_um, g.y_sig_um, g.z_sig_um)))
         arr = np.zeros((len(fits), 3))

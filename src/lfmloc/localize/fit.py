@@ -186,8 +186,11 @@ class CellFitter:
             raise ValueError(f"the stacks' radii {radii.tolist()} must increase")
         d0 = stacks[0][1].depths_um
         for _, st in stacks[1:]:
-            if st.depths_um.shape != d0.shape or not np.allclose(st.depths_um, d0) or len(
-                st.offsets_um) != len(stacks[0][1].offsets_um):  # fmt: skip
+            if (
+                st.depths_um.shape != d0.shape
+                or not np.allclose(st.depths_um, d0)
+                or len(st.offsets_um) != len(stacks[0][1].offsets_um)
+            ):
                 raise ValueError("the radius stacks must share one source lattice")
         self.stacks = [st for _, st in stacks]
         self.radii = radii
@@ -255,9 +258,14 @@ class CellFitter:
         return w, dw
 
     def _nodes_one(
-        self, st: forward.PatternStack, theta: np.ndarray, box, out: np.ndarray,
-        memo: dict | None = None, slot: int = 0,
-    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        self,
+        st: forward.PatternStack,
+        theta: np.ndarray,
+        box,
+        out: np.ndarray,
+        memo: dict | None = None,
+        slot: int = 0,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The 8 trilinear nodes of one stack: patterns into ``out`` (8, n) unless ``memo``
         says ``out`` holds them already, ``w`` (8,) and ``dw`` (3, 8)."""
         n = len(st.offsets_um)
@@ -387,8 +395,11 @@ class CellFitter:
         fitted whenever :attr:`fits_radius`).
         """
         free = self.fits_radius if free_radius is None else bool(free_radius) and self.fits_radius
-        r0 = radius_um if radius_um is not None else (
-            previous.radius_um if previous is not None else self.radius_um)  # fmt: skip
+        r0 = (
+            radius_um
+            if radius_um is not None
+            else (previous.radius_um if previous is not None else self.radius_um)
+        )
         r0 = float(np.clip(r0, self.radii[0], self.radii[-1]))
         prob = self.problem(x_l, y_l, z, previous, radius_um=r0, free_radius=free)
         reach = LATERAL_REACH_LENSLETS * self.p
@@ -413,10 +424,16 @@ class CellFitter:
             # the unknowns are the offsets from the start, so that xtol is in um
             start = np.clip(theta0, lo + 1e-6, hi - 1e-6)
             sol = least_squares(
-                lambda u: prob.residual(start + u), np.zeros(len(start)),
-                jac=lambda u: prob.jacobian(start + u), bounds=(lo - start, hi - start),
-                method="trf", xtol=1e-3, ftol=1e-6, gtol=1e-8, max_nfev=max_nfev,
-            )  # fmt: skip
+                lambda u: prob.residual(start + u),
+                np.zeros(len(start)),
+                jac=lambda u: prob.jacobian(start + u),
+                bounds=(lo - start, hi - start),
+                method="trf",
+                xtol=1e-3,
+                ftol=1e-6,
+                gtol=1e-8,
+                max_nfev=max_nfev,
+            )
             nfev = int(sol.nfev)
             if 2.0 * float(sol.cost) <= cost0:
                 theta = start + sol.x
@@ -448,9 +465,16 @@ class WindowProblem:
     """
 
     def __init__(
-        self, fitter: CellFitter, box, dv, sw, bgm, n_valid: int,
-        radius_um: float | None = None, free_radius: bool = False,
-    ) -> None:  # fmt: skip
+        self,
+        fitter: CellFitter,
+        box,
+        dv,
+        sw,
+        bgm,
+        n_valid: int,
+        radius_um: float | None = None,
+        free_radius: bool = False,
+    ) -> None:
         self.fitter = fitter
         self.radius_um = fitter.radius_um if radius_um is None else float(radius_um)
         self.free_radius = bool(free_radius) and fitter.fits_radius
@@ -553,11 +577,24 @@ class WindowProblem:
         nf = self.n_free
         full_theta = self._full(theta)
         return CellFit(
-            float(theta[0]), float(theta[1]), float(theta[2]), beta * f.eff,
-            float(sig[nf]) * f.eff, float(sig[0]), float(sig[1]), float(sig[2]),
-            beta / se_lin, expl, float(full_theta[3]), self.box, model, chi2_red, nfev, blob,
+            float(theta[0]),
+            float(theta[1]),
+            float(theta[2]),
+            beta * f.eff,
+            float(sig[nf]) * f.eff,
+            float(sig[0]),
+            float(sig[1]),
+            float(sig[2]),
+            beta / se_lin,
+            expl,
+            float(full_theta[3]),
+            self.box,
+            model,
+            chi2_red,
+            nfev,
+            blob,
             float(sig[3]) if self.free_radius else math.nan,
-        )  # fmt: skip
+        )
 
     def blob_cost(self, theta: np.ndarray) -> float:
         """The weighted residual sum of squares of the alternative: no cell, but a diffuse

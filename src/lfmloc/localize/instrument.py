@@ -90,11 +90,13 @@ class PSFFit:
     notes: list = field(default_factory=list)
 
     def table(self) -> str:
-        lines = [f"{len(self.positions_um)} beads; median reduced chi-square "
-                 f"{np.median(self.chi2_red_nominal):.2f} (nominal) -> "
-                 f"{np.median(self.chi2_red_fitted):.2f} (fitted), median explained "
-                 f"{np.median(self.explained_nominal):.3f} -> "
-                 f"{np.median(self.explained_fitted):.3f}"]  # fmt: skip
+        lines = [
+            f"{len(self.positions_um)} beads; median reduced chi-square "
+            f"{np.median(self.chi2_red_nominal):.2f} (nominal) -> "
+            f"{np.median(self.chi2_red_fitted):.2f} (fitted), median explained "
+            f"{np.median(self.explained_nominal):.3f} -> "
+            f"{np.median(self.explained_fitted):.3f}"
+        ]
         for k, v in self.values.items():
             sig = self.sigmas[k]
             lines.append(f"  {k:<26} {self.nominal[k]:>10.4g} -> {v:>10.4g} +- {sig:.2g}")
@@ -199,8 +201,9 @@ class _Bead:
         k0, k1, l0, l1 = fit.box
         data = lf.rectified_image().astype(np.float64)[k0 * q : k1 * q, l0 * q : l1 * q]
         d = data - others[k0 * q : k1 * q, l0 * q : l1 * q]
-        valid = np.repeat(np.repeat(lf.mask, q, axis=0), q, axis=1)[k0 * q : k1 * q,
-                                                                     l0 * q : l1 * q]  # fmt: skip
+        valid = np.repeat(np.repeat(lf.mask, q, axis=0), q, axis=1)[
+            k0 * q : k1 * q, l0 * q : l1 * q
+        ]
         self.n_valid = int(valid.sum())  # masked lenslets (outside the sensor) carry no data
         self.sw = (np.sqrt(1.0 / (np.clip(data, 0, None) + max(read_var, 1e-3))) * valid).ravel()
         self.dv = d.ravel() * self.sw
@@ -211,9 +214,14 @@ class _Bead:
         lc = int(round(fit.x_lenslet_um / p)) - lf.first_lenslet[1]
         gk = np.repeat(np.arange(k0, k1) - kc, q).astype(float)[:, None]
         gl = np.repeat(np.arange(l0, l1) - lc, q).astype(float)[None, :]
-        self.bgm = np.vstack([(prof * self.sw.reshape(prof.shape)).ravel(),
-                              (prof * gk).ravel() * self.sw, (prof * gl).ravel() * self.sw,
-                              self.sw])  # fmt: skip
+        self.bgm = np.vstack(
+            [
+                (prof * self.sw.reshape(prof.shape)).ravel(),
+                (prof * gk).ravel() * self.sw,
+                (prof * gl).ravel() * self.sw,
+                self.sw,
+            ]
+        )
         # the pattern's window: centred on the bead's lenslet, wide enough for the box
         self.half = max(kc - k0, k1 - 1 - kc, lc - l0, l1 - 1 - lc, 0)
         self.box = fit.box
@@ -225,9 +233,15 @@ class _Bead:
     def source(self, optics: Microscope, xyz: np.ndarray, sampling: forward.Sampling) -> np.ndarray:
         """The unit point's light field in the window (weighted), flat."""
         half = self.half
-        pat, _ = forward.point_pattern(optics, float(xyz[0]), float(xyz[1]), float(xyz[2]),
-                                       sampling, n_lenslets=2 * half + 1,
-                                       centre_lenslet=self.centre)
+        pat, _ = forward.point_pattern(
+            optics,
+            float(xyz[0]),
+            float(xyz[1]),
+            float(xyz[2]),
+            sampling,
+            n_lenslets=2 * half + 1,
+            centre_lenslet=self.centre,
+        )
         pat = forward.blur_as_rectified(pat)
         k0, k1, l0, l1 = self.box
         kc, lc = self.kl
@@ -273,8 +287,9 @@ def fit_psf(
     """
     unknown = [p for p in parameters if p not in PARAMETERS]
     if unknown:
-        raise InputError(f"unknown PSF parameter(s) {', '.join(unknown)}; choose from "
-                         f"{', '.join(PARAMETERS)}")  # fmt: skip
+        raise InputError(
+            f"unknown PSF parameter(s) {', '.join(unknown)}; choose from {', '.join(PARAMETERS)}"
+        )
     if not beads:
         raise InputError("no isolated, significant beads to fit the PSF to")
     if "numerical_aperture" in parameters and "lenslet_focal_length_um" in parameters:
@@ -299,14 +314,17 @@ def fit_psf(
     lo_hi = [_bounds(optics, n) for n in names]
     # one sampling for every evaluation (a change of sampling would make the objective jump):
     # the finest the parameter range needs (shortest lenslets, largest NA, largest phases)
-    extreme = np.array([
-        lo if n == "lenslet_focal_length_um" else hi for n, (lo, hi) in zip(names, lo_hi,
-                                                                             strict=True)
-    ])  # fmt: skip
+    extreme = np.array(
+        [
+            lo if n == "lenslet_focal_length_um" else hi
+            for n, (lo, hi) in zip(names, lo_hi, strict=True)
+        ]
+    )
     fine = forward.choose_sampling(_with(optics, names, extreme), pixels_per_lenslet=q)
     base = forward.choose_sampling(optics, pixels_per_lenslet=q)
-    sampling = forward.Sampling(q, max(fine.oversampling, base.oversampling),
-                            max(fine.theta_order, base.theta_order))  # fmt: skip
+    sampling = forward.Sampling(
+        q, max(fine.oversampling, base.oversampling), max(fine.theta_order, base.theta_order)
+    )
     theta0 = np.array([_nominal_value(optics, n) for n in names])
     nb = len(windows)
     x0 = np.r_[theta0, np.concatenate([w.start for w in windows])]
@@ -329,18 +347,35 @@ def fit_psf(
     sparsity[:, :k] = 1
     for b in range(nb):
         sparsity[offsets[b] : offsets[b + 1], k + 3 * b : k + 3 * b + 3] = 1
-    scale = np.r_[[max(abs(t), 1.0) * 0.02 if PARAMETERS[n][0] == "field" else 0.1
-                   for n, t in zip(names, theta0, strict=True)], np.tile([0.2, 0.2, 0.5], nb)]
+    scale = np.r_[
+        [
+            max(abs(t), 1.0) * 0.02 if PARAMETERS[n][0] == "field" else 0.1
+            for n, t in zip(names, theta0, strict=True)
+        ],
+        np.tile([0.2, 0.2, 0.5], nb),
+    ]
 
     def chi2(x):
         r = residuals(x)
-        per = [float(r[offsets[b] : offsets[b + 1]] @ r[offsets[b] : offsets[b + 1]])
-               / max(windows[b].n_valid - 8, 1) for b in range(nb)]  # fmt: skip
+        per = [
+            float(r[offsets[b] : offsets[b + 1]] @ r[offsets[b] : offsets[b + 1]])
+            / max(windows[b].n_valid - 8, 1)
+            for b in range(nb)
+        ]
         return np.array(per)
 
     before = chi2(x0)
-    sol = least_squares(residuals, x0, jac="2-point", jac_sparsity=sparsity, bounds=(lo, hi),
-                        x_scale=scale, diff_step=1e-3, max_nfev=max_nfev, xtol=1e-4)
+    sol = least_squares(
+        residuals,
+        x0,
+        jac="2-point",
+        jac_sparsity=sparsity,
+        bounds=(lo, hi),
+        x_scale=scale,
+        diff_step=1e-3,
+        max_nfev=max_nfev,
+        xtol=1e-4,
+    )
     after = chi2(sol.x)
     jac = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
     try:
@@ -362,16 +397,26 @@ def fit_psf(
     notes = []
     for n, v, (a, b) in zip(names, sol.x[:k], lo_hi, strict=True):
         if min(v - a, b - v) < 1e-3 * (b - a):
-            notes.append(f"{n} ended on its bound ({v:.4g}, range {a:.4g}..{b:.4g}): the "
-                         "instrument may be outside what this fit explores, or the beads do "
-                         "not constrain it")  # fmt: skip
+            notes.append(
+                f"{n} ended on its bound ({v:.4g}, range {a:.4g}..{b:.4g}): the "
+                "instrument may be outside what this fit explores, or the beads do "
+                "not constrain it"
+            )
     if sol.status == 0:
-        notes.append(f"the solver stopped after {int(sol.nfev)} evaluations before converging; "
-                     "allow more (--max-evaluations)")  # fmt: skip
+        notes.append(
+            f"the solver stopped after {int(sol.nfev)} evaluations before converging; "
+            "allow more (--max-evaluations)"
+        )
     return PSFFit(
-        fitted, dict(zip(names, sol.x[:k].tolist(), strict=True)),
+        fitted,
+        dict(zip(names, sol.x[:k].tolist(), strict=True)),
         dict(zip(names, sig.tolist(), strict=True)),
         dict(zip(names, theta0.tolist(), strict=True)),
-        sol.x[k:].reshape(nb, 3), before, after, explained(optics, x0),
-        explained(fitted, sol.x), int(sol.nfev), notes,
-    )  # fmt: skip
+        sol.x[k:].reshape(nb, 3),
+        before,
+        after,
+        explained(optics, x0),
+        explained(fitted, sol.x),
+        int(sol.nfev),
+        notes,
+    )

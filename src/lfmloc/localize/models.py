@@ -66,9 +66,7 @@ class Models:
     def check(self, optics: Microscope | None = None, settings: Settings | None = None) -> None:
         """Refuse optics or settings these models were not built for (one-line InputError)."""
         if optics is not None:
-            diff = [
-                f for f in forward.PSF_FIELDS if getattr(optics, f) != getattr(self.optics, f)
-            ]
+            diff = [f for f in forward.PSF_FIELDS if getattr(optics, f) != getattr(self.optics, f)]
             if diff:
                 raise InputError(
                     f"the models were prepared for other optics ({', '.join(diff)} differ); "
@@ -76,9 +74,7 @@ class Models:
                 )
         if settings is not None:
             self.dictionary.check_depths(settings.depth_min_um, settings.depth_max_um)
-            diff = [
-                f for f in MODEL_FIELDS if getattr(settings, f) != getattr(self.settings, f)
-            ]
+            diff = [f for f in MODEL_FIELDS if getattr(settings, f) != getattr(self.settings, f)]
             if diff:
                 raise InputError(
                     f"the models were prepared for other settings ({', '.join(diff)} differ); "
@@ -221,9 +217,13 @@ def prepare(
     else:
         shared = settings.kind == "ball" or (settings.kind == "point" and r_fit == 0)
         dic = dic_mod.build_dictionary(
-            optics, depths, kind=settings.kind, radius_um=settings.radius_um,
-            stack=stack if shared else None, progress=progress,
-        )  # fmt: skip
+            optics,
+            depths,
+            kind=settings.kind,
+            radius_um=settings.radius_um,
+            stack=stack if shared else None,
+            progress=progress,
+        )
     small = None
     if settings.small_radius_um is not None:
         small = source(settings.small_radius_um)

@@ -47,9 +47,13 @@ from .refine import lenslet_index_to_um, refine
 from .settings import Settings
 
 __all__ = [
-    "Localization", "localize", "localize_lightfield", "check_frame", "check_structure",
+    "Localization",
+    "localize",
+    "localize_lightfield",
+    "check_frame",
+    "check_structure",
     "CameraWarning",
-]  # fmt: skip
+]
 
 _COLUMNS = ("x_um", "y_um", "z_um", "brightness", "score")
 _SIG_COLUMNS = ("x_sig_um", "y_sig_um", "z_sig_um", "brightness_sig")
@@ -269,9 +273,10 @@ def _as_candidates(lf: LightField, fits: list[CellFit]) -> Candidates:
     return Candidates(
         np.array([f.y_lenslet_um / p - lf.first_lenslet[0] for f in fits]),
         np.array([f.x_lenslet_um / p - lf.first_lenslet[1] for f in fits]),
-        np.array([f.z_um for f in fits]), np.ones(len(fits)),
+        np.array([f.z_um for f in fits]),
+        np.ones(len(fits)),
         np.array([f.brightness for f in fits]),
-    )  # fmt: skip
+    )
 
 
 def _new_candidates(lf: LightField, fits: list[CellFit], candidates) -> Candidates:
@@ -284,8 +289,10 @@ def _new_candidates(lf: LightField, fits: list[CellFit], candidates) -> Candidat
     if not len(new) or not fits:
         return new
     known = _as_candidates(lf, fits)
-    d_lat = np.hypot(new.row_lenslet[:, None] - known.row_lenslet[None],
-                     new.col_lenslet[:, None] - known.col_lenslet[None])  # fmt: skip
+    d_lat = np.hypot(
+        new.row_lenslet[:, None] - known.row_lenslet[None],
+        new.col_lenslet[:, None] - known.col_lenslet[None],
+    )
     d_z = np.abs(new.z_um[:, None] - known.z_um[None])
     far = ~np.any((d_lat < 1.0) & (d_z < 6.0), axis=1)  # not a known cell's own residue
     return new.take(far)
@@ -333,8 +340,11 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
     timings: dict[str, float] = {"purify": 0.0, "csc": 0.0, "detect": 0.0, "refine": 0.0}
     sigma = epi_noise(lf, camera.read_variance_photons)
     lam = None if settings.lam_rel is not None else settings.lam_sigma * sigma
-    min_photons = settings.detect_sigma_used * sigma / float(np.median(np.where(
-        dic.norms > 0, dic.norms, 1.0)))  # fmt: skip
+    min_photons = (
+        settings.detect_sigma_used
+        * sigma
+        / float(np.median(np.where(dic.norms > 0, dic.norms, 1.0)))
+    )
 
     def candidates(field: LightField):
         t = time.perf_counter()
@@ -343,8 +353,9 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
         t = time.perf_counter()
         sh, sv = epi_signals(fg.data)
         batches = [sh] if settings.epis == "horizontal" else [sh, sv]
-        coefs, info = code_epis(batches, dic, lam, settings.lam_rel, settings.csc_tol,
-                                settings.csc_max_iter)  # fmt: skip
+        coefs, info = code_epis(
+            batches, dic, lam, settings.lam_rel, settings.csc_tol, settings.csc_max_iter
+        )
         ch = coefs[0]  # (K, L, M)
         cv = coefs[1].transpose(1, 0, 2) if len(coefs) > 1 else None  # (L, K, M) -> (K, L, M)
         timings["csc"] += time.perf_counter() - t
@@ -360,8 +371,11 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
     fits = None
     if settings.refine:
         read = camera.read_variance_photons
-        fits = accept(refine(lf, cands, models, settings, read, progress), settings) if len(
-            cands) else []  # fmt: skip
+        fits = (
+            accept(refine(lf, cands, models, settings, read, progress), settings)
+            if len(cands)
+            else []
+        )
         for _ in range(1, settings.detect_rounds):
             if not fits:
                 break
@@ -375,9 +389,12 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
                 break
             info["rounds"] += 1
             known = _as_candidates(lf, fits)
-            both = Candidates(*(np.r_[getattr(known, f), getattr(new, f)] for f in
-                                ("row_lenslet", "col_lenslet", "z_um", "score_rel",
-                                 "brightness")))  # fmt: skip
+            both = Candidates(
+                *(
+                    np.r_[getattr(known, f), getattr(new, f)]
+                    for f in ("row_lenslet", "col_lenslet", "z_um", "score_rel", "brightness")
+                )
+            )
             more = accept(refine(lf, both, models, settings, read, progress), settings)
             if len(more) <= len(fits):  # the round found nothing more: keep what was found
                 break
@@ -387,8 +404,12 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
         x, y = _lenslet_um_to_sensor(lf, xl, yl)
         z_fit = np.array([f.z_um for f in fits])
         res = Localization(
-            np.asarray(x, float), np.asarray(y, float), z_fit,
-            np.array([f.brightness for f in fits]), np.array([f.snr for f in fits]), settings,
+            np.asarray(x, float),
+            np.asarray(y, float),
+            z_fit,
+            np.array([f.brightness for f in fits]),
+            np.array([f.snr for f in fits]),
+            settings,
             x_sig_um=np.array([f.x_sig_um for f in fits]),
             y_sig_um=np.array([f.y_sig_um for f in fits]),
             # the instrument's shared depth error, which no fit to the frame can see
@@ -398,7 +419,7 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
             explained=np.array([f.explained for f in fits]),
             model_radius_um=np.array([f.radius_um for f in fits]),
             radius_sig_um=np.array([f.radius_sig_um for f in fits]),
-        )  # fmt: skip
+        )
         fm = frame_model(lf, fits)
         res.correlation = fm.correlations()
         if keep:
@@ -420,9 +441,13 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
         x, y = _lenslet_um_to_sensor(lf, xl, yl)
         order = np.argsort(-cands.brightness, kind="stable")
         res = Localization(
-            np.asarray(x, float)[order], np.asarray(y, float)[order], cands.z_um[order],
-            cands.brightness[order], cands.score_rel[order], settings,
-        )  # fmt: skip
+            np.asarray(x, float)[order],
+            np.asarray(y, float)[order],
+            cands.z_um[order],
+            cands.brightness[order],
+            cands.score_rel[order],
+            settings,
+        )
     timings["refine"] += time.perf_counter() - t
     res.timings_s = timings
     res.csc_info = info
@@ -498,9 +523,14 @@ def localize(
     lf = rectify(photons, sized, grid)
     t_rect = time.perf_counter() - t
     res = localize_lightfield(
-        lf, models, camera, settings=settings, progress=progress,
-        keep_intermediate=keep_intermediate, split=split,
-    )  # fmt: skip
+        lf,
+        models,
+        camera,
+        settings=settings,
+        progress=progress,
+        keep_intermediate=keep_intermediate,
+        split=split,
+    )
     res.timings_s = {"rectify": t_rect, **res.timings_s}
     res.timings_s["total"] = time.perf_counter() - t0
     return res
@@ -584,9 +614,15 @@ def localize_stack(
     for f in index:
         try:
             res = localize(
-                np.asarray(frames[f]), models, grid, camera, settings=settings,
-                progress=progress and n == 1, keep_intermediate=not kept, split=split,
-            )  # fmt: skip
+                np.asarray(frames[f]),
+                models,
+                grid,
+                camera,
+                settings=settings,
+                progress=progress and n == 1,
+                keep_intermediate=not kept,
+                split=split,
+            )
         except InputError as exc:
             if not skip_failed:
                 raise

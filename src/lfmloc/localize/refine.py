@@ -35,8 +35,11 @@ def lenslet_index_to_um(
 def _overlapping(boxes: np.ndarray, i: int, among: np.ndarray) -> bool:
     """Whether window ``i`` overlaps any window of ``among`` (other than itself)."""
     b = boxes[among]
-    hit = (b[:, 0] < boxes[i, 1]) & (boxes[i, 0] < b[:, 1]) & (b[:, 2] < boxes[i, 3]) & (
-        boxes[i, 2] < b[:, 3]
+    hit = (
+        (b[:, 0] < boxes[i, 1])
+        & (boxes[i, 0] < b[:, 1])
+        & (b[:, 2] < boxes[i, 3])
+        & (boxes[i, 2] < b[:, 3])
     )
     return bool(np.any(hit & (among != i)))
 
@@ -96,10 +99,17 @@ def refine(
             order = np.array(crowded, dtype=int)
         for i in order:
             prev = fits[i]
-            x, y, z = starts[i] if prev is None else (prev.x_lenslet_um, prev.y_lenslet_um,
-                                                      prev.z_um)  # fmt: skip
-            new = fitter.fit(x, y, z, prev, screen=screen, radius_um=settings.fit_radius_um
-                             if prev is None else None)  # fmt: skip
+            x, y, z = (
+                starts[i] if prev is None else (prev.x_lenslet_um, prev.y_lenslet_um, prev.z_um)
+            )
+            new = fitter.fit(
+                x,
+                y,
+                z,
+                prev,
+                screen=screen,
+                radius_um=settings.fit_radius_um if prev is None else None,
+            )
             if prev is not None:
                 fitter.add(prev.model, prev.box, -1.0)
             fitter.add(new.model, new.box, 1.0)

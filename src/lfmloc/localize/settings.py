@@ -10,9 +10,18 @@ import numpy as np
 from ..errors import InputError
 from . import dictionary
 
-__all__ = ["Settings", "paper_settings", "settings_from_options", "PURIFY", "EPIS",
-           "ModelSettings", "MODEL_FIELDS", "DETECT_SIGMA_FIT", "DETECT_SIGMA_NO_FIT",
-           "SMALL_RADIUS_UM"]
+__all__ = [
+    "Settings",
+    "paper_settings",
+    "settings_from_options",
+    "PURIFY",
+    "EPIS",
+    "ModelSettings",
+    "MODEL_FIELDS",
+    "DETECT_SIGMA_FIT",
+    "DETECT_SIGMA_NO_FIT",
+    "SMALL_RADIUS_UM",
+]
 
 #: Purification choices (see :mod:`lfmloc.decode.purify`).
 PURIFY = ("svd", "rpca", "highpass", "svd+highpass", "none")
@@ -169,8 +178,9 @@ class Settings:
     def __post_init__(self) -> None:
         if isinstance(self.small_radius_um, str):
             if self.small_radius_um != "auto":
-                raise InputError(f"small_radius_um = {self.small_radius_um!r} must be a number, "
-                                 "None or 'auto'")  # fmt: skip
+                raise InputError(
+                    f"small_radius_um = {self.small_radius_um!r} must be a number, None or 'auto'"
+                )
             try:
                 above = float(self.radius_um) > SMALL_RADIUS_UM
             except (TypeError, ValueError):
@@ -225,9 +235,11 @@ class Settings:
         if rng is not None:
             ok = isinstance(rng, tuple | list) and len(rng) == 2
             ok = ok and all(
-                not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
-                and math.isfinite(float(v)) for v in rng
-            )  # fmt: skip
+                not isinstance(v, bool)
+                and isinstance(v, int | float | np.integer | np.floating)
+                and math.isfinite(float(v))
+                for v in rng
+            )
             if not ok or not 0 < float(rng[0]) <= 1.0 <= float(rng[1]) or rng[0] == rng[1]:
                 raise InputError(
                     f"radius_range_rel = {rng!r} must be (low, high) with 0 < low <= 1 <= high "
@@ -339,8 +351,16 @@ def paper_settings(**changes) -> Settings:
     >>> paper_settings(radius_um=1.5).small_radius_um is None
     True
     """
-    base = dict(kind="ball", purify="svd", epis="horizontal", refine=False, threshold=0.25,
-                lam_rel=0.02, detect_sigma=0.0, detect_rounds=1)  # fmt: skip
+    base = dict(
+        kind="ball",
+        purify="svd",
+        epis="horizontal",
+        refine=False,
+        threshold=0.25,
+        lam_rel=0.02,
+        detect_sigma=0.0,
+        detect_rounds=1,
+    )
     return Settings(**{**base, **changes})
 
 
@@ -366,8 +386,10 @@ def settings_from_options(
     given = {k: v for k, v in changes.items() if v is not None}
     unknown = sorted(set(given) - {f.name for f in fields(Settings)})
     if unknown:
-        raise InputError(f"unknown localization setting {unknown[0]!r}; the settings are "
-                         f"{', '.join(f.name for f in fields(Settings))}")  # fmt: skip
+        raise InputError(
+            f"unknown localization setting {unknown[0]!r}; the settings are "
+            f"{', '.join(f.name for f in fields(Settings))}"
+        )
     if kind is not None:
         given["kind"] = kind
     if radius_um is None:

@@ -99,12 +99,21 @@ def cells_layer(
     limits = (float(z.min()), float(z.max())) if n else (-1.0, 1.0)
     if limits[1] - limits[0] < 1e-6:
         limits = (limits[0] - 1.0, limits[1] + 1.0)
-    colour = {"face_color": "z_um", "face_colormap": "turbo", "face_contrast_limits": limits,
-              "border_color": "white", "border_width": 0.1}  # fmt: skip
+    colour = {
+        "face_color": "z_um",
+        "face_colormap": "turbo",
+        "face_contrast_limits": limits,
+        "border_color": "white",
+        "border_width": 0.1,
+    }
     if truth:
-        colour = {"face_color": "transparent", "border_color": "z_um",
-                  "border_colormap": "turbo", "border_contrast_limits": limits,
-                  "border_width": 0.15}  # fmt: skip
+        colour = {
+            "face_color": "transparent",
+            "border_color": "z_um",
+            "border_colormap": "turbo",
+            "border_contrast_limits": limits,
+            "border_width": 0.15,
+        }
     kwargs = {
         "name": name,
         "features": cols,
@@ -145,17 +154,27 @@ def lattice_layer(
         "border_width": 0.0,
         "opacity": 0.8,
         "axis_labels": ("y", "x"),
-        "metadata": {META: {"kind": "lattice", "grid": grid.to_dict(), "source": source,
-                            "shape_px": [int(shape[0]), int(shape[1])]}},
-    }  # fmt: skip
+        "metadata": {
+            META: {
+                "kind": "lattice",
+                "grid": grid.to_dict(),
+                "source": source,
+                "shape_px": [int(shape[0]), int(shape[1])],
+            }
+        },
+    }
     return nodes, kwargs, "points"
 
 
 def raw_layer(data: np.ndarray, name: str, source: str = "") -> LayerData:
     """An Image layer of a raw frame ``(rows, cols)`` or stack ``(frames, rows, cols)``, px."""
     labels = ("y", "x") if data.ndim == 2 else ("frame", "y", "x")
-    kwargs = {"name": name, "colormap": "gray", "axis_labels": labels,
-              "metadata": {META: {"kind": "raw", "source": source}}}  # fmt: skip
+    kwargs = {
+        "name": name,
+        "colormap": "gray",
+        "axis_labels": labels,
+        "metadata": {META: {"kind": "raw", "source": source}},
+    }
     return data, kwargs, "image"
 
 
@@ -170,9 +189,14 @@ def central_view_layer(lightfield, name: str = "central view (um)") -> LayerData
     view = np.asarray(lightfield.view(c, c), dtype=np.float32)
     y0, x0, dy_a, dy_b, dx_a, dx_b = _lenslet_affine_um(lightfield)
     affine = np.array([[dy_a, dy_b, y0], [dx_a, dx_b, x0], [0.0, 0.0, 1.0]])
-    kwargs = {"name": name, "colormap": "magma", "affine": affine, "axis_labels": ("y", "x"),
-              "blending": "additive",  # in 3D, cells behind the view's plane show through
-              "metadata": {META: {"kind": "central view"}}}  # fmt: skip
+    kwargs = {
+        "name": name,
+        "colormap": "magma",
+        "affine": affine,
+        "axis_labels": ("y", "x"),
+        "blending": "additive",  # in 3D, cells behind the view's plane show through
+        "metadata": {META: {"kind": "central view"}},
+    }
     return view, kwargs, "image"
 
 
@@ -185,14 +209,24 @@ def _lenslet_affine_um(lightfield) -> tuple[float, ...]:
         np.array([k0, k0 + 1, k0], float), np.array([l0, l0, l0 + 1], float)
     )
     x, y = sensor_px_to_specimen(lightfield.optics, r, c)
-    return (float(y[0]), float(x[0]), float(y[1] - y[0]), float(y[2] - y[0]),
-            float(x[1] - x[0]), float(x[2] - x[0]))  # fmt: skip
+    return (
+        float(y[0]),
+        float(x[0]),
+        float(y[1] - y[0]),
+        float(y[2] - y[0]),
+        float(x[1] - x[0]),
+        float(x[2] - x[0]),
+    )
 
 
 def mosaic_layer(lightfield, name: str = "views mosaic") -> LayerData:
     """An Image layer of all views tiled (block ``(i, j)`` is view ``(i, j)``), hidden at first:
     it is not in the specimen frame."""
     mosaic = np.asarray(lightfield.mosaic(), dtype=np.float32)
-    kwargs = {"name": name, "colormap": "magma", "visible": False,
-              "metadata": {META: {"kind": "views mosaic"}}}  # fmt: skip
+    kwargs = {
+        "name": name,
+        "colormap": "magma",
+        "visible": False,
+        "metadata": {META: {"kind": "views mosaic"}},
+    }
     return mosaic, kwargs, "image"

@@ -106,8 +106,9 @@ def camera_from(
     not given is the simulator's camera, listed under ``"assumed"``."""
     from .. import data
 
-    choice = data.camera_from(dtype, offset_adu=offset_adu, gain_e_per_adu=gain_e_per_adu,
-                              read_noise_e=read_noise_e)  # fmt: skip
+    choice = data.camera_from(
+        dtype, offset_adu=offset_adu, gain_e_per_adu=gain_e_per_adu, read_noise_e=read_noise_e
+    )
     return choice.camera, choice.source
 
 
@@ -187,8 +188,9 @@ def localize_frames(
     columns: dict[str, list] = {}
     failed: list[tuple[int, str]] = []
     first = None
-    results = localize_stack(_Float64Frames(stack), models, grid, camera, keep_first=True,
-                             skip_failed=not single)  # fmt: skip
+    results = localize_stack(
+        _Float64Frames(stack), models, grid, camera, keep_first=True, skip_failed=not single
+    )
     for r in results:
         if r.localization is None:
             failed.append((r.index, r.error))

@@ -19,6 +19,7 @@ from ..traces.table import cell_ids, is_traces_table
 
 __all__ = ["Traces", "is_traces_table", "read_traces", "traces_beside"]
 
+
 @dataclass(frozen=True, eq=False)
 class Traces:
     """Traces of a recording: ``values[:, i]`` is cell ``ids[i]``'s signal at ``frames``."""
@@ -40,8 +41,9 @@ def read_traces(path: str | Path) -> Traces:
     """Read a ``traces.csv`` (one row per frame: ``frame``, ``cell_<id>`` columns)."""
     table = lio.read_table(path, required=("frame",))
     if not is_traces_table(table):
-        raise InputError(f"{path}: expected the columns frame, cell_<id>, ...; it has "
-                         f"{', '.join(table)}")  # fmt: skip
+        raise InputError(
+            f"{path}: expected the columns frame, cell_<id>, ...; it has {', '.join(table)}"
+        )
     names = [c for c in table if c != "frame"]
     ids = cell_ids(list(table))
     values = np.column_stack([table[c] for c in names]) if names else np.zeros((0, 0))

@@ -77,17 +77,27 @@ class CalibrateWidget(Container):
 
     def __init__(self, napari_viewer) -> None:
         self._viewer = napari_viewer
-        self.image = ComboBox(label="white image",
-                              choices=lambda _w: _layers_of(self._viewer, "image"))  # fmt: skip
+        self.image = ComboBox(
+            label="white image", choices=lambda _w: _layers_of(self._viewer, "image")
+        )
         self.preset, self.optics_toml = _optics_widgets()
         self.from_data = CheckBox(text="the image is data, not a white image", value=False)
         self.button = PushButton(text="Calibrate")
         self.result = Label(value="")
         self.grid_json = FileEdit(label="grid.json", mode="w", filter="*.json", value="")
         self.save_button = PushButton(text="Save the grid", enabled=False)
-        super().__init__(widgets=[self.image, self.preset, self.optics_toml, self.from_data,
-                                  self.button, self.result, self.grid_json,
-                                  self.save_button])  # fmt: skip
+        super().__init__(
+            widgets=[
+                self.image,
+                self.preset,
+                self.optics_toml,
+                self.from_data,
+                self.button,
+                self.result,
+                self.grid_json,
+                self.save_button,
+            ]
+        )
         self.grid = None
         self.report = None
         self.button.changed.connect(self.calibrate)
@@ -141,9 +151,11 @@ class CalibrateWidget(Container):
         d = self.grid.to_dict()
         d["source"] = self.image.value.name if self.image.value is not None else ""
         d["from_data"] = bool(self.from_data.value)
-        d["fit"] = {"lenslets_fitted": self.report.n_lenslets_fitted,
-                    "rejected": self.report.n_rejected,
-                    "residual_rms_px": round(self.report.residual_rms_px, 4)}  # fmt: skip
+        d["fit"] = {
+            "lenslets_fitted": self.report.n_lenslets_fitted,
+            "rejected": self.report.n_rejected,
+            "residual_rms_px": round(self.report.residual_rms_px, 4),
+        }
         try:
             lio.write_json(path, d, overwrite=True)
         except (LfmlocError, OSError) as exc:
@@ -167,37 +179,57 @@ class LocalizeWidget(Container):
 
         self._viewer = napari_viewer
         cam = Camera()
-        self.image = ComboBox(label="raw image",
-                              choices=lambda _w: _layers_of(self._viewer, "image"))  # fmt: skip
+        self.image = ComboBox(
+            label="raw image", choices=lambda _w: _layers_of(self._viewer, "image")
+        )
         self.lattice = ComboBox(
             label="lattice", choices=lambda _w: _layers_of(self._viewer, "points", "lattice")
         )
         self.preset, self.optics_toml = _optics_widgets()
         self.kind = ComboBox(label="atoms", choices=["ball", "point", "ray"], value="ball")
-        self.radius_um = FloatSpinBox(label="radius (um)", value=5.0, min=0.0, max=100.0,
-                                      step=0.5)  # fmt: skip
-        self.depth_min_um = FloatSpinBox(label="depth from (um)", value=-60.0, min=-1000.0,
-                                         max=1000.0, step=1.0)  # fmt: skip
-        self.depth_max_um = FloatSpinBox(label="depth to (um)", value=60.0, min=-1000.0,
-                                         max=1000.0, step=1.0)  # fmt: skip
-        self.depth_step_um = FloatSpinBox(label="depth step (um)", value=1.0, min=0.1,
-                                          max=50.0, step=0.5)  # fmt: skip
-        self.offset_adu = FloatSpinBox(label="camera offset (ADU)", value=cam.offset_adu,
-                                       min=0.0, max=65535.0)  # fmt: skip
-        self.gain_e_per_adu = FloatSpinBox(label="gain (e/ADU)", value=cam.gain_e_per_adu,
-                                           min=0.001, max=1000.0, step=0.01)  # fmt: skip
-        self.read_noise_e = FloatSpinBox(label="read noise (e rms)", value=cam.read_noise_e,
-                                         min=0.0, max=1000.0, step=0.1)  # fmt: skip
+        self.radius_um = FloatSpinBox(label="radius (um)", value=5.0, min=0.0, max=100.0, step=0.5)
+        self.depth_min_um = FloatSpinBox(
+            label="depth from (um)", value=-60.0, min=-1000.0, max=1000.0, step=1.0
+        )
+        self.depth_max_um = FloatSpinBox(
+            label="depth to (um)", value=60.0, min=-1000.0, max=1000.0, step=1.0
+        )
+        self.depth_step_um = FloatSpinBox(
+            label="depth step (um)", value=1.0, min=0.1, max=50.0, step=0.5
+        )
+        self.offset_adu = FloatSpinBox(
+            label="camera offset (ADU)", value=cam.offset_adu, min=0.0, max=65535.0
+        )
+        self.gain_e_per_adu = FloatSpinBox(
+            label="gain (e/ADU)", value=cam.gain_e_per_adu, min=0.001, max=1000.0, step=0.01
+        )
+        self.read_noise_e = FloatSpinBox(
+            label="read noise (e rms)", value=cam.read_noise_e, min=0.0, max=1000.0, step=0.1
+        )
         self.run_button = PushButton(text="Localize")
         self.stop_button = PushButton(text="Stop", enabled=False)
         self.progress = ProgressBar(label="progress", value=0, min=0, max=1)
         self.status = Label(value="")
-        super().__init__(widgets=[
-            self.image, self.lattice, self.preset, self.optics_toml, self.kind, self.radius_um,
-            self.depth_min_um, self.depth_max_um, self.depth_step_um, self.offset_adu,
-            self.gain_e_per_adu, self.read_noise_e, self.run_button, self.stop_button,
-            self.progress, self.status,
-        ])  # fmt: skip
+        super().__init__(
+            widgets=[
+                self.image,
+                self.lattice,
+                self.preset,
+                self.optics_toml,
+                self.kind,
+                self.radius_um,
+                self.depth_min_um,
+                self.depth_max_um,
+                self.depth_step_um,
+                self.offset_adu,
+                self.gain_e_per_adu,
+                self.read_noise_e,
+                self.run_button,
+                self.stop_button,
+                self.progress,
+                self.status,
+            ]
+        )
         self.worker = None
         self.output = None
         self.run_button.changed.connect(self.start)
@@ -222,16 +254,18 @@ class LocalizeWidget(Container):
         if image is None:
             raise LfmlocError("open a raw image first")
         if lattice is None:
-            raise LfmlocError("no lattice: calibrate a white image (Calibrate), or open the "
-                              "raw TIFF with its grid.json beside it")  # fmt: skip
+            raise LfmlocError(
+                "no lattice: calibrate a white image (Calibrate), or open the "
+                "raw TIFF with its grid.json beside it"
+            )
         frames = np.asarray(image.data)
         grid = LensletGrid.from_dict(lattice.metadata[META]["grid"])
         optics = _run.load_optics(self.preset.value, self.optics_toml.value)
         settings = _run.localize_settings(
-            kind=self.kind.value, radius_um=float(self.radius_um.value),
-            depths_um=(self.depth_min_um.value, self.depth_max_um.value,
-                       self.depth_step_um.value),
-        )  # fmt: skip
+            kind=self.kind.value,
+            radius_um=float(self.radius_um.value),
+            depths_um=(self.depth_min_um.value, self.depth_max_um.value, self.depth_step_um.value),
+        )
         camera, _ = _run.camera_from(
             frames.dtype, self.offset_adu.value, self.gain_e_per_adu.value, self.read_noise_e.value
         )
@@ -379,8 +413,11 @@ class TracesWidget(Container):
         if seen:
             ax.legend(fontsize="small", loc="upper right")
         self._frame_line = ax.axvline(self._current_frame(), color="0.5", lw=0.8, ls="--")
-        self.status.value = (f"{len(seen)} selected cell(s)" if chosen
-                             else f"{len(seen)} cell(s); select cells to choose")  # fmt: skip
+        self.status.value = (
+            f"{len(seen)} selected cell(s)"
+            if chosen
+            else f"{len(seen)} cell(s); select cells to choose"
+        )
         self.canvas.draw_idle()
 
     def _current_frame(self) -> float:

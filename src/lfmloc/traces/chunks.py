@@ -34,8 +34,14 @@ from ..camera import Camera
 from ..errors import InputError
 from .demix import Demixer
 
-__all__ = ["ChunkTraces", "demix_chunk", "read_chunk", "demix_chunk_from_path", "in_order",
-           "chunk_starts"]  # fmt: skip
+__all__ = [
+    "ChunkTraces",
+    "demix_chunk",
+    "read_chunk",
+    "demix_chunk_from_path",
+    "in_order",
+    "chunk_starts",
+]
 
 
 @dataclass(eq=False)

@@ -53,8 +53,14 @@ from scipy.optimize import lsq_linear, nnls
 
 from ..errors import InputError
 
-__all__ = ["Footprint", "crop_footprint", "Demixer", "background_basis", "SOLVERS",
-           "FOOTPRINT_CROP"]  # fmt: skip
+__all__ = [
+    "Footprint",
+    "crop_footprint",
+    "Demixer",
+    "background_basis",
+    "SOLVERS",
+    "FOOTPRINT_CROP",
+]
 
 #: Footprints are cropped to the box of the pixels above this fraction of their peak.
 FOOTPRINT_CROP = 1e-4
@@ -205,8 +211,10 @@ class Demixer:
         nc, nr_, ncb = self.n_cells, self.b_rows.shape[0], self.b_cols.shape[0]
         g = np.zeros((self.n, self.n))
         w = self.weights.astype(np.float64)
-        wf = [w[r0:r1, c0:c1] * f.data for f, (r0, r1, c0, c1) in
-              ((f, f.box) for f in self.footprints)]  # fmt: skip
+        wf = [
+            w[r0:r1, c0:c1] * f.data
+            for f, (r0, r1, c0, c1) in ((f, f.box) for f in self.footprints)
+        ]
         self._wf = [x.astype(np.float32) for x in wf]
         for i, (fi, wfi) in enumerate(zip(self.footprints, wf, strict=True)):
             r0, r1, c0, c1 = fi.box
@@ -215,8 +223,12 @@ class Demixer:
                 a0, a1, b0, b1 = max(r0, s0), min(r1, s1), max(c0, d0), min(c1, d1)
                 if a0 >= a1 or b0 >= b1:
                     continue
-                v = float(np.sum(wfi[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0]
-                                 * self.footprints[j].data[a0 - s0 : a1 - s0, b0 - d0 : b1 - d0]))
+                v = float(
+                    np.sum(
+                        wfi[a0 - r0 : a1 - r0, b0 - c0 : b1 - c0]
+                        * self.footprints[j].data[a0 - s0 : a1 - s0, b0 - d0 : b1 - d0]
+                    )
+                )
                 g[i, j] = g[j, i] = v
             q = wfi * self.white[r0:r1, c0:c1]
             cross = self.b_rows[:, r0:r1].astype(np.float64) @ q @ self.b_cols[:, c0:c1].T
@@ -247,8 +259,9 @@ class Demixer:
         """``b = A W y`` of each frame, shape (m, n): ``frames`` (m, rows, cols) in photons."""
         y = np.asarray(frames, dtype=np.float32)
         if y.ndim != 3 or y.shape[1:] != self.shape:
-            raise InputError(f"frames have shape {y.shape}; expected (m, {self.shape[0]}, "
-                             f"{self.shape[1]})")  # fmt: skip
+            raise InputError(
+                f"frames have shape {y.shape}; expected (m, {self.shape[0]}, {self.shape[1]})"
+            )
         m = y.shape[0]
         out = np.zeros((m, self.n))
         for i, (f, wf) in enumerate(zip(self.footprints, self._wf, strict=True)):
@@ -264,9 +277,13 @@ class Demixer:
         return out
 
     def solve(
-        self, frames: np.ndarray, solver: str = "nnls", *, iterations: int = 300,
+        self,
+        frames: np.ndarray,
+        solver: str = "nnls",
+        *,
+        iterations: int = 300,
         start: np.ndarray | None = None,
-    ) -> np.ndarray:  # fmt: skip
+    ) -> np.ndarray:
         """Weights of every component in each frame: cells >= 0, the background free (or
         >= 0 with ``nonnegative_background``).
 
@@ -300,9 +317,13 @@ class Demixer:
         return x
 
     def solve_counted(
-        self, frames: np.ndarray, solver: str = "nnls", *, iterations: int = 300,
+        self,
+        frames: np.ndarray,
+        solver: str = "nnls",
+        *,
+        iterations: int = 300,
         start: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, int]:  # fmt: skip
+    ) -> tuple[np.ndarray, int]:
         """:meth:`solve`, and the number of frames that needed the exact bounded solver
         (0 for ``"fista"``), without changing the demixer (safe from several threads).
         """

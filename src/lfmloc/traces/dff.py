@@ -182,8 +182,10 @@ class RunningDff:
     ):
         self.size = _window_frames(frame_rate_hz, window_s, percentile)
         if n_frames < 0 or n_cells < 0 or not 0 <= skip <= n_frames:
-            raise InputError(f"need n_frames, n_cells >= 0 and 0 <= skip <= n_frames; got "
-                             f"{n_frames}, {n_cells}, {skip}")  # fmt: skip
+            raise InputError(
+                f"need n_frames, n_cells >= 0 and 0 <= skip <= n_frames; got "
+                f"{n_frames}, {n_cells}, {skip}"
+            )
         self.n_frames, self.n_cells, self.skip = int(n_frames), int(n_cells), int(skip)
         self.frame_rate_hz, self.window_s, self.percentile = frame_rate_hz, window_s, percentile
         self.half = self.size // 2
@@ -214,8 +216,9 @@ class RunningDff:
         if x.ndim != 2 or x.shape[1] != self.n_cells:
             raise InputError(f"rows have shape {x.shape}; expected (m, {self.n_cells})")
         if self.pushed + len(x) > self.n_frames:
-            raise InputError(f"{self.pushed + len(x)} frames pushed into a RunningDff of "
-                             f"{self.n_frames}")  # fmt: skip
+            raise InputError(
+                f"{self.pushed + len(x)} frames pushed into a RunningDff of {self.n_frames}"
+            )
         if len(x) == 0:
             return
         start = self.pushed
@@ -239,8 +242,11 @@ class RunningDff:
         has = good.any(axis=0)
         last = len(x) - 1 - np.argmax(good[::-1], axis=0)
         ends_bad = has & (last < len(x) - 1)
-        self._open = np.where(has, np.where(ends_bad, start + last + 1, -1),
-                              np.where(self._open >= 0, self._open, start))  # fmt: skip
+        self._open = np.where(
+            has,
+            np.where(ends_bad, start + last + 1, -1),
+            np.where(self._open >= 0, self._open, start),
+        )
         self.pushed += len(x)
 
     def finish(self) -> None:
@@ -257,8 +263,7 @@ class RunningDff:
             if self.finished and self._raw:
                 x = np.concatenate([r for _, r in self._raw])
                 self._raw = []
-                d = dff(x, self.frame_rate_hz, window_s=self.window_s,
-                        percentile=self.percentile)  # fmt: skip
+                d = dff(x, self.frame_rate_hz, window_s=self.window_s, percentile=self.percentile)
                 if self.skip < self.n_frames:
                     yield self.skip, d[self.skip :]
                 self._out = self.n_frames
@@ -382,12 +387,12 @@ class RunningDff:
         finite = np.isfinite(seg).all(axis=0)
         for j in range(self.n_cells):
             if finite[j]:  # a 1-D filter: the same order statistic as dff()'s, much faster
-                b_j = percentile_filter(seg[:, j], self.percentile, size=self.size,
-                                        mode="reflect")  # fmt: skip
+                b_j = percentile_filter(seg[:, j], self.percentile, size=self.size, mode="reflect")
             else:  # a cell with no finite frame at all: dff()'s own 2-D filter, whose order
                 # of NaN and infinities the 1-D one need not share
-                b_j = percentile_filter(seg[:, j : j + 1], self.percentile,
-                                        size=(self.size, 1), mode="reflect")[:, 0]  # fmt: skip
+                b_j = percentile_filter(
+                    seg[:, j : j + 1], self.percentile, size=(self.size, 1), mode="reflect"
+                )[:, 0]
             base[:, j] = b_j[off : off + len(base)]
         rows = slice(self._out - self._lo, end - self._lo)
         code = self._ok[rows]

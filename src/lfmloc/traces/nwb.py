@@ -343,8 +343,10 @@ def write_nwb(
     if spikes is not None:
         spikes = np.asarray(spikes, dtype=np.float64)
         if spikes.shape != traces.shape:
-            raise InputError(f"spikes {spikes.shape} must be (n_frames, {n_cells}) like the "
-                             f"traces {traces.shape}")  # fmt: skip
+            raise InputError(
+                f"spikes {spikes.shape} must be (n_frames, {n_cells}) like the "
+                f"traces {traces.shape}"
+            )
     if not np.all(np.isfinite(pos)):
         raise InputError("a cell's position is not finite; the NWB masks need finite positions")
     if not (np.isfinite(frame_rate_hz) and frame_rate_hz > 0):
@@ -406,7 +408,7 @@ def write_nwb(
         name="light_field_volume",
         optical_channel=channel,
         description="the volume the light-field microscope images in one camera frame; the "
-                    "cells are localized in 3D in it",  # fmt: skip
+        "cells are localized in 3D in it",
         device=device,
         excitation_lambda=excitation_nm,
         indicator=indicator,
@@ -416,9 +418,9 @@ def write_nwb(
         grid_spacing=np.full(3, float(voxel_um)),
         grid_spacing_unit="micrometers",
         reference_frame="lfmloc's specimen frame: x along the camera's columns and y along "
-                        "its rows, 0 on the optical axis; z from the native object plane, > 0 "
-                        "deeper (away from the objective); voxel (i, j, k) is centred at "
-                        "origin_coords + grid_spacing * (i, j, k)",  # fmt: skip
+        "its rows, 0 on the optical axis; z from the native object plane, > 0 "
+        "deeper (away from the objective); voxel (i, j, k) is centred at "
+        "origin_coords + grid_spacing * (i, j, k)",
     )
     ophys = nwb.create_processing_module(
         name="ophys", description="cells localized in 3D and their activity (lfmloc traces)"
@@ -428,9 +430,9 @@ def write_nwb(
     table = segmentation.create_plane_segmentation(
         name="cells",
         description="one row per cell of lfmloc's cells.csv (same ids); the positions are the "
-                    "columns x_um, y_um, z_um, the voxel mask a ball of the cell's radius",
+        "columns x_um, y_um, z_um, the voxel mask a ball of the cell's radius",
         imaging_plane=plane,
-    )  # fmt: skip
+    )
     extra = [k for k in cells if k != "id"]
     for k in extra:
         table.add_column(name=k, description=COLUMN_DOCS.get(k, f"{k} from lfmloc's cells.csv"))
@@ -443,27 +445,42 @@ def write_nwb(
     ophys.add(fluorescence)
     ophys.add(ratio)
     fluorescence.create_roi_response_series(
-        name="traces", data=_rows_io(traces), rois=rois, unit="photons",
-        rate=float(frame_rate_hz), starting_time=0.0,
+        name="traces",
+        data=_rows_io(traces),
+        rois=rois,
+        unit="photons",
+        rate=float(frame_rate_hz),
+        starting_time=0.0,
         description="detected photons of each cell per frame: the non-negative least-squares "
-                    "weight of its forward-model footprint; NaN for a frame that could not "
-                    "be used")  # fmt: skip
+        "weight of its forward-model footprint; NaN for a frame that could not "
+        "be used",
+    )
     rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
     ratio.create_roi_response_series(
-        name="dff", data=_rows_io(dff), rois=rois, unit="n.a.",
-        rate=float(frame_rate_hz), starting_time=0.0,
-        description="(F - F0) / F0 of the traces, F0 a running low percentile")  # fmt: skip
+        name="dff",
+        data=_rows_io(dff),
+        rois=rois,
+        unit="n.a.",
+        rate=float(frame_rate_hz),
+        starting_time=0.0,
+        description="(F - F0) / F0 of the traces, F0 a running low percentile",
+    )
     if spikes is not None:
         deconvolved = Fluorescence(name="Deconvolved")
         ophys.add(deconvolved)
         rois = table.create_roi_table_region(region=list(range(n_cells)), description="all cells")
         deconvolved.create_roi_response_series(
-            name="spikes", data=_rows_io(spikes), rois=rois, unit="photons",
-            rate=float(frame_rate_hz), starting_time=0.0,
+            name="spikes",
+            data=_rows_io(spikes),
+            rois=rois,
+            unit="photons",
+            rate=float(frame_rate_hz),
+            starting_time=0.0,
             description="each frame's inferred spike: the jump of an AR(1) model of the "
-                        "indicator fitted to the trace (lfmloc.traces.spikes, OASIS's pooling), "
-                        "in photons, not a spike count; 0 where none, NaN for a frame that "
-                        "could not be used")  # fmt: skip
+            "indicator fitted to the trace (lfmloc.traces.spikes, OASIS's pooling), "
+            "in photons, not a spike count; 0 where none, NaN for a frame that "
+            "could not be used",
+        )
 
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp.nwb")

@@ -134,8 +134,13 @@ class TracesSettings:
         """The settings as traces.json records them (what a resumed run must repeat; the
         spikes are recorded with their own results)."""
         out = {"localize": self.localize.to_dict()}
-        out.update({f.name: getattr(self, f.name) for f in fields(self)
-                    if f.name not in ("localize", "spikes")})  # fmt: skip
+        out.update(
+            {
+                f.name: getattr(self, f.name)
+                for f in fields(self)
+                if f.name not in ("localize", "spikes")
+            }
+        )
         return out
 
 
@@ -198,8 +203,13 @@ def _versions() -> dict:
     import scipy
     import tifffile
 
-    return {"lfmloc": __version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "tifffile": tifffile.__version__, "python": platform.python_version()}  # fmt: skip
+    return {
+        "lfmloc": __version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+        "tifffile": tifffile.__version__,
+        "python": platform.python_version(),
+    }
 
 
 # ----------------------------------------------------------------------------- dask
@@ -217,14 +227,18 @@ def parse_dask(address: str) -> tuple[str, int | str]:
         except ValueError:
             n = 0
         if n < 1:
-            raise LfmlocError(f"--dask {address}: N of local:N must be a whole number of worker "
-                              "processes >= 1, e.g. local:4")  # fmt: skip
+            raise LfmlocError(
+                f"--dask {address}: N of local:N must be a whole number of worker "
+                "processes >= 1, e.g. local:4"
+            )
         spec: tuple[str, int | str] = ("local", n)
     elif re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):\d{1,5}", address):
         spec = ("scheduler", address)
     else:
-        raise LfmlocError(f"--dask {address!r}: give local:N (N worker processes on this "
-                          "machine) or tcp://HOST:PORT (a running dask scheduler)")  # fmt: skip
+        raise LfmlocError(
+            f"--dask {address!r}: give local:N (N worker processes on this "
+            "machine) or tcp://HOST:PORT (a running dask scheduler)"
+        )
     return spec
 
 
@@ -233,8 +247,9 @@ def require_distributed() -> None:
     try:
         import distributed  # noqa: F401
     except ImportError:
-        raise LfmlocError("--dask needs dask.distributed, which is not installed; "
-                          "pip install 'lfmloc[dask]'") from None  # fmt: skip
+        raise LfmlocError(
+            "--dask needs dask.distributed, which is not installed; pip install 'lfmloc[dask]'"
+        ) from None
 
 
 def _connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
@@ -244,11 +259,18 @@ def _connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
     kind, value = spec
     if kind == "local":
         try:
-            cluster = LocalCluster(n_workers=int(value), threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=logging.ERROR)  # fmt: skip
+            cluster = LocalCluster(
+                n_workers=int(value),
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.ERROR,
+            )
         except Exception as exc:
-            raise LfmlocError(f"--dask local:{value}: could not start the local dask workers "
-                              f"({lio.short_error(exc)})") from None  # fmt: skip
+            raise LfmlocError(
+                f"--dask local:{value}: could not start the local dask workers "
+                f"({lio.short_error(exc)})"
+            ) from None
         stack.callback(cluster.close)
         client = Client(cluster)
     else:
@@ -302,8 +324,7 @@ def _dask_results(client, path: str, spans, demixer, camera, solver: str, log):
             se = next(todo, None)
             if se is None:
                 return
-            f = client.submit(tc.demix_chunk_from_path, path, *se, dm, camera, solver,
-                              pure=False)  # fmt: skip
+            f = client.submit(tc.demix_chunk_from_path, path, *se, dm, camera, solver, pure=False)
             span[f.key] = se
             done.add(f)
 
@@ -354,47 +375,65 @@ def _previous_run(out: Path, names: dict[str, Path]) -> dict:
     """The sidecar of the interrupted run in ``out``, or a one-line refusal."""
     side = names["traces.json"]
     if not side.exists():
-        raise LfmlocError(f"--resume: nothing to resume in {out} (no traces.json); run without "
-                          "--resume")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: nothing to resume in {out} (no traces.json); run without --resume"
+        )
     try:
         prev = lio.read_json(side)
     except InputError as exc:
         raise LfmlocError(f"--resume: {exc}; run again with --force") from None
     if not isinstance(prev, dict) or prev.get("command") != "traces" or "settings" not in prev:
-        raise LfmlocError(f"--resume: {side} is not the sidecar of an lfmloc traces run; "
-                          "run without --resume")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: {side} is not the sidecar of an lfmloc traces run; run without --resume"
+        )
     if prev.get("complete"):
-        raise LfmlocError(f"--resume: the run in {out} is complete ({prev.get('frames')} "
-                          "frames); nothing to resume (--force runs it again)")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: the run in {out} is complete ({prev.get('frames')} "
+            "frames); nothing to resume (--force runs it again)"
+        )
     if "frames_done" not in prev:
-        raise LfmlocError(f"--resume: {side} does not record the frames done; run again with "
-                          "--force")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: {side} does not record the frames done; run again with --force"
+        )
     return prev
 
 
-def _check_same_run(prev: dict, stack: str, n_frames: int, now_settings: dict, now_data: dict,
-                    side: Path) -> None:  # fmt: skip
+def _check_same_run(
+    prev: dict, stack: str, n_frames: int, now_settings: dict, now_data: dict, side: Path
+) -> None:
     was_path = prev.get("stack_path") or str(Path(prev.get("stack", "")).resolve())
     if was_path != str(Path(stack).resolve()):
-        raise LfmlocError(f"--resume: the run in {side.parent} was of {prev.get('stack')}, not "
-                          f"{stack}; give the same recording or another --out")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: the run in {side.parent} was of {prev.get('stack')}, not "
+            f"{stack}; give the same recording or another --out"
+        )
     if prev.get("frames") != n_frames:
-        raise LfmlocError(f"--resume: {stack} holds {n_frames} frames now, "
-                          f"{prev.get('frames')} when the run in {side.parent} started; the "
-                          "recording changed: run again with --force")  # fmt: skip
-    was = {"settings": {k: v for k, v in prev["settings"].items() if k not in DERIVED_SETTINGS},
-           **{k: prev.get(k) for k in ("grid", "optics", "camera")}}  # fmt: skip
+        raise LfmlocError(
+            f"--resume: {stack} holds {n_frames} frames now, "
+            f"{prev.get('frames')} when the run in {side.parent} started; the "
+            "recording changed: run again with --force"
+        )
+    was = {
+        "settings": {k: v for k, v in prev["settings"].items() if k not in DERIVED_SETTINGS},
+        **{k: prev.get(k) for k in ("grid", "optics", "camera")},
+    }
     try:  # optics recorded before a field existed take its default, as their TOML would
         was["optics"] = Microscope.from_dict(was["optics"]).to_dict()
     except (LfmlocError, TypeError, KeyError):
         pass  # compared as recorded
-    diff = _differences(was, _plain({"settings": now_settings,
-                                     **{k: now_data[k] for k in ("grid", "optics", "camera")}}))
+    diff = _differences(
+        was,
+        _plain(
+            {"settings": now_settings, **{k: now_data[k] for k in ("grid", "optics", "camera")}}
+        ),
+    )
     if diff:
         more = f" (and {len(diff) - 2} more)" if len(diff) > 2 else ""
-        raise LfmlocError(f"--resume: the run in {side.parent} had other settings: "
-                          f"{'; '.join(diff[:2])}{more}; resume with the same command, or run "
-                          "again with --force")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: the run in {side.parent} had other settings: "
+            f"{'; '.join(diff[:2])}{more}; resume with the same command, or run "
+            "again with --force"
+        )
 
 
 def _resumed_cells(names: dict[str, Path], n_cells: int, shape) -> tuple[dict, np.ndarray]:
@@ -405,12 +444,16 @@ def _resumed_cells(names: dict[str, Path], n_cells: int, shape) -> tuple[dict, n
     except InputError as exc:
         raise LfmlocError(f"--resume: {exc}; run again with --force") from None
     if len(cells["id"]) != n_cells or not np.array_equal(cells["id"], np.arange(n_cells)):
-        raise LfmlocError(f"--resume: {names['cells.csv']} does not hold the {n_cells} cells "
-                          "traces.json records; run again with --force")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: {names['cells.csv']} does not hold the {n_cells} cells "
+            "traces.json records; run again with --force"
+        )
     if mean.shape != tuple(shape):
-        raise LfmlocError(f"--resume: {names['mean.tif']} is {mean.shape[0]} x {mean.shape[1]} "
-                          f"px, not the recording's {shape[0]} x {shape[1]}; run again with "
-                          "--force")  # fmt: skip
+        raise LfmlocError(
+            f"--resume: {names['mean.tif']} is {mean.shape[0]} x {mean.shape[1]} "
+            f"px, not the recording's {shape[0]} x {shape[1]}; run again with "
+            "--force"
+        )
     return cells, mean
 
 
@@ -427,8 +470,13 @@ def _footprints(sized, grid, cells: dict, progress: bool) -> list:
         index = tqdm(index, desc="footprints", unit="cell")
     out = []
     for i in index:
-        one = Scene([cells["x_um"][i]], [cells["y_um"][i]], [cells["z_um"][i]],
-                    [cells["model_radius_um"][i]], [1.0])  # fmt: skip
+        one = Scene(
+            [cells["x_um"][i]],
+            [cells["y_um"][i]],
+            [cells["z_um"][i]],
+            [cells["model_radius_um"][i]],
+            [1.0],
+        )
         out.append(crop_footprint(cell_footprints(sized, one, grid=grid)[0]))
     return out
 
@@ -493,8 +541,9 @@ class _Memory:
         self.rows = 0
 
     def append(self, columns: dict) -> None:
-        values = np.column_stack([np.asarray(v, dtype=float) for k, v in columns.items()
-                                  if k != "frame"])  # fmt: skip
+        values = np.column_stack(
+            [np.asarray(v, dtype=float) for k, v in columns.items() if k != "frame"]
+        )
         self.blocks.append(lio.as_written(values))
         self.rows += len(values)
 
@@ -518,8 +567,9 @@ def _write_dff(running, dtable, binned: Binned | None) -> None:
             binned.add_dff(block)
 
 
-def _resume_tables(names: dict[str, Path], cols: list[str], first: int, dff_first: int,
-                   running, binned: Binned):  # fmt: skip
+def _resume_tables(
+    names: dict[str, Path], cols: list[str], first: int, dff_first: int, running, binned: Binned
+):
     """Resuming: traces.csv and dff.csv cut to the rows the run recorded, opened for
     appending; the kept dF/F rows and trace rows read back a block at a time (for the
     figure's bins, and to refill the baseline's window: the trace rows are pushed into
@@ -528,8 +578,9 @@ def _resume_tables(names: dict[str, Path], cols: list[str], first: int, dff_firs
     dff_path = names["dff.csv"]
     try:
         if dff_first > 0 or dff_path.exists():
-            dtable, _ = lio.TableWriter.resume(dff_path, cols, dff_first,
-                                               sink=lambda b: binned.add_dff(b[:, 1:]))
+            dtable, _ = lio.TableWriter.resume(
+                dff_path, cols, dff_first, sink=lambda b: binned.add_dff(b[:, 1:])
+            )
         else:
             dtable = lio.TableWriter(dff_path, cols, overwrite=True)
     except InputError as exc:
@@ -538,8 +589,7 @@ def _resume_tables(names: dict[str, Path], cols: list[str], first: int, dff_firs
 
     def replay(block: np.ndarray) -> None:
         if not np.array_equal(block[:, 0], np.arange(done[0], done[0] + len(block))):
-            raise InputError(f"{names['traces.csv']} does not hold frames 0..{first - 1} "
-                             "in order")  # fmt: skip
+            raise InputError(f"{names['traces.csv']} does not hold frames 0..{first - 1} in order")
         done[0] += len(block)
         binned.add_traces(block[:, 1:])
         running.push(block[:, 1:])
@@ -558,8 +608,9 @@ def _table_map(path: Path, cols: list[str], n_frames: int, to: Path) -> np.ndarr
     at a time into the memory-mapped ``.npy`` file ``to``: shape (n_frames, n_cells), for
     the spikes and the NWB file, which need all of them, in the page cache, not in the
     process's memory."""
-    arr = np.lib.format.open_memmap(to, mode="w+", dtype=np.float64,
-                                    shape=(n_frames, len(cols) - 1))  # fmt: skip
+    arr = np.lib.format.open_memmap(
+        to, mode="w+", dtype=np.float64, shape=(n_frames, len(cols) - 1)
+    )
     at = 0
     rows = max(16, (1 << 16) // len(cols))  # parsed as Python floats first: about 2 MB
     for block in lio.read_table_blocks(path, cols, rows):
@@ -573,8 +624,18 @@ def _table_map(path: Path, cols: list[str], n_frames: int, to: Path) -> np.ndarr
     return arr
 
 
-def _whole_table_outputs(settings: TracesSettings, names, cols, n_frames, out, sidecar, cells,
-                         nwb, stack: str, overwrite: bool) -> None:  # fmt: skip
+def _whole_table_outputs(
+    settings: TracesSettings,
+    names,
+    cols,
+    n_frames,
+    out,
+    sidecar,
+    cells,
+    nwb,
+    stack: str,
+    overwrite: bool,
+) -> None:
     """The spikes and the NWB file, which need every frame of every cell: the tables are
     read into memory-mapped files in a temporary folder in ``out`` (removed at the end),
     not into memory. The NWB file is written before the run is marked complete, so that
@@ -590,26 +651,52 @@ def _whole_table_outputs(settings: TracesSettings, names, cols, n_frames, out, s
         if settings.spikes is not None:
             from .spikes import write_spikes
 
-            spk = np.lib.format.open_memmap(scratch / "spikes.npy", mode="w+",
-                                            dtype=np.float64, shape=(n_frames, n_cells))
-            sidecar["spikes"] = write_spikes(names["spikes.csv"], traces, settings.frame_rate_hz,
-                                             settings.spikes, np.arange(n_cells), overwrite=True,
-                                             out=spk)  # fmt: skip
+            spk = np.lib.format.open_memmap(
+                scratch / "spikes.npy", mode="w+", dtype=np.float64, shape=(n_frames, n_cells)
+            )
+            sidecar["spikes"] = write_spikes(
+                names["spikes.csv"],
+                traces,
+                settings.frame_rate_hz,
+                settings.spikes,
+                np.arange(n_cells),
+                overwrite=True,
+                out=spk,
+            )
             del spk
         if nwb is not None:
             d = _table_map(names["dff.csv"], cols, n_frames, scratch / "dff.npy")
             # the spikes as spikes.csv holds them (6 digits), as the traces and dF/F are
-            written = (None if settings.spikes is None
-                       else _table_map(names["spikes.csv"], cols, n_frames, scratch / "s.npy"))
-            write_nwb(nwb, cells, traces, d, settings.frame_rate_hz, {
-                "session_description": f"lfmloc traces of {stack}", **sidecar},
-                spikes=written, overwrite=overwrite)  # fmt: skip
+            written = (
+                None
+                if settings.spikes is None
+                else _table_map(names["spikes.csv"], cols, n_frames, scratch / "s.npy")
+            )
+            write_nwb(
+                nwb,
+                cells,
+                traces,
+                d,
+                settings.frame_rate_hz,
+                {"session_description": f"lfmloc traces of {stack}", **sidecar},
+                spikes=written,
+                overwrite=overwrite,
+            )
             del d, written
         del traces  # the maps closed before their folder is removed
 
 
-def _localize_cells(frames, sized, grid, camera, settings: TracesSettings, stack: str | None,
-                    data: dict, progress: bool, log):  # fmt: skip
+def _localize_cells(
+    frames,
+    sized,
+    grid,
+    camera,
+    settings: TracesSettings,
+    stack: str | None,
+    data: dict,
+    progress: bool,
+    log,
+):
     """Steps 1 and 2 of a new run: the summary, the cells' positions (as cells.csv holds
     them), their footprints rendered there (so that a resumed run renders the same).
     Returns ``(cells, footprints, mean, sidecar, timings)``."""
@@ -621,8 +708,7 @@ def _localize_cells(frames, sized, grid, camera, settings: TracesSettings, stack
     summ = ts.summarize(frames, camera, progress=progress)
     timings["summary_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    models = prepare(sized, settings.localize, progress=progress,
-                     log=log if progress else None)  # fmt: skip
+    models = prepare(sized, settings.localize, progress=progress, log=log if progress else None)
     timings["models_s"] = time.perf_counter() - t
     t = time.perf_counter()
     frame, sum_camera = ts.summary_frame(summ, settings.summary, camera)
@@ -638,20 +724,35 @@ def _localize_cells(frames, sized, grid, camera, settings: TracesSettings, stack
             "the camera and the depth range"
         )
     n = summ.n_frames
-    log(f"{n_cells} cells in the {settings.summary} image of {n} frames "
-        f"({timings['localize_s']:.1f} s)")  # fmt: skip
-    radius = loc.model_radius_um if loc.model_radius_um is not None else np.full(
-        n_cells, settings.localize.radius_um)  # fmt: skip
+    log(
+        f"{n_cells} cells in the {settings.summary} image of {n} frames "
+        f"({timings['localize_s']:.1f} s)"
+    )
+    radius = (
+        loc.model_radius_um
+        if loc.model_radius_um is not None
+        else np.full(n_cells, settings.localize.radius_um)
+    )
     cells = {
-        "id": np.arange(n_cells), "x_um": loc.x_um, "y_um": loc.y_um, "z_um": loc.z_um,
-        "x_sig_um": loc.x_sig_um, "y_sig_um": loc.y_sig_um, "z_sig_um": loc.z_sig_um,
-        "brightness": loc.brightness / n, "brightness_sig": loc.brightness_sig / n,
-        "score": loc.score, "explained": loc.explained, "model_radius_um": radius,
-    }  # fmt: skip
+        "id": np.arange(n_cells),
+        "x_um": loc.x_um,
+        "y_um": loc.y_um,
+        "z_um": loc.z_um,
+        "x_sig_um": loc.x_sig_um,
+        "y_sig_um": loc.y_sig_um,
+        "z_sig_um": loc.z_sig_um,
+        "brightness": loc.brightness / n,
+        "brightness_sig": loc.brightness_sig / n,
+        "score": loc.score,
+        "explained": loc.explained,
+        "model_radius_um": radius,
+    }
     # the footprints are rendered where cells.csv says the cells are (6 digits, 1e-4 um at
     # 100 um, far below the fit's errors): a resumed run renders the very same ones
-    cells = {k: (lio.as_written(v) if np.issubdtype(np.asarray(v).dtype, np.floating) else v)
-             for k, v in cells.items()}  # fmt: skip
+    cells = {
+        k: (lio.as_written(v) if np.issubdtype(np.asarray(v).dtype, np.floating) else v)
+        for k, v in cells.items()
+    }
     # the mean is kept as float32 (mean.tif), and the weights are made from that in every
     # run, so that a resumed one weighs the pixels exactly as the interrupted one did
     mean = summ.mean.astype(np.float32).astype(np.float64)
@@ -747,8 +848,9 @@ def check_traces_run(
     from .nwb import check_nwb_output
 
     if resume and overwrite:
-        raise LfmlocError("--resume continues the run in --out and --force starts it again; "
-                          "give one of the two")  # fmt: skip
+        raise LfmlocError(
+            "--resume continues the run in --out and --force starts it again; give one of the two"
+        )
     if out_dir is None and (resume or dask is not None or nwb is not None):
         raise InputError("resume, dask and nwb write into out_dir: give out_dir")
     spec = parse_dask(dask) if dask is not None else None
@@ -765,12 +867,12 @@ def check_traces_run(
         prev = _previous_run(out, names) if resume else None
         lio.check_outputs(names.values(), overwrite or resume)
         # a resumed run may rewrite the NWB file it was started with (written at the end)
-        again = prev is not None and nwb is not None and prev.get("nwb") == str(
-            Path(nwb).resolve())  # fmt: skip
+        again = prev is not None and nwb is not None and prev.get("nwb") == str(Path(nwb).resolve())
         nwb = check_nwb_output(nwb, overwrite or again)
         if nwb is not None and nwb.resolve() in {q.resolve() for q in names.values()}:
-            raise LfmlocError(f"--nwb {nwb} is one of the run's other outputs; give it its own "
-                              "name")  # fmt: skip
+            raise LfmlocError(
+                f"--nwb {nwb} is one of the run's other outputs; give it its own name"
+            )
     return TracesPlan(names, prev, nwb, again, spec)
 
 
@@ -852,36 +954,54 @@ def extract_traces(
     log = log or (lambda line: None)
     warn = warn or (lambda line: None)
     # ---- everything is checked before the work starts
-    plan = check_traces_run(settings, out_dir=out_dir, resume=resume, overwrite=overwrite,
-                            dask=dask, nwb=nwb)  # fmt: skip
+    plan = check_traces_run(
+        settings, out_dir=out_dir, resume=resume, overwrite=overwrite, dask=dask, nwb=nwb
+    )
     spec, names, prev, nwb, again = plan.dask, plan.files, plan.previous, plan.nwb, plan.again
     out = None if out_dir is None else Path(out_dir)
     if isinstance(recording, OpenedData):
-        frames, sized, grid, camera = (recording.frames, recording.optics, recording.grid,
-                                       recording.camera)  # fmt: skip
+        frames, sized, grid, camera = (
+            recording.frames,
+            recording.optics,
+            recording.grid,
+            recording.camera,
+        )
         stack = recording.path
         data = recording.record()
     else:
         arr = np.asarray(recording)
         if arr.ndim != 3 or optics is None or grid is None or camera is None:
-            raise InputError("give the recording as lfmloc.data.open_data's record, or as "
-                             "frames (frames, rows, cols) with optics, grid and camera")
+            raise InputError(
+                "give the recording as lfmloc.data.open_data's record, or as "
+                "frames (frames, rows, cols) with optics, grid and camera"
+            )
         if spec is not None:
-            raise InputError("dask reads the recording from its file: open it with "
-                             "lfmloc.data.open_data")  # fmt: skip
+            raise InputError(
+                "dask reads the recording from its file: open it with lfmloc.data.open_data"
+            )
         frames = _ArrayFrames(arr)
         sized = optics.replace(sensor_shape_px=tuple(arr.shape[1:]))
         stack = None
-        data = {"grid_source": None, "grid": grid.to_dict(), "optics": sized.to_dict(),
-                "camera": camera.to_dict(), "camera_source": None}  # fmt: skip
+        data = {
+            "grid_source": None,
+            "grid": grid.to_dict(),
+            "optics": sized.to_dict(),
+            "camera": camera.to_dict(),
+            "camera_source": None,
+        }
     shape = tuple(frames.info.shape)
     n_frames = len(frames)
     user_settings = settings.to_dict()
     if prev is not None:
         _check_same_run(prev, stack, n_frames, user_settings, data, names["traces.json"])
     if on_ready is not None:
-        on_ready({"frames": n_frames, "shape": shape,
-                  "resumed_at": None if prev is None else int(prev["frames_done"])})
+        on_ready(
+            {
+                "frames": n_frames,
+                "shape": shape,
+                "resumed_at": None if prev is None else int(prev["frames_done"]),
+            }
+        )
     result_spikes = None
     complete = True
     with contextlib.ExitStack() as ctx:
@@ -892,7 +1012,8 @@ def extract_traces(
             _warm_up(client)
         if prev is None:
             cells, footprints, mean, sidecar, timings = _localize_cells(
-                frames, sized, grid, camera, settings, stack, data, progress, log)
+                frames, sized, grid, camera, settings, stack, data, progress, log
+            )
             sidecar["nwb"] = None if nwb is None else str(nwb.resolve())
             if out is not None:
                 out.mkdir(parents=True, exist_ok=True)
@@ -901,8 +1022,10 @@ def extract_traces(
             cells, mean = _resumed_cells(names, int(prev["cells"]), shape)
             footprints = None
             sidecar, timings = prev, {}
-            log(f"resuming {out} at frame {prev['frames_done']} of {n_frames} "
-                f"({prev['cells']} cells from {names['cells.csv']})")  # fmt: skip
+            log(
+                f"resuming {out} at frame {prev['frames_done']} of {n_frames} "
+                f"({prev['cells']} cells from {names['cells.csv']})"
+            )
         n_cells = len(cells["id"])
         # ---- 2. footprints, background, the demixer
         t = time.perf_counter()
@@ -911,8 +1034,13 @@ def extract_traces(
         white = white_image(sized, grid, None, sensor_shape_px=shape, vignetting=0.0)
         weights = 1.0 / (np.clip(mean, 0.0, None) + max(camera.read_variance_photons, 1.0))
         spacing_px = settings.background_spacing_lenslets * float(np.mean(grid.pitch_px))
-        demixer = Demixer(footprints, white, weights, spacing_px,
-                          nonnegative_background=settings.nonnegative_background)  # fmt: skip
+        demixer = Demixer(
+            footprints,
+            white,
+            weights,
+            spacing_px,
+            nonnegative_background=settings.nonnegative_background,
+        )
         timings["footprints_s"] = timings.get("footprints_s", 0.0) + time.perf_counter() - t
         if prev is None:
             cells["on_sensor"] = np.array([f.photons for f in footprints])
@@ -926,14 +1054,18 @@ def extract_traces(
         cols = trace_columns(range(n_cells))
         first = int(sidecar["frames_done"])
         dff_first = min(int(sidecar.get("dff_frames_done") or 0), first)
-        running = RunningDff(n_frames, n_cells, settings.frame_rate_hz,
-                             window_s=settings.baseline_window_s,
-                             percentile=settings.baseline_percentile, skip=dff_first)  # fmt: skip
+        running = RunningDff(
+            n_frames,
+            n_cells,
+            settings.frame_rate_hz,
+            window_s=settings.baseline_window_s,
+            percentile=settings.baseline_percentile,
+            skip=dff_first,
+        )
         binned = Binned(n_frames, n_cells) if out is not None else None
         if prev is not None and (first > 0 or names["traces.csv"].exists()):
             table, dtable = _resume_tables(names, cols, first, dff_first, running, binned)
-            sidecar["failed_frames"] = [f for f in sidecar["failed_frames"]
-                                        if f["frame"] < first]  # fmt: skip
+            sidecar["failed_frames"] = [f for f in sidecar["failed_frames"] if f["frame"] < first]
             sidecar.setdefault("resumed_at_frames", []).append(first)
         elif out is not None:
             table = lio.TableWriter(names["traces.csv"], cols, overwrite=True)
@@ -943,17 +1075,23 @@ def extract_traces(
         ctx.enter_context(table)
         ctx.enter_context(dtable)
         spans = tc.chunk_starts(first, n_frames, settings.chunk_frames)
-        sidecar["dask"] = None if client is None else {"address": dask,
-                                                       "workers": _workers(client)}
+        sidecar["dask"] = None if client is None else {"address": dask, "workers": _workers(client)}
         sidecar["stack_path"] = None if stack is None else str(Path(stack).resolve())
         t = time.perf_counter()
         if client is None:
-            results = _serial_results(frames, first, settings.chunk_frames, demixer, camera,
-                                      settings.solver)  # fmt: skip
+            results = _serial_results(
+                frames, first, settings.chunk_frames, demixer, camera, settings.solver
+            )
         else:
-            results = _dask_results(client, str(Path(stack).resolve()), spans, demixer,
-                                    camera, settings.solver,
-                                    log if progress else (lambda line: None))  # fmt: skip
+            results = _dask_results(
+                client,
+                str(Path(stack).resolve()),
+                spans,
+                demixer,
+                camera,
+                settings.solver,
+                log if progress else (lambda line: None),
+            )
         bar = None
         if progress:
             from tqdm import tqdm
@@ -1011,11 +1149,23 @@ def extract_traces(
             from .spikes import infer_spikes
 
             result_spikes, info = infer_spikes(traces, settings.frame_rate_hz, settings.spikes)
-            sidecar["spikes"] = {"decay_s": settings.spikes,
-                                 "cells": [{"id": i, **rec} for i, rec in enumerate(info)]}
+            sidecar["spikes"] = {
+                "decay_s": settings.spikes,
+                "cells": [{"id": i, **rec} for i, rec in enumerate(info)],
+            }
     if not complete:
-        return TracesResult(cells, footprints, mean, traces, dff, None,
-                            list(sidecar["failed_frames"]), sidecar, names, complete=False)
+        return TracesResult(
+            cells,
+            footprints,
+            mean,
+            traces,
+            dff,
+            None,
+            list(sidecar["failed_frames"]),
+            sidecar,
+            names,
+            complete=False,
+        )
 
     # ---- 3. spikes, the figure, the NWB file, the sidecar
     if out is not None:
@@ -1023,19 +1173,37 @@ def extract_traces(
 
         half_x = shape[1] * sized.pixel_size_specimen_um / 2
         half_y = shape[0] * sized.pixel_size_specimen_um / 2
-        traces_figure(cells, binned.traces(), binned.dff(), settings.frame_rate_hz / binned.k,
-                      names["traces.png"], summary=mean,
-                      extent_um=[-half_x, half_x, half_y, -half_y])  # fmt: skip
+        traces_figure(
+            cells,
+            binned.traces(),
+            binned.dff(),
+            settings.frame_rate_hz / binned.k,
+            names["traces.png"],
+            summary=mean,
+            extent_um=[-half_x, half_x, half_y, -half_y],
+        )
         if settings.spikes is not None or nwb is not None:
-            _whole_table_outputs(settings, names, cols, n_frames, out, sidecar, cells, nwb,
-                                 stack, overwrite or again)  # fmt: skip
+            _whole_table_outputs(
+                settings, names, cols, n_frames, out, sidecar, cells, nwb, stack, overwrite or again
+            )
     timings["total_s"] = time.perf_counter() - t_start
     sidecar.update(complete=True)
-    sidecar = {**sidecar, "timings": {
-        k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()}}
+    sidecar = {
+        **sidecar,
+        "timings": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in timings.items()},
+    }
     if out is not None:
         lio.write_json(names["traces.json"], sidecar, overwrite=True)
         if nwb is not None:
             names = {**names, "nwb": nwb}
-    return TracesResult(cells, footprints, mean, traces, dff, result_spikes,
-                        list(sidecar["failed_frames"]), sidecar, names)
+    return TracesResult(
+        cells,
+        footprints,
+        mean,
+        traces,
+        dff,
+        result_spikes,
+        list(sidecar["failed_frames"]),
+        sidecar,
+        names,
+    )

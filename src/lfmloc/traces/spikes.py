@@ -184,9 +184,16 @@ class SpikeEstimate:
 
     def info(self) -> dict:
         """The settings and the count of frames with a spike, as plain numbers (for JSON)."""
-        return {"decay_s": self.decay_s, "g": self.g, "b": self.b, "sigma": self.sigma,
-                "lam": self.lam, "s_min": self.s_min, "s_min_fraction": self.s_min_fraction,
-                "spike_frames": int(np.sum(self.s > 0))}  # fmt: skip
+        return {
+            "decay_s": self.decay_s,
+            "g": self.g,
+            "b": self.b,
+            "sigma": self.sigma,
+            "lam": self.lam,
+            "s_min": self.s_min,
+            "s_min_fraction": self.s_min_fraction,
+            "spike_frames": int(np.sum(self.s > 0)),
+        }
 
 
 def _one_trace(trace) -> np.ndarray:
@@ -437,8 +444,9 @@ def deconvolve(
     ok = np.isfinite(y)
     n_ok = int(ok.sum())
     if n_ok < MIN_FRAMES:
-        raise InputError(f"the trace has {n_ok} finite frames; spike inference needs at least "
-                         f"{MIN_FRAMES}")  # fmt: skip
+        raise InputError(
+            f"the trace has {n_ok} finite frames; spike inference needs at least {MIN_FRAMES}"
+        )
     if decay_s is None:
         decay_s = DECAY_S
     elif isinstance(decay_s, str):
@@ -457,8 +465,7 @@ def deconvolve(
     s_min = S_MIN_PER_SIGMA * sigma if s_min is None else float(s_min)
     fraction = S_MIN_FRACTION if s_min_fraction is None else float(s_min_fraction)
     lam = float(lam)
-    for name, v in (("sigma", sigma), ("s_min", s_min), ("s_min_fraction", fraction),
-                    ("lam", lam)):  # fmt: skip
+    for name, v in (("sigma", sigma), ("s_min", s_min), ("s_min_fraction", fraction), ("lam", lam)):
         if not (math.isfinite(v) and v >= 0):
             raise InputError(f"{name} = {v}; it must be a finite number >= 0")
     first = int(np.argmax(ok))  # NaN frames before the first finite one are left out
@@ -482,8 +489,17 @@ def deconvolve(
     s_out = np.full(len(y), np.nan)
     c_out[first:] = c
     s_out[first:] = np.where(w > 0, s, np.nan)
-    return SpikeEstimate(c=c_out, s=s_out, b=b, g=g, sigma=sigma, lam=lam, s_min=s_min,
-                         s_min_fraction=fraction, decay_s=decay_s)  # fmt: skip
+    return SpikeEstimate(
+        c=c_out,
+        s=s_out,
+        b=b,
+        g=g,
+        sigma=sigma,
+        lam=lam,
+        s_min=s_min,
+        s_min_fraction=fraction,
+        decay_s=decay_s,
+    )
 
 
 def infer_spikes(
@@ -540,9 +556,7 @@ def _events(frames: np.ndarray) -> np.ndarray:
     return f[np.r_[True, np.diff(f) > 1]] if len(f) else f
 
 
-def score_spikes(
-    true_frames: np.ndarray, s: np.ndarray, tolerance_frames: int = 1
-) -> dict:
+def score_spikes(true_frames: np.ndarray, s: np.ndarray, tolerance_frames: int = 1) -> dict:
     """Spike detection against known spike frames: recall, precision, F1 and timing.
 
     An event is a run of consecutive frames with a spike, timed at its first
@@ -589,10 +603,16 @@ def score_spikes(
     precision = m / len(d) if len(d) else math.nan
     f1 = 2 * m / (len(t) + len(d)) if len(t) + len(d) else math.nan
     e = np.array(errs, dtype=float)
-    return {"true": len(t), "detected": len(d), "matched": m, "recall": recall,
-            "precision": precision, "f1": f1,
-            "timing_mean_frames": float(e.mean()) if m else math.nan,
-            "timing_rms_frames": float(np.sqrt(np.mean(e**2))) if m else math.nan}  # fmt: skip
+    return {
+        "true": len(t),
+        "detected": len(d),
+        "matched": m,
+        "recall": recall,
+        "precision": precision,
+        "f1": f1,
+        "timing_mean_frames": float(e.mean()) if m else math.nan,
+        "timing_rms_frames": float(np.sqrt(np.mean(e**2))) if m else math.nan,
+    }
 
 
 def write_spikes(

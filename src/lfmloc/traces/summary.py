@@ -155,6 +155,10 @@ def summary_frame(summary: Summary, kind: str, camera: Camera) -> tuple[np.ndarr
         raise InputError(f"summary {kind!r} must be one of {', '.join(SUMMARIES)}")
     img = summary.mean if kind == "mean" else summary.std
     n = summary.n_frames
-    cam = Camera(offset_adu=0.0, gain_e_per_adu=float(n),
-                 read_noise_e=camera.read_noise_e * math.sqrt(n), max_adu=65535)  # fmt: skip
+    cam = Camera(
+        offset_adu=0.0,
+        gain_e_per_adu=float(n),
+        read_noise_e=camera.read_noise_e * math.sqrt(n),
+        max_adu=65535,
+    )
     return np.clip(img, 0.0, 65000.0).astype(np.float32), cam

@@ -252,8 +252,12 @@ def ball_pattern(
         )
         n_lenslets = 2 * reach + 1
     half = n_lenslets // 2
-    canvas = Canvas((n_lenslets, n_lenslets), stack.samples_per_lenslet,
-                    (kl[0] - half, kl[1] - half), np.float64)  # fmt: skip
+    canvas = Canvas(
+        (n_lenslets, n_lenslets),
+        stack.samples_per_lenslet,
+        (kl[0] - half, kl[1] - half),
+        np.float64,
+    )
     canvas.add(stack, weights)
     return canvas.image, kl
 
@@ -310,8 +314,12 @@ def ball_light_field(
     )
     q = stack.samples_per_lenslet
     half = n_lenslets // 2
-    canvas = Canvas((n_lenslets, n_lenslets), q,
-                    (centre_lenslet[0] - half, centre_lenslet[1] - half), np.float64)  # fmt: skip
+    canvas = Canvas(
+        (n_lenslets, n_lenslets),
+        q,
+        (centre_lenslet[0] - half, centre_lenslet[1] - half),
+        np.float64,
+    )
     canvas.add(stack, weights)
     image = canvas.image
     if rectification_blur:

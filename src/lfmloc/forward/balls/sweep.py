@@ -38,8 +38,9 @@ BALL_MODULES = ("forward/balls/weights.py", "forward/balls/render.py", "forward/
 _BALL_CACHE_VERSION = 1
 
 
-def _source_key(optics: Microscope, sampling: Sampling, radius_um: float, n_offsets: int,
-                z: float) -> str:  # fmt: skip
+def _source_key(
+    optics: Microscope, sampling: Sampling, radius_um: float, n_offsets: int, z: float
+) -> str:
     return _cache.entry_key(
         {
             "what": "source-stack",
@@ -174,8 +175,9 @@ def source_stack(
             if radius_um == 0:  # points: trilinear weights on the lattice, nothing to share
                 _points_on_lattice(points, n_offsets, step, depths[run], pairs, done, stop)
             else:
-                sweep = _BallSweep(points, n_offsets, step, radius_um, depths[run], pairs,
-                                   depths[todo])  # fmt: skip
+                sweep = _BallSweep(
+                    points, n_offsets, step, radius_um, depths[run], pairs, depths[todo]
+                )
                 sweep.run(done, stop)
 
         # balls: one thread, each ring addition a BLAS saxpy that uses the cores itself (8 um
@@ -189,21 +191,34 @@ def source_stack(
                 )
                 cost = list((2 * reach + 3) ** 2)  # a ball's cost grows with its window's area
                 runs = parallel.split(cost, 2 * workers, contiguous=True)
-                parallel.run(render, [([todo[i] for i in r],) for r in runs], workers,
-                             with_stop=True)  # fmt: skip
+                parallel.run(
+                    render, [([todo[i] for i in r],) for r in runs], workers, with_stop=True
+                )
             else:
                 render(todo)
         finally:
             if bar is not None:
                 bar.close()
     return PatternStack(
-        optics, sampling, "pixel", depths, offsets, radii, [u for u in unique]  # type: ignore
+        optics,
+        sampling,
+        "pixel",
+        depths,
+        offsets,
+        radii,
+        [u for u in unique],  # type: ignore
     )
 
 
-def _points_on_lattice(points: PatternStack, n_offsets: int, step_um: float,
-                       depths_um: np.ndarray, pairs: list[tuple[float, float]], done,
-                       stop=None) -> None:  # fmt: skip
+def _points_on_lattice(
+    points: PatternStack,
+    n_offsets: int,
+    step_um: float,
+    depths_um: np.ndarray,
+    pairs: list[tuple[float, float]],
+    done,
+    stop=None,
+) -> None:
     """Point sources at ``depths_um`` on each offset pair, trilinearly interpolated on the
     point lattice (:func:`~lfmloc.forward.balls.weights.ball_weights_raw` with radius 0), handed to
     ``done(b, arr, reach)`` as :meth:`_BallSweep.run` does."""
@@ -211,10 +226,23 @@ def _points_on_lattice(points: PatternStack, n_offsets: int, step_um: float,
     for b, z in enumerate(np.asarray(depths_um, dtype=float)):
         if stop is not None and stop.is_set():
             return
-        raw = [ball_weights_raw(points.optics, points.depths_um, n_offsets, ub * step_um,
-                                ua * step_um, float(z), 0.0) for ua, ub in pairs]  # fmt: skip
-        reach = max(int(rl[e.depth_index]) + max(abs(e.lenslet_row), abs(e.lenslet_col))
-                    for w, _ in raw for e in w)  # fmt: skip
+        raw = [
+            ball_weights_raw(
+                points.optics,
+                points.depths_um,
+                n_offsets,
+                ub * step_um,
+                ua * step_um,
+                float(z),
+                0.0,
+            )
+            for ua, ub in pairs
+        ]
+        reach = max(
+            int(rl[e.depth_index]) + max(abs(e.lenslet_row), abs(e.lenslet_col))
+            for w, _ in raw
+            for e in w
+        )
         side = (2 * reach + 1) * q
         arr = np.empty((len(pairs), side, side), dtype=np.float32)
         canvas = Canvas((2 * reach + 1, 2 * reach + 1), q, (-reach, -reach))
@@ -251,10 +279,16 @@ class _BallSweep:
     (:func:`~lfmloc.forward.balls.weights.ball_strides`).
     """
 
-    def __init__(self, points: PatternStack, n_offsets: int, step_um: float,
-                 radius_um: float, ball_depths_um: np.ndarray,
-                 pairs: list[tuple[float, float]],
-                 chain_depths_um: np.ndarray) -> None:  # fmt: skip
+    def __init__(
+        self,
+        points: PatternStack,
+        n_offsets: int,
+        step_um: float,
+        radius_um: float,
+        ball_depths_um: np.ndarray,
+        pairs: list[tuple[float, float]],
+        chain_depths_um: np.ndarray,
+    ) -> None:
         self.points, self.n, self.step, self.radius = points, n_offsets, step_um, radius_um
         self.pairs = pairs
         # the discs are summed through the slices of all the balls being built, not only
@@ -271,8 +305,11 @@ class _BallSweep:
         self.slices: list[np.ndarray] = []  # per ball: the lattice depths it covers
         for z in self.balls:
             ms = np.nonzero(np.abs(depths - z) <= radius_um + self.dz)[0]
-            if len(ms) == 0 or z - radius_um < depths[0] - self.dz / 2 or (
-                    z + radius_um > depths[-1] + self.dz / 2):  # fmt: skip
+            if (
+                len(ms) == 0
+                or z - radius_um < depths[0] - self.dz / 2
+                or (z + radius_um > depths[-1] + self.dz / 2)
+            ):
                 raise InputError(
                     f"ball at z = {z} um with radius {radius_um} um reaches outside the "
                     f"stack's depths [{depths[0]}, {depths[-1]}] um"
@@ -292,12 +329,23 @@ class _BallSweep:
         if key not in self._weights:
             ua, ub = self.pairs[i]
             gy, gx, w = ball_slice_weights(
-                self.step, self.n, ub * self.step, ua * self.step, d, self.radius,
-                stride=stride, ramp_um=max(self.step * stride, self.dz),
-            )  # fmt: skip
+                self.step,
+                self.n,
+                ub * self.step,
+                ua * self.step,
+                d,
+                self.radius,
+                stride=stride,
+                ramp_um=max(self.step * stride, self.dz),
+            )
             n = self.n
-            keys = zip((gy % n).tolist(), (gx % n).tolist(), (gy // n).tolist(),
-                       (gx // n).tolist(), strict=True)  # fmt: skip
+            keys = zip(
+                (gy % n).tolist(),
+                (gx % n).tolist(),
+                (gy // n).tolist(),
+                (gx // n).tolist(),
+                strict=True,
+            )
             ext = int(max(np.max(np.abs(gy // n)), np.max(np.abs(gx // n)))) if len(w) else 0
             self._weights[key] = (dict(zip(keys, w.tolist(), strict=True)), ext)
         return self._weights[key]
@@ -324,16 +372,19 @@ class _BallSweep:
         rl = self.points.radius_lenslets
         return max(
             int(rl[m]) + self.weights(i, self._d(m, z), int(self.strides[m]))[1]
-            for m in self.slices[b] for i in range(len(self.pairs))
+            for m in self.slices[b]
+            for i in range(len(self.pairs))
             if self.weights(i, self._d(m, z), int(self.strides[m]))[0]
-        )  # fmt: skip
+        )
 
     def total(self, b: int, i: int) -> float:
         z = float(self.balls[b])
-        return float(sum(
-            sum(self.weights(i, self._d(m, z), int(self.strides[m]))[0].values())
-            for m in self.slices[b]
-        ))  # fmt: skip
+        return float(
+            sum(
+                sum(self.weights(i, self._d(m, z), int(self.strides[m]))[0].values())
+                for m in self.slices[b]
+            )
+        )
 
     def run(self, done, stop=None) -> None:
         """Render every ball; ``done(b, arr, reach)`` gets ball ``b`` when it is finished:
@@ -351,8 +402,12 @@ class _BallSweep:
             for b in users[m]:
                 if b not in acc:
                     r = self.reach(b)
-                    acc[b] = (np.zeros((len(self.pairs), (2 * r + 1) * q, (2 * r + 1) * q),
-                                       dtype=np.float32), r)  # fmt: skip
+                    acc[b] = (
+                        np.zeros(
+                            (len(self.pairs), (2 * r + 1) * q, (2 * r + 1) * q), dtype=np.float32
+                        ),
+                        r,
+                    )
             st = int(self.strides[m])
             by_d: dict[float, list[int]] = {}
             for b in users[m]:
@@ -363,8 +418,9 @@ class _BallSweep:
             ds = [d for d in ds if d >= min(by_d)]  # smallest disc first, to the largest used
             ds_by = [[d for d in ds if self.weights(i, d, st)[0]] for i in range(len(self.pairs))]
             # one canvas for every pair at this depth, wide enough for the largest disc
-            big = int(rl[m]) + max((self.weights(i, di[-1], st)[1] for i, di in
-                                    enumerate(ds_by) if di), default=0)  # fmt: skip
+            big = int(rl[m]) + max(
+                (self.weights(i, di[-1], st)[1] for i, di in enumerate(ds_by) if di), default=0
+            )
             canvas = Canvas((2 * big + 1, 2 * big + 1), q, (-big, -big))
             for i, ds_i in enumerate(ds_by):
                 if not ds_i:

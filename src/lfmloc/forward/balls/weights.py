@@ -220,8 +220,9 @@ def ball_weights_raw(
     total = 0.0
     for m in ms:
         st = int(strides[m])
-        ly, lx, w = ball_slice_weights(h, n, x_um, y_um, depths[m] - z_um, radius_um,
-                                       (ax, ay, az), st, max(h * st, dz), gx, gy)  # fmt: skip
+        ly, lx, w = ball_slice_weights(
+            h, n, x_um, y_um, depths[m] - z_um, radius_um, (ax, ay, az), st, max(h * st, dz), gx, gy
+        )
         for a_, b_, w_ in zip(ly.tolist(), lx.tolist(), w.tolist(), strict=True):
             out.append(BallWeight(int(m), a_ % n, b_ % n, a_ // n, b_ // n, w_))
             total += w_
@@ -265,14 +266,18 @@ def ball_slice_weights(
     c = (n - 1) / 2.0
 
     def lattice_range(centre: float, reach: float) -> np.ndarray:
-        return np.arange(math.floor((centre - reach) / h + c) - 1,
-                         math.ceil((centre + reach) / h + c) + 2)  # fmt: skip
+        return np.arange(
+            math.floor((centre - reach) / h + c) - 1, math.ceil((centre + reach) / h + c) + 2
+        )
 
     gx = lattice_range(x_um, radius_um * ax + ramp / 2) if gx is None else gx
     gy = lattice_range(y_um, radius_um * ay + ramp / 2) if gy is None else gy
     sy, sx = gy[gy % st == 0], gx[gx % st == 0]
-    d = np.sqrt(((((sy - c) * h)[:, None] - y_um) / ay) ** 2
-                + ((((sx - c) * h)[None, :] - x_um) / ax) ** 2 + (dz_um / az) ** 2)  # fmt: skip
+    d = np.sqrt(
+        ((((sy - c) * h)[:, None] - y_um) / ay) ** 2
+        + ((((sx - c) * h)[None, :] - x_um) / ax) ** 2
+        + (dz_um / az) ** 2
+    )
     w = np.clip(0.5 + (radius_um - d) / ramp, 0.0, 1.0) * float(st * st)
     iy, ix = np.nonzero(w > 0)
     return sy[iy], sx[ix], w[iy, ix]
