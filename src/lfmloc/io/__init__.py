@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from .atomic import (
     TEMP_PREFIX,
+    check_not_an_input,
     check_outputs,
     check_writable,
     default_file_mode,
@@ -69,6 +70,7 @@ from .tiff import (
 __all__ = [
     # atomic
     "TEMP_PREFIX",
+    "check_not_an_input",
     "check_writable",
     "check_outputs",
     "default_file_mode",

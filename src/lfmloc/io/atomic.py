@@ -16,6 +16,7 @@ from ..errors import InputError
 
 __all__ = [
     "TEMP_PREFIX",
+    "check_not_an_input",
     "check_writable",
     "check_outputs",
     "default_file_mode",
@@ -28,14 +29,67 @@ __all__ = [
 TEMP_PREFIX = ".lfmloc-tmp-"
 
 
-def check_writable(path: str | Path, overwrite: bool) -> Path:
+def _same_file(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def check_not_an_input(path: str | Path, inputs: Iterable[str | Path | None]) -> None:
+    """Refuse an output that is one of a command's inputs, or lies inside an input folder
+    (a folder of frames, an OME-Zarr store), whatever ``--force`` says: writing it would
+    destroy what the user gave.
+
+    Parameters
+    ----------
+    path : str or Path
+        The output.
+    inputs : iterable of str, Path or None
+        The command's input files and folders (None entries are skipped).
+
+    Raises
+    ------
+    InputError
+        Naming the output and the input it would overwrite.
+
+    Examples
+    --------
+    >>> check_not_an_input("cells.csv", ["raw.tif", None])
+    >>> check_not_an_input("raw.tif", ["raw.tif"])  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    lfmloc.errors.InputError: raw.tif is also an input of this command; ...
+    """
+    out = Path(path)
+    for given in inputs:
+        if given is None or str(given) == "":
+            continue
+        src = Path(given)
+        if _same_file(out, src):
+            raise InputError(
+                f"{out} is also an input of this command; give the output another name "
+                "(--force never overwrites an input)"
+            )
+        if src.is_dir() and out.resolve().is_relative_to(src.resolve()):
+            raise InputError(
+                f"{out} lies inside the input folder {src}; write the outputs elsewhere"
+            )
+
+
+def check_writable(
+    path: str | Path, overwrite: bool, *, inputs: Iterable[str | Path | None] = ()
+) -> Path:
     """Refuse an output that cannot be written, before any work is done.
 
     An existing file is refused unless ``overwrite``; a directory, a path
-    under a file, or a folder without write permission always are. Nothing
-    is created.
+    under a file, a folder without write permission, or one of the command's
+    ``inputs`` (:func:`check_not_an_input`) always are. Nothing is created.
     """
     path = Path(path)
+    check_not_an_input(path, inputs)
     if path.is_dir():
         raise InputError(f"{path} is a directory; give a file name for this output")
     if path.exists() and not overwrite:
@@ -50,9 +104,13 @@ def check_writable(path: str | Path, overwrite: bool) -> Path:
     return path
 
 
-def check_outputs(paths: Iterable[str | Path], overwrite: bool) -> list[Path]:
-    """:func:`check_writable` for every output of a command, and no name given twice."""
-    out = [check_writable(p, overwrite) for p in paths]
+def check_outputs(
+    paths: Iterable[str | Path], overwrite: bool, *, inputs: Iterable[str | Path | None] = ()
+) -> list[Path]:
+    """:func:`check_writable` for every output of a command (none of them one of its
+    ``inputs``), and no name given twice."""
+    inputs = list(inputs)
+    out = [check_writable(p, overwrite, inputs=inputs) for p in paths]
     seen: set[Path] = set()
     for p in out:
         r = p.resolve()
