@@ -115,7 +115,12 @@ def _frame(c: Condition, seed: int):
     key = entry_key(
         {
             "code": source_digest(
-                *PATTERN_MODULES, *BALL_MODULES, "forward/simulate.py", "camera.py", "optics.py"
+                *PATTERN_MODULES,
+                *BALL_MODULES,
+                "forward/simulate.py",
+                "forward/scene.py",
+                "camera.py",
+                "optics.py",
             ),
             "condition": [c.name, repr(c.optics), c.radius_um, list(c.axes), repr(c.camera)],
             "seed": seed,

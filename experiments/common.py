@@ -85,6 +85,7 @@ def forward_model_digest() -> str:
         *PATTERN_MODULES,
         *BALL_MODULES,
         "forward/simulate.py",
+        "forward/scene.py",
         "camera.py",
         "optics.py",
         "decode/grid.py",
