@@ -85,6 +85,9 @@ def test_recovers_the_fill_and_the_lenslet_focal_length(record):
     assert e.after == pytest.approx(TRUE_FML_UM, rel=0.03)
     assert e.optics.pixel_size_um == record.optics.pixel_size_um
     assert "frame" in record.summary and "\n" not in record.summary
+    assert f"lenslet focal length {e.before:.0f} um -> {e.after:.0f} um" in record.summary
+    d = record.to_dict()
+    assert d["fill"]["after"] == pytest.approx(e.after) and "summary" not in d["fill"]
 
 
 def test_shifting_the_frame_moves_the_centre(frame, record):

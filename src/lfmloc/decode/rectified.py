@@ -123,11 +123,10 @@ class RectifiedInput:
                 "each patch (given)"
             )
         e = self.effective
-        if e.changed is not None:
-            change = (
-                f"{'lenslet focal length' if e.changed == 'lenslet_focal_length_um' else 'NA'} "
-                f"{e.before:.4g} -> {e.after:.4g}"
-            )
+        if e.changed == "lenslet_focal_length_um":
+            change = f"lenslet focal length {e.before:.0f} um -> {e.after:.0f} um to match"
+        elif e.changed is not None:
+            change = f"NA {e.before:.4g} -> {e.after:.4g} to match"
         else:
             change = "optics unchanged"
         return (
@@ -150,7 +149,7 @@ class RectifiedInput:
             "centre_measured": bool(self.centre_measured),
             "n_tiles": int(self.n_tiles),
             "grid": self.grid.to_dict(),
-            "fill": self.effective.to_dict(),
+            "fill": {k: v for k, v in self.effective.to_dict().items() if k != "summary"},
             "fill_source": "frame",
             "summary": self.summary,
         }
