@@ -137,8 +137,10 @@ def diagnose(res: lz.Localization, truth: np.ndarray, models, settings, camera, 
     candidates counted under the first rule it fails)."""
     lf, cands, dic = res.lightfield, res.candidates, res.dictionary
     sigma = res.csc_info["sigma_epi"]
-    min_photons = settings.detect_sigma_used * sigma / float(
-        np.median(np.where(dic.norms > 0, dic.norms, 1.0))
+    min_photons = (
+        settings.detect_sigma_used
+        * sigma
+        / float(np.median(np.where(dic.norms > 0, dic.norms, 1.0)))
     )
     peaks = detect(res.coef_h, res.coef_v, dic.depths_um, settings.threshold, min_photons,
                    merge_lenslets=0.0, merge_um=0.0)  # fmt: skip
@@ -204,8 +206,13 @@ def main() -> None:
     ap.add_argument("--diameter-um", type=float, default=30.0, help="the ganglion's diameter")
     ap.add_argument("--cell-radius-um", type=float, nargs=2, default=[1.0, 2.0])
     ap.add_argument("--gap-um", type=float, default=0.5, help="least gap between cells")
-    ap.add_argument("--photons", type=float, nargs=2, default=[1e4, 5e4],
-                    help="detected photons per cell (uniform range)")
+    ap.add_argument(
+        "--photons",
+        type=float,
+        nargs=2,
+        default=[1e4, 5e4],
+        help="detected photons per cell (uniform range)",
+    )
     ap.add_argument("--background", type=float, default=2.0, help="photons per pixel")
     ap.add_argument("--radius-um", type=float, default=1.5, help="r* of the models")
     ap.add_argument("--depths-um", type=float, nargs=2, default=[-20.0, 20.0])
