@@ -1,4 +1,4 @@
-"""Benchmark of decoding (issue 3, section 6): calibrate, rectify and purify a 2048 x 2048 frame.
+"""Benchmark of decoding: calibrate, rectify and purify a 2048 x 2048 frame.
 
 Prints time (median of ``--repeats``) and peak traced memory per stage:
 calibration from a white image, rectification into L[i, j, k, l] (target with

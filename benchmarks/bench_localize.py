@@ -1,6 +1,6 @@
 """Localization: accuracy against the truth and the paper, stage times, peak memory, CSC vs SPORCO.
 
-    python benchmarks/bench_localize.py            # 2048 x 2048, 100 cells (issue 4, sections 6-7)
+    python benchmarks/bench_localize.py            # 2048 x 2048, 100 cells
     python benchmarks/bench_localize.py --quick    # 1024 x 1024, 25 cells
 
 Simulated frames (the paper's optics, 10 um cells at -40..40 um, >= 15 um

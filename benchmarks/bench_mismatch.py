@@ -17,8 +17,8 @@ code, the condition and the seed.
 
 The table: recall, precision, RMSE and bias per axis over matched cells (10 um gate), and
 the uncertainty coverage: the fraction of errors within 1 and 2 of the reported standard
-errors (pooled over the three axes; 0.68 and 0.95 for honest Gaussian errors). Targets
-(issue 11): recall and precision >= 0.9 and RMSE <= 1.5 um per axis under every
+errors (pooled over the three axes; 0.68 and 0.95 for honest Gaussian errors). Targets:
+recall and precision >= 0.9 and RMSE <= 1.5 um per axis under every
 perturbation; 55-85 % within 1 sigma and >= 85 % within 2 sigma on frames from another
 model than the fit's.
 """

@@ -1,4 +1,4 @@
-"""Benchmark of the wave-optics light-field PSF and the simulator (issue 2, section 6).
+"""Benchmark of the wave-optics light-field PSF and the simulator.
 
 Prints a table: time, peak traced memory and ratios for
 

@@ -1,6 +1,6 @@
 """Spike inference (lfmloc.traces.spikes): spike detection on synthetic traces, the noise
 estimators, the least spike size, the decay estimate, speed, and the OASIS reference
-(issue 12; the tables of docs/traces.md's "Spikes").
+(the tables of docs/benchmarks/traces.md's "Spikes").
 
     python benchmarks/bench_spikes.py                 # synthetic traces, about a minute
     python benchmarks/bench_spikes.py --recording REC --traces REC/tr

@@ -1,5 +1,5 @@
 """Traces: frames per second of the demixing once positions are known, against per-frame
-localize, with peak memory (issue 12, section 4).
+localize, with peak memory.
 
     python benchmarks/bench_traces.py                  # 512 x 512, 15 cells, 200 frames
     python benchmarks/bench_traces.py --side 1024 --cells 40 --frames 400

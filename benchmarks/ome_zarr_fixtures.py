@@ -1,7 +1,7 @@
 """Write the two small OME-Zarr recordings of ``tests/data/`` with ome-zarr's own writer.
 
 The reader of :func:`lfmloc.io.open_ome_zarr` reads the metadata itself (no ome-zarr at run
-time, see ``docs/traces.md``), so its tests read files written by the reference
+time, see ``docs/benchmarks/traces.md``), so its tests read files written by the reference
 implementation, not only files written by lfmloc's tests:
 
 * ``tyx-v04.ome.zarr``: OME-NGFF 0.4 on Zarr v2 (``.zattrs``), axes t, y, x, 6 frames of

@@ -5,9 +5,9 @@
     python benchmarks/pyolaf_large_depth.py --stage frames           # only make the frames
     python benchmarks/pyolaf_large_depth.py --paper-frame F.npz      # also an older frame
 
-Issue 11 item 7 reported that on pyolaf-made frames of a 20x / 0.5 NA instrument (about
-23 px per lenslet) lfmloc put cells 1-5 um deeper than pyolaf's truth beyond +-30 um.
-This makes such frames with the corrected generator (`pyolaf_images.make_pyolaf_image`:
+lfmloc's depth beyond +-30 um on pyolaf-made frames of a 20x / 0.5 NA instrument (about
+23 px per lenslet), where frames sampled too coarsely put cells 1-5 um off pyolaf's truth.
+This makes such frames with the generator (`pyolaf_images.make_pyolaf_image`:
 the instrument's own sampling, 3 x 23 = 69 pyolaf samples per lenslet binned 3 x 3, a
 pattern grid that holds the exact cone) and localizes them with lfmloc's nominal model.
 

@@ -1,4 +1,4 @@
-"""What lfmloc reports on the real light-field images in ../shared/data (docs/real-data.md).
+"""What lfmloc reports on the real light-field images in ../shared/data (docs/benchmarks/real-data.md).
 
     python benchmarks/real_data.py --out /tmp/real          # both sets
     python benchmarks/real_data.py --out /tmp/real --only guv
@@ -11,7 +11,7 @@ use another); a set that is absent is skipped with a note.
 
 * HyLFM beads (20x / 0.5 NA, 125 um lenslets): with the nominal optics (the issue's
   command, kept to show the failure) and with the effective optics the white image asks for
-  (lenslet focal length 2500 um instead of 3125, docs/real-data.md), as points, -120..120 um,
+  (lenslet focal length 2500 um instead of 3125, docs/benchmarks/real-data.md), as points, -120..120 um,
   three detection rounds and the bead settings.
 * napari-LF GUV (60x / 1.2 NA, 100 um lenslets, 15.4 px per lenslet, a dark frame): a vesicle
   membrane, not point-like: calibration, the micro-images, the camera from the dark frame,

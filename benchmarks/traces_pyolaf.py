@@ -1,4 +1,4 @@
-"""Traces on a recording whose cells' light comes from pyolaf's independent model (issue 12).
+"""Traces on a recording whose cells' light comes from pyolaf's independent model.
 
     python benchmarks/traces_pyolaf.py                        # 8 cells, 448 px, 250 frames
     python benchmarks/traces_pyolaf.py --work /tmp/pyolaf_rec --frames 300 --json out.json

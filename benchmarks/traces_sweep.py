@@ -1,4 +1,4 @@
-"""Traces against photons and cell density: the validation of issue 12, end to end with the CLI.
+"""Traces against photons and cell density, end to end with the command line.
 
     python benchmarks/traces_sweep.py                      # 5 recordings, 512 x 512 px, 200 frames
     python benchmarks/traces_sweep.py --quick              # 1 recording, 256 x 256 px, 50 frames

@@ -200,7 +200,7 @@ def run(out: Path, quick: bool = False, seed: int = 101, use_rl: bool = True) ->
             "so its rows are in the second table, beside every method on that frame alone. "
             "Caveats, all against RL: at pyolaf's default sampling its lenslet phase aliases "
             "for these optics, so its operator is not exactly the model that made the frames "
-            "(which lfmloc's fit uses; docs/physics.md); its depth planes are "
+            "(which lfmloc's fit uses; docs/explanation/physics.md); its depth planes are "
             f"{planes[1] - planes[0]:g} um apart; and "
             "its voxel-to-lenslet map follows pyolaf's indices (checked on single voxels to "
             "0.6 px, experiments/rl_pyolaf.py)."

@@ -160,7 +160,7 @@ def main(argv=None) -> int:
         "**Inverse crime.** These frames come from lfmloc's own forward model, which "
         "lfmloc's fit also uses: its errors here show the algorithm when the model is right, "
         "not what tissue will give. On frames made by pyolaf's independent model "
-        "(`benchmarks/pyolaf_images.py`, docs/benchmarks.md) its depth error is larger.",
+        "(`benchmarks/pyolaf_images.py`, docs/benchmarks/index.md) its depth error is larger.",
         "",
     ]
     notes = HERE / "notes.md"

@@ -4,7 +4,7 @@ pyolaf 0.2.1 (a dev / test dependency, imported only here and only when
 called) implements the Broxton et al. 2013 light-field PSF. These helpers
 configure it for a :class:`~lfmloc.optics.Microscope` on an ideal lenslet grid
 (no white image) and compute its sensor pattern of an on-axis point, with the
-conventions aligned to lfmloc's as far as pyolaf allows (docs/physics.md lists
+conventions aligned to lfmloc's as far as pyolaf allows (docs/explanation/physics.md lists
 the differences):
 
 * depth: pyolaf's depth is ``-z``;

@@ -181,7 +181,7 @@ def test_reader_reads_several_files_dropped_at_once(tmp_path):
 
 # ----------------------------------------------------------------------------- traces
 def _write_recording(tmp_path, stem="cells"):
-    """cells.csv with ids 3, 5, 9 and its traces (the layout of issue 12's recordings)."""
+    """cells.csv with ids 3, 5, 9 and its traces (the layout of a recording's outputs)."""
     cells = {
         "id": np.array([3.0, 5.0, 9.0]),
         "x_um": np.array([1.0, 2.0, 3.0]),

@@ -447,7 +447,7 @@ def test_zernike_polynomials():
 def test_tilt_is_a_lateral_shift(scope):
     # W = c Z2 = 2 c rho cos(phi) is the phase ramp exp(i kappa_x 2 c / (k0 NA)): the
     # pattern of a source at x is the ideal one at x - 2 c / (k0 NA); Z3 the same along y.
-    # (Also pins the pupil's azimuth to the image frame.)
+    # (Also pins the pupil's azimuth to the sensor frame.)
     c = 1.5
     shift = 2 * c / (2 * math.pi / scope.wavelength_um * scope.numerical_aperture)
     for j, (dx, dy) in ((2, (shift, 0.0)), (3, (0.0, shift))):

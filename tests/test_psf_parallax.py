@@ -15,7 +15,7 @@ the lenslet's diffraction tails, which its edges cut asymmetrically, for either 
 The depth that best explains the measured centres by ray optics (``z_par``) must be the
 source's depth. A paraxial object side (``x = z sin t``) is 4-16 % off at these
 apertures, a flipped depth sign or a medium-index lenslet phase far more, so 1 % catches
-them (measured: 0.1-0.3 %, docs/physics.md, "Large defocus").
+them (measured: 0.1-0.3 %, docs/explanation/physics.md, "Large defocus").
 """
 
 import math

@@ -1,6 +1,6 @@
 """Agreement with pyolaf 0.2.1, the independent implementation of the same wave-optics model.
 
-Conventions aligned (docs/physics.md): pyolaf's depth p3 = -z; its integrand has an
+Conventions aligned (docs/explanation/physics.md): pyolaf's depth p3 = -z; its integrand has an
 extra (1 + cos t) (we pass ``obliquity=True``); its lenslet phase uses the medium's
 wavenumber, which we replace by the vacuum one; its normalisation is arbitrary (we
 compare shapes); it propagates with the exact angular-spectrum transfer function

@@ -35,7 +35,7 @@ The chain, for a point source at ``(x, y, z)`` in the specimen:
 
 **Pupil phase (aberrations).** ``Microscope.zernike_rad`` gives a pupil phase
 ``W(rho, phi) = sum_j c_j Z_j`` (Noll-normalised Zernike polynomials, ``c_j`` in
-radians RMS, ``rho = sin t / sin a``, ``phi`` the azimuth in the image frame)
+radians RMS, ``rho = sin t / sin a``, ``phi`` the azimuth in the sensor frame)
 that multiplies the integrand by ``exp(i W)``. Two paths compute the
 native-plane field:
 

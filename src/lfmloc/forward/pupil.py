@@ -2,7 +2,7 @@
 
 ``Microscope.zernike_rad`` gives a pupil phase ``W(rho, phi) = sum_j c_j Z_j``
 (Noll-normalised Zernike polynomials, ``c_j`` in radians RMS, ``rho = sin t /
-sin a``, ``phi`` the azimuth in the image frame). This module evaluates it,
+sin a``, ``phi`` the azimuth in the sensor frame). This module evaluates it,
 tells whether it is rotationally symmetric (``m = 0`` terms only, so the
 native-plane field stays radial), and measures how far it moves light
 (the transverse ray aberration that widens the pattern windows) and how much
@@ -130,7 +130,7 @@ def pupil_phase_rad(
 ) -> np.ndarray:
     """The pupil phase ``W(rho, phi) = sum_j c_j Z_j(rho, phi)`` of the optics (radians).
 
-    ``rho = sin(theta) / sin(alpha)``; ``phi`` the azimuth in the image frame
+    ``rho = sin(theta) / sin(alpha)``; ``phi`` the azimuth in the sensor frame
     (see :class:`lfmloc.optics.Microscope`). ``radial_only`` keeps the
     ``m = 0`` terms only (then ``phi_rad`` is not needed).
     """

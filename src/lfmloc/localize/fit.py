@@ -42,7 +42,7 @@ over its pixels). A model that does not explain the data must not claim the
 noise's precision: where it errs, the lenslets disagree about the
 parameters, coherently within each lenslet, and the sandwich sees it. On
 benchmarks/bench_mismatch.py's frames, with this and the noise-scaled
-detection together (docs/benchmarks.md), the fraction of errors within one
+detection together (docs/benchmarks/index.md), the fraction of errors within one
 sigma rose from 0.54 to 0.65 on pyolaf-made frames and from 0.25 to 0.42
 under 1 rad of spherical aberration. These are the fit's own: the
 :class:`~lfmloc.localize.pipeline.Localization` adds to ``z`` the error every

@@ -22,7 +22,7 @@ What cannot be fitted from one frame of beads at unknown depths: a shift of
 the native plane (``native_plane_offset_um``) moves every bead's fitted depth
 by the same amount and changes nothing else, and the lenslets' focal length
 and the objective's NA trade against each other up to the depth scale (both
-set the micro-images' size; docs/real-data.md). Fit one of the two, and give
+set the micro-images' size; docs/benchmarks/real-data.md). Fit one of the two, and give
 the depth scale from a bead of known depth or a z-stack if it matters.
 """
 
