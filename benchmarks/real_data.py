@@ -1,4 +1,6 @@
-"""What lfmloc reports on the real light-field images in ../shared/data (docs/benchmarks/real-data.md).
+"""What lfmloc reports on the real light-field images in ../shared/data.
+
+The page docs/benchmarks/real-data.md reads its output.
 
     python benchmarks/real_data.py --out /tmp/real          # both sets
     python benchmarks/real_data.py --out /tmp/real --only guv
@@ -9,10 +11,10 @@ beads reported, the correlation of their model with the frame, and the split-ape
 disagreement. The data folder is ../shared/data beside the repository (set LFMLOC_DATA to
 use another); a set that is absent is skipped with a note.
 
-* HyLFM beads (20x / 0.5 NA, 125 um lenslets): with the nominal optics (the issue's
-  command, kept to show the failure) and with the effective optics the white image asks for
-  (lenslet focal length 2500 um instead of 3125, docs/benchmarks/real-data.md), as points, -120..120 um,
-  three detection rounds and the bead settings.
+* HyLFM beads (20x / 0.5 NA, 125 um lenslets): with the nominal optics (to show how they
+  fail) and with the effective optics the white image asks for (lenslet focal length
+  2500 um instead of 3125), as points, -120..120 um, three detection rounds and the bead
+  settings.
 * napari-LF GUV (60x / 1.2 NA, 100 um lenslets, 15.4 px per lenslet, a dark frame): a vesicle
   membrane, not point-like: calibration, the micro-images, the camera from the dark frame,
   and how far 5 um balls explain it.

@@ -16,7 +16,8 @@ def test_supplement_numbers_at_650nm(scope):
     assert round(scope.sparrow_limit_um(wl), 2) == 7.64
     # The supplement divides by its rounded 7.64 um: 125 / 7.64 = 16.36 and, with that N,
     # DOF = 87.64 um. Unrounded, the same formulas give 16.37 and 87.71 um: the deviation
-    # is the supplement's intermediate rounding, accepted here and stated in docs/explanation/physics.md.
+    # is the supplement's intermediate rounding, accepted here and stated in
+    # docs/explanation/physics.md.
     n_printed = scope.lenslet_pitch_um / round(scope.sparrow_limit_um(wl), 2)
     assert round(n_printed, 2) == 16.36
     assert round(levoy_depth_of_field_um(round(n_printed, 2), wl, 1.0, 1.0), 2) == 87.64
