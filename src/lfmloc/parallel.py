@@ -175,7 +175,7 @@ def one_blas_thread() -> contextlib.AbstractContextManager:
     The CSC's per-frequency products and the fit's per-cell products are
     thousands of small matrix products: BLAS threads only add
     synchronisation, and on a loaded 2-core machine they made those products
-    20-100x slower than one thread (measured, docs/benchmarks.md).
+    20-100x slower than one thread (measured: the benchmarks pages of the docs).
     """
     try:
         from threadpoolctl import threadpool_limits

@@ -50,11 +50,10 @@ def folder_frames(path: str | Path) -> list[Path]:
 def read_image(path: str | Path) -> tuple[np.ndarray, ImageInfo]:
     """Read the first frame of a TIFF (or a 2-D ``.npy``) as float64 with its info."""
     path = Path(path)
-    frames = iter_frames(path)
-    try:
-        first = next(frames)
-    except StopIteration:
-        raise InputError(f"{path} holds no frames") from None
+    with FrameSource(path) as frames:
+        if len(frames) == 0:
+            raise InputError(f"{path} holds no frames")
+        first = frames[0]
     return first, image_info(path)
 
 
@@ -282,4 +281,5 @@ def iter_frames(path: str | Path) -> Iterator[np.ndarray]:
     stack, a colour image, or non-finite pixels (:class:`FrameSource` lets a
     caller skip a bad frame instead).
     """
-    yield from FrameSource(path)
+    with FrameSource(path) as frames:
+        yield from frames
