@@ -233,7 +233,7 @@ def test_sample_is_a_simulated_frame_with_its_truth(session_cache):
     scene = _sample.sample_scene()
     np.testing.assert_allclose(layers[3][0], np.column_stack([scene.z_um, scene.y_um, scene.x_um]))
     # the same seed, the same frame
-    np.testing.assert_array_equal(_sample.simulate_sample()["raw"], raw)
+    np.testing.assert_array_equal(_sample.simulate_sample().raw, raw)
 
 
 def test_manifest_is_valid_and_its_commands_import():

@@ -143,9 +143,9 @@ def _wait(qtbot, widget):
 def test_opening_a_raw_frame_and_cells_shows_px_and_um_layers(window, sample, tmp_path):
     import tifffile
 
-    tifffile.imwrite(tmp_path / "raw.tif", sample["raw"])
-    lio.write_json(tmp_path / "grid.json", sample["grid"].to_dict())
-    table = {k: np.asarray(v) for k, v in sample["scene"].table().items()}
+    tifffile.imwrite(tmp_path / "raw.tif", sample.raw)
+    lio.write_json(tmp_path / "grid.json", sample.grid.to_dict())
+    table = {k: np.asarray(v) for k, v in sample.scene.table().items()}
     cells = {
         **table,
         "score": np.full(3, 100.0),
@@ -158,7 +158,7 @@ def test_opening_a_raw_frame_and_cells_shows_px_and_um_layers(window, sample, tm
     window.open(str(tmp_path / "cells.csv"), plugin="lfmloc")
     raw, lattice, pts = window.layers
     assert type(raw).__name__ == "Image" and raw.name == "raw (px)"
-    np.testing.assert_array_equal(raw.data, sample["raw"])
+    np.testing.assert_array_equal(raw.data, sample.raw)
     assert type(lattice).__name__ == "Points" and lattice.name == "lattice (px)"
     assert type(pts).__name__ == "Points" and pts.name == "cells (um)" and pts.ndim == 3
     np.testing.assert_allclose(
@@ -205,11 +205,11 @@ def test_sample_and_widgets_are_in_napari_menus(window):
 
 # ----------------------------------------------------------------------------- widgets
 def test_calibrate_finds_the_pitch_of_a_simulated_white_image(viewer, sample, tmp_path):
-    viewer.add_image(sample["white"], name="white (px)")
+    viewer.add_image(sample.white, name="white (px)")
     w = CalibrateWidget(viewer)
     w.image.value = viewer.layers["white (px)"]
     w.button.clicked.emit()
-    truth: LensletGrid = sample["grid"]
+    truth: LensletGrid = sample.grid
     assert w.grid is not None, w.result.value
     np.testing.assert_allclose(w.grid.pitch_px, truth.pitch_px, atol=0.01)
     assert abs(w.grid.rotation_deg - truth.rotation_deg) < 0.02
@@ -245,7 +245,7 @@ def test_localize_finds_the_sample_cells_in_um(viewer, sample, qtbot):
     assert w.output is not None, w.status.value
     cells = viewer.layers["cells (um)"]
     assert type(cells).__name__ == "Points" and cells.ndim == 3
-    scene = sample["scene"]
+    scene = sample.scene
     truth = np.column_stack([scene.z_um, scene.y_um, scene.x_um])
     assert len(cells.data) == len(truth), w.status.value
     d = np.linalg.norm(cells.data[:, None, :] - truth[None], axis=2)

@@ -8,9 +8,26 @@ some 20 s on two cores).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
 from ._layers import LayerData, cells_layer, lattice_layer, raw_layer
 
-__all__ = ["SAMPLE_SHAPE_PX", "SAMPLE_SEED", "sample_scene", "simulate_sample", "make_sample"]
+if TYPE_CHECKING:
+    import numpy as np
+
+    from ..decode.grid import LensletGrid
+    from ..forward.simulate import Scene
+    from ..optics import Microscope
+
+__all__ = [
+    "SAMPLE_SHAPE_PX",
+    "SAMPLE_SEED",
+    "Sample",
+    "sample_scene",
+    "simulate_sample",
+    "make_sample",
+]
 
 SAMPLE_SHAPE_PX = (256, 256)
 SAMPLE_SEED = 7
@@ -29,15 +46,37 @@ def sample_scene():
     )
 
 
-def simulate_sample() -> dict:
-    """The sample's raw frame, white image, grid, truth and optics.
+@dataclass(frozen=True, eq=False)
+class Sample:
+    """The simulated sample and its truth.
+
+    Attributes
+    ----------
+    raw : ndarray of uint16, shape (256, 256)
+        The frame (ADU) from the simulator's camera: 100 ADU offset, 1 e/ADU.
+    white : ndarray of uint16, shape (256, 256)
+        The white image (ADU) of the same grid.
+    grid : LensletGrid
+        The true lenslet grid, rotated by -1.1 deg.
+    scene : Scene
+        The cells simulated (:func:`sample_scene`).
+    optics : Microscope
+        The ``song2020`` preset on a 256 x 256 px sensor.
+    """
+
+    raw: np.ndarray
+    white: np.ndarray
+    grid: LensletGrid
+    scene: Scene
+    optics: Microscope
+
+
+def simulate_sample() -> Sample:
+    """The sample's raw frame, white image, grid, truth and optics (a few seconds).
 
     Returns
     -------
-    dict
-        ``raw`` (uint16, the simulator's camera: 100 ADU offset, 1 e/ADU), ``white``
-        (uint16), ``grid`` (the true LensletGrid, rotated by -1.1 deg), ``scene``,
-        ``optics`` (the ``song2020`` preset on a 256 x 256 px sensor).
+    Sample
     """
     from ..camera import Camera
     from ..decode.grid import LensletGrid
@@ -49,7 +88,7 @@ def simulate_sample() -> dict:
     scene = sample_scene()
     sim = simulate(optics, scene, SAMPLE_SEED, grid=grid, camera=Camera())
     white = white_image(optics, grid, SAMPLE_SEED + 1, camera=Camera())
-    return {"raw": sim.raw, "white": white, "grid": grid, "scene": scene, "optics": optics}
+    return Sample(raw=sim.raw, white=white, grid=grid, scene=scene, optics=optics)
 
 
 def make_sample() -> list[LayerData]:
@@ -57,10 +96,10 @@ def make_sample() -> list[LayerData]:
     and ``truth (um)`` (rings coloured by depth)."""
     s = simulate_sample()
     return [
-        raw_layer(s["raw"], "raw (px)", "lfmloc sample"),
-        _hidden(raw_layer(s["white"], "white (px)", "lfmloc sample")),
-        lattice_layer(s["grid"], SAMPLE_SHAPE_PX, "true lattice (px)", "lfmloc sample"),
-        cells_layer(s["scene"].table(), "truth (um)", truth=True),
+        raw_layer(s.raw, "raw (px)", "lfmloc sample"),
+        _hidden(raw_layer(s.white, "white (px)", "lfmloc sample")),
+        lattice_layer(s.grid, SAMPLE_SHAPE_PX, "true lattice (px)", "lfmloc sample"),
+        cells_layer(s.scene.table(), "truth (um)", truth=True),
     ]
 
 
