@@ -223,7 +223,7 @@ def _stage(n_frames: int, n_cells: int, chunks, out: Path, bounded: bool) -> flo
     Returns the peak traced memory (MB) of the loop."""
     from lfmloc import io as lio
     from lfmloc.traces.dff import RunningDff, dff
-    from lfmloc.traces.run import Binned, _write_dff
+    from lfmloc.traces.outputs import Binned, write_ready_dff
     from lfmloc.traces.table import trace_rows
 
     cols = ["frame"] + [f"cell_{i}" for i in range(n_cells)]
@@ -237,9 +237,9 @@ def _stage(n_frames: int, n_cells: int, chunks, out: Path, bounded: bool) -> flo
                     table.append(trace_rows(start, w))
                     binned.add_traces(w)
                     running.push(w)
-                    _write_dff(running, dtable, binned)
+                    write_ready_dff(running, dtable, binned)
                 running.finish()
-                _write_dff(running, dtable, binned)
+                write_ready_dff(running, dtable, binned)
         else:  # before: the whole array, dF/F at the end
             whole = np.full((n_frames, n_cells), np.nan)
             for start, tr in chunks:
@@ -316,7 +316,8 @@ def _end_memory(a, synthetic, out: Path) -> None:
     time) for ``--end-frames`` frames and each of ``--end-cells``, beside the size of the
     three tables (traces, dF/F, spikes) held whole, as before."""
     from lfmloc.localize import Settings
-    from lfmloc.traces.run import TracesSettings, _whole_table_outputs
+    from lfmloc.traces.outputs import whole_table_outputs
+    from lfmloc.traces.run import TracesSettings
 
     try:
         import pynwb  # noqa: F401 - imported before the tracing
@@ -339,7 +340,7 @@ def _end_memory(a, synthetic, out: Path) -> None:
         settings = TracesSettings(localize=Settings(), spikes=0.4, frame_rate_hz=20.0)
         tracemalloc.start()
         t0 = time.perf_counter()
-        _whole_table_outputs(
+        whole_table_outputs(
             settings, names, cols, n, out, {}, cells, out / "t.nwb", "synthetic", True
         )
         spent = time.perf_counter() - t0

@@ -402,7 +402,7 @@ def test_dask_scheduler_address_with_threaded_workers(recording, serial_bad, tmp
 
 
 def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeypatch):
-    from lfmloc.traces import run as traces_run
+    from lfmloc.traces import cluster
 
     out = tmp_path / "d"
     for address, words in (
@@ -412,7 +412,7 @@ def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeyp
     ):
         assert _traces(recording, out, "raw.tif", "--dask", address) == 2
         assert words in _one_line(capsys)
-    monkeypatch.setattr(traces_run, "CONNECT_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 0.5)
     assert _traces(recording, out, "raw.tif", "--dask", "tcp://127.0.0.1:9") == 2
     assert "no dask scheduler answered" in _one_line(capsys)
     monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
@@ -600,7 +600,7 @@ def test_dff_is_written_as_chunks_finish_and_resumes_bit_for_bit(recording, tmp_
 
 
 def test_the_figure_bins_a_long_recording():
-    from lfmloc.traces.run import Binned
+    from lfmloc.traces.outputs import Binned
 
     rng = np.random.default_rng(1)
     x = rng.normal(100, 10, (1000, 3))

@@ -12,7 +12,7 @@
    as the chunks finish (:class:`~lfmloc.traces.dff.RunningDff`, the whole-array
    result bit for bit) and written with a lag of half the baseline's window: the
    run holds a chunk of frames, the window's traces and the figure's bins
-   (:class:`Binned`), not the recording's traces (``--spikes`` and ``--nwb``,
+   (:class:`~lfmloc.traces.outputs.Binned`), not the recording's traces (``--spikes`` and ``--nwb``,
    which need every frame of every cell, read the tables at the end into
    memory-mapped files in a temporary folder in DIR).
 

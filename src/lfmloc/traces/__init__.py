@@ -17,7 +17,10 @@ module each:
   file (``--nwb``; the optional ``pynwb``, imported only there);
 * :mod:`~lfmloc.traces.table` - the tables' ``frame``, ``cell_<id>`` columns;
 * :mod:`~lfmloc.traces.run` - :func:`extract_traces`: all of the above for one
-  recording, in memory or written as the chunks finish (resumable, on dask).
+  recording, in memory or written as the chunks finish; what it writes
+  (:mod:`~lfmloc.traces.outputs`), how an interrupted run goes on
+  (:mod:`~lfmloc.traces.resume`) and the chunks on a dask cluster
+  (:mod:`~lfmloc.traces.cluster`) in modules of their own.
 
 A recording (an array here; :func:`lfmloc.data.open_data` opens a file, and
 ``out_dir`` writes the tables as ``lfmloc traces`` does, a chunk at a time):

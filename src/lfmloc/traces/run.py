@@ -21,10 +21,7 @@ recordings and viewers).
 from __future__ import annotations
 
 import contextlib
-import json
-import logging
 import platform
-import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
@@ -37,35 +34,29 @@ from .. import io as lio
 from ..errors import InputError, LfmlocError
 from ..localize.settings import Settings
 from ..optics import Microscope
+from .cluster import (
+    connect,
+    dask_results,
+    n_workers,
+    parse_dask,
+    require_distributed,
+    warm_up_workers,
+)
 from .demix import SOLVERS
 from .dff import DFF_PERCENTILE, DFF_WINDOW_S
+from .outputs import OUTPUTS, Binned, MemoryTable, whole_table_outputs, write_ready_dff
+from .resume import check_same_run, previous_run, resume_tables, resumed_cells
 from .summary import SUMMARIES
 from .table import trace_columns, trace_rows
 
 __all__ = [
-    "OUTPUTS",
     "TracesSettings",
     "TracesResult",
     "TracesInterrupted",
-    "Binned",
     "TracesPlan",
     "check_traces_run",
     "extract_traces",
-    "parse_dask",
 ]
-
-#: The files a run writes into its directory (and ``spikes.csv`` with spikes).
-OUTPUTS = ("cells.csv", "mean.tif", "traces.csv", "dff.csv", "traces.json", "traces.png")
-#: Settings in traces.json that follow from the data, not from the run's settings (not
-#: compared on resuming).
-DERIVED_SETTINGS = ("summary_frames", "background_components")
-#: Chunks a dask run keeps submitted per worker (more are submitted as these finish).
-IN_FLIGHT_PER_WORKER = 3
-#: Seconds a dask run waits for the scheduler to answer.
-CONNECT_TIMEOUT_S = 10.0
-#: Most bins of frames the figure draws (a longer recording is drawn as means of bins; the
-#: heat map is about 800 pixels wide).
-FIGURE_FRAMES = 1000
 
 
 @dataclass(frozen=True)
@@ -212,142 +203,6 @@ def _versions() -> dict:
     }
 
 
-# ----------------------------------------------------------------------------- dask
-def parse_dask(address: str) -> tuple[str, int | str]:
-    """``("local", N)`` for ``local:N`` or ``("scheduler", address)`` for ``tcp://HOST:PORT``
-    (or ``tls://``); a one-line :class:`LfmlocError` for anything else.
-
-    >>> parse_dask("local:4"), parse_dask("tcp://10.0.0.5:8786")[0]
-    (('local', 4), 'scheduler')
-    """
-    m = re.fullmatch(r"local:(.*)", address)
-    if m:
-        try:
-            n = int(m.group(1))
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise LfmlocError(
-                f"--dask {address}: N of local:N must be a whole number of worker "
-                "processes >= 1, e.g. local:4"
-            )
-        spec: tuple[str, int | str] = ("local", n)
-    elif re.fullmatch(r"(tcp|tls)://(\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+):\d{1,5}", address):
-        spec = ("scheduler", address)
-    else:
-        raise LfmlocError(
-            f"--dask {address!r}: give local:N (N worker processes on this "
-            "machine) or tcp://HOST:PORT (a running dask scheduler)"
-        )
-    return spec
-
-
-def require_distributed() -> None:
-    """A one-line :class:`LfmlocError` when dask.distributed cannot be imported."""
-    try:
-        import distributed  # noqa: F401
-    except ImportError:
-        raise LfmlocError(
-            "--dask needs dask.distributed, which is not installed; pip install 'lfmloc[dask]'"
-        ) from None
-
-
-def _connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
-    """A dask client (and, for ``local:N``, its cluster), closed by ``stack``."""
-    from distributed import Client, LocalCluster
-
-    kind, value = spec
-    if kind == "local":
-        try:
-            cluster = LocalCluster(
-                n_workers=int(value),
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                silence_logs=logging.ERROR,
-            )
-        except Exception as exc:
-            raise LfmlocError(
-                f"--dask local:{value}: could not start the local dask workers "
-                f"({lio.short_error(exc)})"
-            ) from None
-        stack.callback(cluster.close)
-        client = Client(cluster)
-    else:
-        try:
-            client = Client(value, timeout=CONNECT_TIMEOUT_S)
-        except Exception as exc:  # distributed raises OSError, TimeoutError, ValueError ...
-            raise LfmlocError(
-                f"--dask {value}: no dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
-                f"({lio.short_error(exc)}); start one (dask scheduler, or a dask-jobqueue cluster) "
-                "and give its address"
-            ) from None
-    stack.callback(client.close)
-    return client
-
-
-def _warm_up(client) -> None:
-    """Each worker there now imports what the tasks need while this process localizes."""
-    from distributed import fire_and_forget
-
-    from .chunks import warm_up
-
-    for w in client.scheduler_info().get("workers", {}):
-        fire_and_forget(client.submit(warm_up, workers=[w], pure=False))
-
-
-def _workers(client) -> int:
-    return len(client.scheduler_info().get("workers", {}))
-
-
-def _dask_results(client, path: str, spans, demixer, camera, solver: str, log):
-    """Every chunk demixed by a task on the cluster, yielded as the tasks finish (any
-    order), :data:`IN_FLIGHT_PER_WORKER` chunks per worker submitted at a time. The
-    demixer goes to every worker once; each task reads its own frames."""
-    from distributed import as_completed
-
-    from . import chunks as tc
-
-    if _workers(client) == 0:
-        log("waiting for the first dask worker to join the scheduler")
-        client.wait_for_workers(1)
-    dm = client.scatter(demixer, broadcast=True, hash=False)
-    todo = iter(spans)
-    span: dict = {}  # key -> (start, stop) of the chunks in flight
-    done = as_completed()
-
-    def top_up() -> None:
-        # a few chunks per worker in flight, not all of them: the chunks that finish ahead
-        # of their turn wait in memory (lfmloc.traces.chunks.in_order), so this bounds them
-        # too; counted again each time, so workers that join later get work
-        while len(span) < max(4, IN_FLIGHT_PER_WORKER * _workers(client)):
-            se = next(todo, None)
-            if se is None:
-                return
-            f = client.submit(tc.demix_chunk_from_path, path, *se, dm, camera, solver, pure=False)
-            span[f.key] = se
-            done.add(f)
-
-    top_up()
-    for fut in done:  # as_completed holds each future until it is yielded
-        s, e = span.pop(fut.key)
-        try:
-            res = fut.result()
-        except LfmlocError:
-            raise
-        except Exception as exc:
-            if type(exc).__name__ != "KilledWorker":
-                raise
-            raise LfmlocError(
-                f"a dask worker died demixing frames {s}..{e - 1} ({lio.short_error(exc)}); "
-                "the rows written are kept: give the workers more memory (or fewer "
-                "--chunk-frames) and run the same command with --resume"
-            ) from None
-        fut.release()
-        top_up()
-        yield res
-
-
 def _serial_results(frames, first: int, size: int, demixer, camera, solver):
     """Every chunk from frame ``first`` demixed here, in order."""
     from . import chunks as tc
@@ -356,108 +211,6 @@ def _serial_results(frames, first: int, size: int, demixer, camera, solver):
         yield tc.demix_chunk(block, idx.start, demixer, camera, solver)
 
 
-# ----------------------------------------------------------------------------- resuming
-def _plain(obj):
-    """``obj`` as traces.json holds it (JSON types; NaN as None)."""
-    return json.loads(lio.dumps(obj))
-
-
-def _differences(was, now, where: str = "") -> list[str]:
-    if isinstance(was, dict) and isinstance(now, dict):
-        out = []
-        for k in list(was) + [k for k in now if k not in was]:
-            out += _differences(was.get(k), now.get(k), f"{where}.{k}" if where else k)
-        return out
-    return [] if was == now else [f"{where} {json.dumps(was)} then, {json.dumps(now)} now"]
-
-
-def _previous_run(out: Path, names: dict[str, Path]) -> dict:
-    """The sidecar of the interrupted run in ``out``, or a one-line refusal."""
-    side = names["traces.json"]
-    if not side.exists():
-        raise LfmlocError(
-            f"--resume: nothing to resume in {out} (no traces.json); run without --resume"
-        )
-    try:
-        prev = lio.read_json(side)
-    except InputError as exc:
-        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
-    if not isinstance(prev, dict) or prev.get("command") != "traces" or "settings" not in prev:
-        raise LfmlocError(
-            f"--resume: {side} is not the sidecar of an lfmloc traces run; run without --resume"
-        )
-    if prev.get("complete"):
-        raise LfmlocError(
-            f"--resume: the run in {out} is complete ({prev.get('frames')} "
-            "frames); nothing to resume (--force runs it again)"
-        )
-    if "frames_done" not in prev:
-        raise LfmlocError(
-            f"--resume: {side} does not record the frames done; run again with --force"
-        )
-    return prev
-
-
-def _check_same_run(
-    prev: dict, stack: str, n_frames: int, now_settings: dict, now_data: dict, side: Path
-) -> None:
-    was_path = prev.get("stack_path") or str(Path(prev.get("stack", "")).resolve())
-    if was_path != str(Path(stack).resolve()):
-        raise LfmlocError(
-            f"--resume: the run in {side.parent} was of {prev.get('stack')}, not "
-            f"{stack}; give the same recording or another --out"
-        )
-    if prev.get("frames") != n_frames:
-        raise LfmlocError(
-            f"--resume: {stack} holds {n_frames} frames now, "
-            f"{prev.get('frames')} when the run in {side.parent} started; the "
-            "recording changed: run again with --force"
-        )
-    was = {
-        "settings": {k: v for k, v in prev["settings"].items() if k not in DERIVED_SETTINGS},
-        **{k: prev.get(k) for k in ("grid", "optics", "camera")},
-    }
-    try:  # optics recorded before a field existed take its default, as their TOML would
-        was["optics"] = Microscope.from_dict(was["optics"]).to_dict()
-    except (LfmlocError, TypeError, KeyError):
-        pass  # compared as recorded
-    diff = _differences(
-        was,
-        _plain(
-            {"settings": now_settings, **{k: now_data[k] for k in ("grid", "optics", "camera")}}
-        ),
-    )
-    if diff:
-        more = f" (and {len(diff) - 2} more)" if len(diff) > 2 else ""
-        raise LfmlocError(
-            f"--resume: the run in {side.parent} had other settings: "
-            f"{'; '.join(diff[:2])}{more}; resume with the same command, or run "
-            "again with --force"
-        )
-
-
-def _resumed_cells(names: dict[str, Path], n_cells: int, shape) -> tuple[dict, np.ndarray]:
-    need = ("id", "x_um", "y_um", "z_um", "model_radius_um")
-    try:
-        cells = lio.read_table(names["cells.csv"], required=need)
-        mean, _ = lio.read_image(names["mean.tif"])
-    except InputError as exc:
-        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
-    if len(cells["id"]) != n_cells or not np.array_equal(cells["id"], np.arange(n_cells)):
-        raise LfmlocError(
-            f"--resume: {names['cells.csv']} does not hold the {n_cells} cells "
-            "traces.json records; run again with --force"
-        )
-    if mean.shape != tuple(shape):
-        raise LfmlocError(
-            f"--resume: {names['mean.tif']} is {mean.shape[0]} x {mean.shape[1]} "
-            f"px, not the recording's {shape[0]} x {shape[1]}; run again with "
-            "--force"
-        )
-    return cells, mean
-
-
-# ----------------------------------------------------------------------------- pieces
 def _footprints(sized, grid, cells: dict, progress: bool) -> list:
     """Each cell's cropped footprint at its position and radius as cells.csv holds them."""
     from ..forward.simulate import Scene, cell_footprints
@@ -479,211 +232,6 @@ def _footprints(sized, grid, cells: dict, progress: bool) -> list:
         )
         out.append(crop_footprint(cell_footprints(sized, one, grid=grid)[0]))
     return out
-
-
-class Binned:
-    """Means of the traces and dF/F over bins of ``k`` consecutive frames, at most
-    :data:`FIGURE_FRAMES` bins (what the figure draws; NaN frames left out of a bin's
-    mean, a bin of NaN frames NaN): the figure of a recording of any length in the memory
-    of its bins. For a recording of at most :data:`FIGURE_FRAMES` frames ``k`` is 1 and
-    the bins are the frames themselves, exactly.
-
-    >>> b = Binned(5, 1, most=2)
-    >>> b.add_traces(np.array([[1.0], [3.0], [np.nan], [4.0], [np.nan]]))
-    >>> b.k, b.traces()[:, 0].tolist()
-    (3, [2.0, 4.0])
-    """
-
-    def __init__(self, n_frames: int, n_cells: int, most: int | None = None):
-        most = FIGURE_FRAMES if most is None else most
-        self.k = max(1, -(-n_frames // most))
-        n_bins = -(-n_frames // self.k)
-        self._sums = {w: np.zeros((n_bins, n_cells)) for w in ("traces", "dff")}
-        self._counts = {w: np.zeros((n_bins, n_cells), np.int64) for w in ("traces", "dff")}
-        self._at = {"traces": 0, "dff": 0}
-
-    def _add(self, what: str, rows: np.ndarray) -> None:
-        rows = np.asarray(rows, dtype=float)
-        idx = (self._at[what] + np.arange(len(rows))) // self.k
-        ok = np.isfinite(rows)
-        np.add.at(self._sums[what], idx, np.where(ok, rows, 0.0))
-        np.add.at(self._counts[what], idx, ok)
-        self._at[what] += len(rows)
-
-    def add_traces(self, rows: np.ndarray) -> None:
-        """The traces of the next frames (photons, shape (m, n_cells))."""
-        self._add("traces", rows)
-
-    def add_dff(self, rows: np.ndarray) -> None:
-        """The dF/F of the next frames (shape (m, n_cells))."""
-        self._add("dff", rows)
-
-    def _means(self, what: str) -> np.ndarray:
-        n = self._counts[what]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(n > 0, self._sums[what] / np.maximum(n, 1), np.nan)
-
-    def traces(self) -> np.ndarray:
-        """The bins' mean traces (photons), shape (n_bins, n_cells)."""
-        return self._means("traces")
-
-    def dff(self) -> np.ndarray:
-        """The bins' mean dF/F, shape (n_bins, n_cells)."""
-        return self._means("dff")
-
-
-class _Memory:
-    """A table kept in memory: what :class:`lfmloc.io.TableWriter` would write, as arrays
-    (the values as the tables hold them)."""
-
-    def __init__(self) -> None:
-        self.blocks: list[np.ndarray] = []
-        self.rows = 0
-
-    def append(self, columns: dict) -> None:
-        values = np.column_stack(
-            [np.asarray(v, dtype=float) for k, v in columns.items() if k != "frame"]
-        )
-        self.blocks.append(lio.as_written(values))
-        self.rows += len(values)
-
-    def array(self, n_cells: int) -> np.ndarray:
-        return np.concatenate(self.blocks) if self.blocks else np.zeros((0, n_cells))
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        pass
-
-
-def _write_dff(running, dtable, binned: Binned | None) -> None:
-    """Append to dff.csv every row of dF/F that is ready."""
-    for start, block in running.pop():
-        if start != dtable.rows:  # cannot happen: RunningDff returns the frames in order
-            raise RuntimeError(f"dF/F of frame {start} came when {dtable.rows} were written")
-        dtable.append(trace_rows(start, block))
-        if binned is not None:
-            binned.add_dff(block)
-
-
-def _resume_tables(
-    names: dict[str, Path], cols: list[str], first: int, dff_first: int, running, binned: Binned
-):
-    """Resuming: traces.csv and dff.csv cut to the rows the run recorded, opened for
-    appending; the kept dF/F rows and trace rows read back a block at a time (for the
-    figure's bins, and to refill the baseline's window: the trace rows are pushed into
-    ``running``, which computes nothing before ``dff_first`` and writes the dF/F of the
-    frames from there on that the interrupted run had not written)."""
-    dff_path = names["dff.csv"]
-    try:
-        if dff_first > 0 or dff_path.exists():
-            dtable, _ = lio.TableWriter.resume(
-                dff_path, cols, dff_first, sink=lambda b: binned.add_dff(b[:, 1:])
-            )
-        else:
-            dtable = lio.TableWriter(dff_path, cols, overwrite=True)
-    except InputError as exc:
-        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
-    done = [0]
-
-    def replay(block: np.ndarray) -> None:
-        if not np.array_equal(block[:, 0], np.arange(done[0], done[0] + len(block))):
-            raise InputError(f"{names['traces.csv']} does not hold frames 0..{first - 1} in order")
-        done[0] += len(block)
-        binned.add_traces(block[:, 1:])
-        running.push(block[:, 1:])
-        _write_dff(running, dtable, binned)
-
-    try:
-        table, _ = lio.TableWriter.resume(names["traces.csv"], cols, first, sink=replay)
-    except InputError as exc:
-        dtable.close()
-        raise LfmlocError(f"--resume: {exc}; run again with --force") from None
-    return table, dtable
-
-
-def _table_map(path: Path, cols: list[str], n_frames: int, to: Path) -> np.ndarray:
-    """Every row of traces.csv (or dff.csv, spikes.csv) but the frame column, read a block
-    at a time into the memory-mapped ``.npy`` file ``to``: shape (n_frames, n_cells), for
-    the spikes and the NWB file, which need all of them, in the page cache, not in the
-    process's memory."""
-    arr = np.lib.format.open_memmap(
-        to, mode="w+", dtype=np.float64, shape=(n_frames, len(cols) - 1)
-    )
-    at = 0
-    rows = max(16, (1 << 16) // len(cols))  # parsed as Python floats first: about 2 MB
-    for block in lio.read_table_blocks(path, cols, rows):
-        if at + len(block) > n_frames:
-            raise LfmlocError(f"{path} holds more than the recording's {n_frames} frames")
-        arr[at : at + len(block)] = block[:, 1:]
-        at += len(block)
-    if at != n_frames:
-        raise LfmlocError(f"{path} holds {at} rows, not the recording's {n_frames} frames")
-    arr.flush()
-    return arr
-
-
-def _whole_table_outputs(
-    settings: TracesSettings,
-    names,
-    cols,
-    n_frames,
-    out,
-    sidecar,
-    cells,
-    nwb,
-    stack: str,
-    overwrite: bool,
-) -> None:
-    """The spikes and the NWB file, which need every frame of every cell: the tables are
-    read into memory-mapped files in a temporary folder in ``out`` (removed at the end),
-    not into memory. The NWB file is written before the run is marked complete, so that
-    a resumed run can still write it."""
-    import tempfile
-
-    from .nwb import write_nwb
-
-    n_cells = len(cols) - 1
-    with tempfile.TemporaryDirectory(dir=out, prefix=".lfmloc-traces-") as tmp:
-        scratch = Path(tmp)
-        traces = _table_map(names["traces.csv"], cols, n_frames, scratch / "traces.npy")
-        if settings.spikes is not None:
-            from .spikes import write_spikes
-
-            spk = np.lib.format.open_memmap(
-                scratch / "spikes.npy", mode="w+", dtype=np.float64, shape=(n_frames, n_cells)
-            )
-            sidecar["spikes"] = write_spikes(
-                names["spikes.csv"],
-                traces,
-                settings.frame_rate_hz,
-                settings.spikes,
-                np.arange(n_cells),
-                overwrite=True,
-                out=spk,
-            )
-            del spk
-        if nwb is not None:
-            d = _table_map(names["dff.csv"], cols, n_frames, scratch / "dff.npy")
-            # the spikes as spikes.csv holds them (6 digits), as the traces and dF/F are
-            written = (
-                None
-                if settings.spikes is None
-                else _table_map(names["spikes.csv"], cols, n_frames, scratch / "s.npy")
-            )
-            write_nwb(
-                nwb,
-                cells,
-                traces,
-                d,
-                settings.frame_rate_hz,
-                {"session_description": f"lfmloc traces of {stack}", **sidecar},
-                spikes=written,
-                overwrite=overwrite,
-            )
-            del d, written
-        del traces  # the maps closed before their folder is removed
 
 
 def _localize_cells(
@@ -864,7 +412,7 @@ def check_traces_run(
         if out.exists() and not out.is_dir():
             raise LfmlocError(f"--out {out} is a file; give a directory for the outputs")
         names = {n: out / n for n in OUTPUTS + ("spikes.csv",) * (settings.spikes is not None)}
-        prev = _previous_run(out, names) if resume else None
+        prev = previous_run(out, names) if resume else None
         lio.check_outputs(names.values(), overwrite or resume)
         # a resumed run may rewrite the NWB file it was started with (written at the end)
         again = prev is not None and nwb is not None and prev.get("nwb") == str(Path(nwb).resolve())
@@ -993,7 +541,7 @@ def extract_traces(
     n_frames = len(frames)
     user_settings = settings.to_dict()
     if prev is not None:
-        _check_same_run(prev, stack, n_frames, user_settings, data, names["traces.json"])
+        check_same_run(prev, stack, n_frames, user_settings, data, names["traces.json"])
     if on_ready is not None:
         on_ready(
             {
@@ -1006,10 +554,10 @@ def extract_traces(
     complete = True
     with contextlib.ExitStack() as ctx:
         ctx.callback(frames.close)
-        client = _connect(spec, ctx) if spec is not None else None
+        client = connect(spec, ctx) if spec is not None else None
         if client is not None:
-            log(f"dask: {dask}, {_workers(client)} worker(s) now")
-            _warm_up(client)
+            log(f"dask: {dask}, {n_workers(client)} worker(s) now")
+            warm_up_workers(client)
         if prev is None:
             cells, footprints, mean, sidecar, timings = _localize_cells(
                 frames, sized, grid, camera, settings, stack, data, progress, log
@@ -1019,7 +567,7 @@ def extract_traces(
                 out.mkdir(parents=True, exist_ok=True)
                 lio.write_tiff(names["mean.tif"], mean.astype(np.float32), overwrite=overwrite)
         else:
-            cells, mean = _resumed_cells(names, int(prev["cells"]), shape)
+            cells, mean = resumed_cells(names, int(prev["cells"]), shape)
             footprints = None
             sidecar, timings = prev, {}
             log(
@@ -1064,18 +612,20 @@ def extract_traces(
         )
         binned = Binned(n_frames, n_cells) if out is not None else None
         if prev is not None and (first > 0 or names["traces.csv"].exists()):
-            table, dtable = _resume_tables(names, cols, first, dff_first, running, binned)
+            table, dtable = resume_tables(names, cols, first, dff_first, running, binned)
             sidecar["failed_frames"] = [f for f in sidecar["failed_frames"] if f["frame"] < first]
             sidecar.setdefault("resumed_at_frames", []).append(first)
         elif out is not None:
             table = lio.TableWriter(names["traces.csv"], cols, overwrite=True)
             dtable = lio.TableWriter(names["dff.csv"], cols, overwrite=True)
         else:
-            table, dtable = _Memory(), _Memory()
+            table, dtable = MemoryTable(), MemoryTable()
         ctx.enter_context(table)
         ctx.enter_context(dtable)
         spans = tc.chunk_starts(first, n_frames, settings.chunk_frames)
-        sidecar["dask"] = None if client is None else {"address": dask, "workers": _workers(client)}
+        sidecar["dask"] = (
+            None if client is None else {"address": dask, "workers": n_workers(client)}
+        )
         sidecar["stack_path"] = None if stack is None else str(Path(stack).resolve())
         t = time.perf_counter()
         if client is None:
@@ -1083,7 +633,7 @@ def extract_traces(
                 frames, first, settings.chunk_frames, demixer, camera, settings.solver
             )
         else:
-            results = _dask_results(
+            results = dask_results(
                 client,
                 str(Path(stack).resolve()),
                 spans,
@@ -1108,7 +658,7 @@ def extract_traces(
                 if binned is not None:
                     binned.add_traces(written)
                 running.push(written)
-                _write_dff(running, dtable, binned)
+                write_ready_dff(running, dtable, binned)
                 sidecar["failed_frames"] += r.failed
                 sidecar["nnls_active_set_frames"] += r.bounded_frames
                 sidecar["frames_done"] = r.stop
@@ -1123,7 +673,7 @@ def extract_traces(
                     break
             if complete:
                 running.finish()
-                _write_dff(running, dtable, binned)
+                write_ready_dff(running, dtable, binned)
                 sidecar["dff_frames_done"] = running.ready
             timings["traces_s"] = time.perf_counter() - t  # not the cluster's closing
         except KeyboardInterrupt:
@@ -1183,7 +733,7 @@ def extract_traces(
             extent_um=[-half_x, half_x, half_y, -half_y],
         )
         if settings.spikes is not None or nwb is not None:
-            _whole_table_outputs(
+            whole_table_outputs(
                 settings, names, cols, n_frames, out, sidecar, cells, nwb, stack, overwrite or again
             )
     timings["total_s"] = time.perf_counter() - t_start
