@@ -421,6 +421,58 @@ def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeyp
     assert not out.exists()  # every refusal before the localization wrote anything
 
 
+def test_a_server_that_accepts_and_never_answers_is_refused_in_time(
+    recording, tmp_path, capsys, monkeypatch
+):
+    import socket
+    import threading
+    import time
+
+    pytest.importorskip("distributed")
+    from lfmloc.traces import cluster
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(8)
+    held = []  # the connections accepted, never answered
+
+    def accept() -> None:
+        while True:
+            try:
+                held.append(server.accept()[0])
+            except OSError:
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 2.0)
+    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    out = tmp_path / "d"
+    t0 = time.perf_counter()
+    try:
+        assert _traces(recording, out, "raw.tif", "--dask", address) == 2
+    finally:
+        server.close()
+        for c in held:
+            c.close()
+    assert time.perf_counter() - t0 < 30
+    line = _one_line(capsys)
+    assert address in line and "no dask scheduler answered within 2 s" in line
+    assert "start one" in line and not out.exists()
+
+
+def test_the_dask_refusal_shows_only_what_is_about_the_connection():
+    from lfmloc.traces.cluster import _connection_detail
+
+    refused = ConnectionRefusedError(111, "Connection refused")
+    assert "Connection refused" in _connection_detail(refused)
+    # a timeout repeats the message; what a server that is not a scheduler sends back fails
+    # in ways that say nothing about the connection
+    assert _connection_detail(OSError("Timed out trying to connect to tcp://h:1 after 2 s")) == ""
+    assert _connection_detail(TimeoutError()) == ""
+    assert _connection_detail(MemoryError("Unable to allocate 3.07 EiB for an array")) == ""
+    assert _connection_detail(ValueError("bad frame header")) == ""
+
+
 def test_the_core_imports_without_dask():
     code = (
         "import sys; sys.modules['distributed'] = sys.modules['dask'] = None\n"

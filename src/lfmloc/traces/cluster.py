@@ -10,6 +10,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import re
+import threading
+from collections.abc import Callable
 
 from .. import io as lio
 from ..errors import LfmlocError
@@ -70,8 +72,63 @@ def require_distributed() -> None:
         ) from None
 
 
+def _connection_detail(exc: BaseException) -> str:
+    """`` (why)`` when ``exc`` says something about the connection (a refused or unreachable
+    address, a name that does not resolve), else nothing: a timeout repeats the message,
+    and what a server that is not a dask scheduler sends back can fail in any way (a
+    length read from its bytes, an allocation of exabytes)."""
+    if not isinstance(exc, OSError) or isinstance(exc, TimeoutError):
+        return ""
+    text = lio.short_error(exc)
+    if text.lower().startswith("timed out"):
+        return ""
+    return f" ({text})"
+
+
+def _within(seconds: float, work: Callable[[], object], abandon: Callable[[object], None]):
+    """``work()`` run in a daemon thread for at most ``seconds``: ``(True, value)``, or
+    ``(False, None)`` when it has not finished by then (what it returns later is given to
+    ``abandon``). Its exception is raised here."""
+    box: dict = {}
+    lock = threading.Lock()
+
+    def run() -> None:
+        try:
+            value = work()
+        except BaseException as exc:  # handed to the caller's thread
+            box["error"] = exc
+            return
+        with lock:
+            if box.get("gave_up"):
+                abandon(value)
+            else:
+                box["value"] = value
+
+    thread = threading.Thread(target=run, name="lfmloc-dask-connect", daemon=True)
+    thread.start()
+    thread.join(seconds)
+    with lock:
+        if "error" in box:
+            raise box["error"]
+        if "value" in box:
+            return True, box["value"]
+        box["gave_up"] = True
+    return False, None
+
+
 def connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
-    """A dask client (and, for ``local:N``, its cluster), closed by ``stack``."""
+    """A dask client (and, for ``local:N``, its cluster), closed by ``stack``, each worker
+    warmed up (:func:`warm_up_workers`).
+
+    For a scheduler's address the connection, the first answer about the workers and the
+    warm-up's submission run in a thread given :data:`CONNECT_TIMEOUT_S` in all: a server
+    that accepts the connection and never answers is refused like one that is not there.
+
+    Raises
+    ------
+    LfmlocError
+        One line naming the address and what to do.
+    """
     from distributed import Client, LocalCluster
 
     kind, value = spec
@@ -91,15 +148,34 @@ def connect(spec: tuple[str, int | str], stack: contextlib.ExitStack):
             ) from None
         stack.callback(cluster.close)
         client = Client(cluster)
-    else:
+        stack.callback(client.close)
+        warm_up_workers(client)
+        return client
+    timeout_s = CONNECT_TIMEOUT_S
+
+    def work():
+        c = Client(value, timeout=timeout_s)
         try:
-            client = Client(value, timeout=CONNECT_TIMEOUT_S)
-        except Exception as exc:  # distributed raises OSError, TimeoutError, ValueError ...
-            raise LfmlocError(
-                f"--dask {value}: no dask scheduler answered within {CONNECT_TIMEOUT_S:g} s "
-                f"({lio.short_error(exc)}); start one (dask scheduler, or a dask-jobqueue cluster) "
-                "and give its address"
-            ) from None
+            warm_up_workers(c)
+        except BaseException:
+            c.close()
+            raise
+        return c
+
+    def abandon(c) -> None:
+        with contextlib.suppress(Exception):
+            c.close(timeout=timeout_s)
+
+    try:
+        answered, client = _within(timeout_s + 0.5, work, abandon)
+        detail = ""
+    except Exception as exc:  # distributed raises OSError, TimeoutError, ValueError ...
+        answered, detail = False, _connection_detail(exc)
+    if not answered:
+        raise LfmlocError(
+            f"--dask {value}: no dask scheduler answered within {timeout_s:g} s{detail}; "
+            "start one (dask scheduler, or a dask-jobqueue cluster) and give its address"
+        ) from None
     stack.callback(client.close)
     return client
 

@@ -40,7 +40,6 @@ from .cluster import (
     n_workers,
     parse_dask,
     require_distributed,
-    warm_up_workers,
 )
 from .demix import SOLVERS
 from .dff import DFF_PERCENTILE, DFF_WINDOW_S
@@ -557,7 +556,6 @@ def extract_traces(
         client = connect(spec, ctx) if spec is not None else None
         if client is not None:
             log(f"dask: {dask}, {n_workers(client)} worker(s) now")
-            warm_up_workers(client)
         if prev is None:
             cells, footprints, mean, sidecar, timings = _localize_cells(
                 frames, sized, grid, camera, settings, stack, data, progress, log
