@@ -236,6 +236,72 @@ def test_outputs_are_checked_before_work(recording, tmp_path, capsys):
     assert "does not exist" in one_line()
 
 
+def test_no_output_overwrites_an_input_even_with_force(recording, tmp_path, capsys):
+    import shutil
+
+    pytest.importorskip("pynwb")
+    raw, grid = recording / "raw.tif", recording / "grid.json"
+    meta = {"session_description": "s", "subject": {"subject_id": "fish-1"}}
+
+    def refused(out, stack, *extra, grid_flag=("--grid", str(grid))):
+        before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+        code = main(
+            ["traces", str(stack), *grid_flag, "--offset-adu", "100", "--out", str(out)]
+            + ["--force", "--quiet", *extra]
+        )
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and err[0].startswith("lfmloc: error:"), err
+        assert "input" in err[0]
+        after = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+        assert after == before  # every input byte-identical, nothing written
+
+    def copy(src, dst):
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
+        return dst
+
+    # the recording is DIR/mean.tif
+    refused(tmp_path / "a", copy(raw, tmp_path / "a" / "mean.tif"))
+    # --nwb names the recording
+    stack = copy(raw, tmp_path / "b" / "rec.tif")
+    refused(tmp_path / "b" / "out", stack, "--nwb", str(stack))
+    # --white is DIR/traces.png, --grid is DIR/traces.json
+    white = copy(raw, tmp_path / "c" / "traces.png")
+    refused(tmp_path / "c", raw, grid_flag=("--white", str(white)))
+    refused(
+        tmp_path / "d", raw, grid_flag=("--grid", str(copy(grid, tmp_path / "d" / "traces.json")))
+    )
+    # --optics and --dark
+    toml = tmp_path / "e" / "cells.csv"
+    toml.parent.mkdir()
+    toml.write_text("preset = 'song2020'\n")
+    refused(tmp_path / "e", raw, "--optics", str(toml))
+    refused(tmp_path / "f", raw, "--dark", str(copy(raw, tmp_path / "f" / "mean.tif")))
+    # the NWB metadata is DIR/traces.json, or the --nwb file itself
+    m = tmp_path / "g" / "traces.json"
+    m.parent.mkdir()
+    m.write_text(json.dumps(meta))
+    refused(tmp_path / "g", raw, "--nwb", str(tmp_path / "g.nwb"), "--nwb-metadata", str(m))
+    m = tmp_path / "h.json"
+    m.write_text(json.dumps(meta))
+    refused(tmp_path / "h", raw, "--nwb", str(m), "--nwb-metadata", str(m))
+
+
+def test_nwb_metadata_is_refused_without_nwb_and_read_before_work(recording, tmp_path, capsys):
+    pytest.importorskip("pynwb")
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps({"session_description": "s"}))
+    assert _traces(recording, tmp_path / "a", "raw.tif", "--nwb-metadata", str(m)) == 2
+    assert "give --nwb FILE" in _one_line(capsys) and not (tmp_path / "a").exists()
+    m.write_text(json.dumps({"session_description": "s", "subjekt": {}}))
+    nwb = ("--nwb", str(tmp_path / "x.nwb"))
+    assert _traces(recording, tmp_path / "b", "raw.tif", *nwb, "--nwb-metadata", str(m)) == 2
+    assert "subjekt" in _one_line(capsys) and not (tmp_path / "b").exists()
+    missing = str(tmp_path / "missing.yaml")
+    assert _traces(recording, tmp_path / "c", "raw.tif", *nwb, "--nwb-metadata", missing) == 2
+    assert "missing.yaml" in _one_line(capsys) and not (tmp_path / "c").exists()
+
+
 def _as_ome_zarr(rec, path):
     """raw.tif as an OME-Zarr image (NGFF 0.5, axes t, c, y, x; a frame per chunk)."""
     zarr = pytest.importorskip("zarr")
@@ -278,7 +344,17 @@ def test_an_ome_zarr_recording_with_a_missing_chunk_and_its_nwb_file(recording, 
     path = _as_ome_zarr(recording, tmp_path / "raw.ome.zarr")
     (path / "0" / "c" / str(BAD_BLANK) / "0" / "0" / "0").unlink()  # Zarr reads it as 0
     out, nwb = tmp_path / "tr", tmp_path / "cells.nwb"
-    assert _traces(recording, out, path, "--nwb", str(nwb)) == 0
+    meta = tmp_path / "session.json"
+    session = {
+        "session_description": "spontaneous activity of four simulated cells",
+        "experimenter": ["Doe, Jane"],
+        "institution": "Example Institute",
+        "lab": "Light-field lab",
+        "keywords": ["light-field microscopy"],
+        "subject": {"subject_id": "sim-1", "species": "Danio rerio", "sex": "U", "age": "P6D"},
+    }
+    meta.write_text(json.dumps(session))
+    assert _traces(recording, out, path, "--nwb", str(nwb), "--nwb-metadata", str(meta)) == 0
     cells, nearest, dist = _match(recording, out)
     assert np.all(dist < 2.0) and len(set(nearest)) == 4
     side = lio.read_json(out / "traces.json")
@@ -301,7 +377,23 @@ def test_an_ome_zarr_recording_with_a_missing_chunk_and_its_nwb_file(recording, 
         assert series.unit == "photons" and np.all(np.isnan(series.data[BAD_BLANK]))
         assert json.loads(f.notes)["failed_frames"][0]["frame"] == BAD_BLANK
         assert f.imaging_planes["light_field_volume"].optical_channel[0].emission_lambda == 520
+        assert f.session_description == session["session_description"]
+        assert list(f.experimenter) == session["experimenter"] and f.lab == session["lab"]
+        assert f.institution == session["institution"]
+        assert list(f.keywords[:]) == session["keywords"]
+        for k, v in session["subject"].items():
+            assert getattr(f.subject, k) == v, k
     assert pynwb.validate(path=str(nwb)) == []
+    try:
+        import nwbinspector
+    except ImportError:
+        return
+    critical = [
+        m
+        for m in nwbinspector.inspect_nwbfile(nwbfile_path=str(nwb))
+        if m.importance == nwbinspector.Importance.CRITICAL
+    ]
+    assert critical == [], critical
 
 
 def test_nwb_output_is_checked_before_work(recording, tmp_path, capsys, monkeypatch):

@@ -64,7 +64,7 @@ def add(sub) -> None:
         "stack",
         metavar="STACK",
         help="the recording: a TIFF stack (multi-page, ImageJ, OME-TIFF), a folder "
-        "of single-frame TIFFs, or a .npy",
+        "of single-frame TIFFs, a .npy, or an OME-Zarr image (.ome.zarr)",
     )
     p.add_argument("--white", default=None, help="white image to calibrate the grid from")
     p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
@@ -159,6 +159,13 @@ def add(sub) -> None:
         "--spikes) as a Neurodata Without Borders file (pip install "
         "'lfmloc[nwb]'; layout: lfmloc.traces.nwb)",
     )
+    p.add_argument(
+        "--nwb-metadata",
+        metavar="FILE",
+        default=None,
+        help="the session's metadata for --nwb (JSON or YAML: session_description, "
+        "experimenter, institution, lab, keywords, subject: {subject_id, species, sex, age})",
+    )
     g = p.add_argument_group("runs")
     g.add_argument(
         "--dask",
@@ -219,7 +226,13 @@ def run(args: argparse.Namespace) -> int:
     # ---- everything is checked before the work starts
     settings = traces_settings(args)
     where = dict(
-        out_dir=args.out, resume=args.resume, overwrite=args.force, dask=args.dask, nwb=args.nwb
+        out_dir=args.out,
+        resume=args.resume,
+        overwrite=args.force,
+        dask=args.dask,
+        nwb=args.nwb,
+        nwb_session=args.nwb_metadata,
+        inputs=[args.stack, args.white, args.grid, args.optics, args.dark],
     )
     check_traces_run(settings, **where)
     scope = c.load_optics(args)

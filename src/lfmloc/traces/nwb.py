@@ -40,6 +40,7 @@ import os
 import tempfile
 import uuid
 import warnings
+from collections.abc import Iterable
 from dataclasses import dataclass, fields
 from datetime import datetime
 from pathlib import Path
@@ -82,6 +83,7 @@ COLUMN_DOCS = {
     "explained": "fraction of the summary image's signal the cell's model explains",
     "model_radius_um": "radius of the cell's model (um); the voxel mask is the ball of it",
     "on_sensor": "fraction of the cell's light that falls on the sensor",
+    "edge": "1: a cell at the sensor's edge, its trace not reliably demixed (lfmloc.traces.edge)",
 }
 
 
@@ -209,13 +211,16 @@ def _pynwb():
     return pynwb
 
 
-def check_nwb_output(path: str | Path | None, overwrite: bool) -> Path | None:
-    """Before any work: that pynwb is installed and ``path`` can be written (None: no NWB
-    output, nothing checked). One-line :class:`InputError` otherwise."""
+def check_nwb_output(
+    path: str | Path | None, overwrite: bool, *, inputs: Iterable[str | Path | None] = ()
+) -> Path | None:
+    """Before any work: that pynwb is installed and ``path`` can be written, and is none of
+    the run's ``inputs`` (None: no NWB output, nothing checked). One-line
+    :class:`InputError` otherwise."""
     if path is None:
         return None
     _pynwb()
-    return check_writable(path, overwrite)
+    return check_writable(path, overwrite, inputs=inputs)
 
 
 def _voxel_masks(

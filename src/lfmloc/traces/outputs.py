@@ -25,6 +25,7 @@ __all__ = [
     "Binned",
     "MemoryTable",
     "write_ready_dff",
+    "figure_cells",
     "table_map",
     "whole_table_outputs",
 ]
@@ -122,6 +123,20 @@ def write_ready_dff(running, dtable, binned: Binned | None) -> None:
             binned.add_dff(block)
 
 
+def figure_cells(cells: dict[str, np.ndarray]) -> np.ndarray:
+    """The indices of the cells traces.png draws: all but the edge cells (cells.csv's
+    ``edge`` column, :mod:`lfmloc.traces.edge`), or all of them when every cell is one.
+
+    >>> figure_cells({"id": np.arange(3), "edge": np.array([0, 1, 0])}).tolist()
+    [0, 2]
+    """
+    n = len(cells["id"])
+    if "edge" not in cells:
+        return np.arange(n)
+    keep = np.flatnonzero(np.asarray(cells["edge"]) == 0)
+    return keep if len(keep) else np.arange(n)
+
+
 def table_map(path: Path, cols: list[str], n_frames: int, to: Path) -> np.ndarray:
     """Every row of traces.csv (or dff.csv, spikes.csv) but the frame column, read a block
     at a time into the memory-mapped ``.npy`` file ``to``: shape (n_frames, n_cells), for
@@ -154,11 +169,13 @@ def whole_table_outputs(
     nwb,
     stack: str,
     overwrite: bool,
+    session=None,
 ) -> None:
     """The spikes and the NWB file, which need every frame of every cell: the tables are
     read into memory-mapped files in a temporary folder in ``out`` (removed at the end),
     not into memory. The NWB file is written before the run is marked complete, so that
-    a resumed run can still write it."""
+    a resumed run can still write it; ``session`` (a
+    :class:`~lfmloc.traces.nwb.SessionMetadata` or None) is its session's metadata."""
     import tempfile
 
     from .nwb import write_nwb
@@ -198,6 +215,7 @@ def whole_table_outputs(
                 d,
                 settings.frame_rate_hz,
                 {"session_description": f"lfmloc traces of {stack}", **sidecar},
+                session=session,
                 spikes=written,
                 overwrite=overwrite,
             )

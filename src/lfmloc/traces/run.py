@@ -23,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -43,7 +43,15 @@ from .cluster import (
 )
 from .demix import SOLVERS
 from .dff import DFF_PERCENTILE, DFF_WINDOW_S
-from .outputs import OUTPUTS, Binned, MemoryTable, whole_table_outputs, write_ready_dff
+from .edge import ON_SENSOR_MIN, ON_SENSOR_MIN_AT_BOUND, edge_cells, radius_bounds_um
+from .outputs import (
+    OUTPUTS,
+    Binned,
+    MemoryTable,
+    figure_cells,
+    whole_table_outputs,
+    write_ready_dff,
+)
 from .resume import check_same_run, previous_run, resume_tables, resumed_cells
 from .summary import SUMMARIES
 from .table import trace_columns, trace_rows
@@ -142,7 +150,9 @@ class TracesResult:
     ----------
     cells : dict of str to ndarray
         ``cells.csv``'s columns: ``id``, positions and standard errors (um), brightness
-        (photons per frame), ``score``, ``explained``, ``model_radius_um``, ``on_sensor``.
+        (photons per frame), ``score``, ``explained``, ``model_radius_um``, ``on_sensor``
+        (fraction of the light on the sensor) and ``edge`` (1 for a cell at the sensor's
+        edge, :mod:`lfmloc.traces.edge`).
     footprints : list of Footprint
         Each cell's footprint (:func:`lfmloc.traces.demix.crop_footprint`), in ``id`` order.
     mean : ndarray, shape (rows, cols)
@@ -370,7 +380,9 @@ class TracesPlan:
     again : bool
         Whether the NWB file is the one the resumed run was started with (it is rewritten).
     dask : tuple or None
-        :func:`parse_dask`'s answer.
+        :func:`~lfmloc.traces.cluster.parse_dask`'s answer.
+    session : SessionMetadata or None
+        The NWB file's session metadata (:mod:`lfmloc.traces.nwb`), read and checked.
     """
 
     files: dict[str, Path]
@@ -378,6 +390,7 @@ class TracesPlan:
     nwb: Path | None
     again: bool
     dask: tuple[str, int | str] | None
+    session: object = None
 
 
 def check_traces_run(
@@ -388,18 +401,36 @@ def check_traces_run(
     overwrite: bool = False,
     dask: str | None = None,
     nwb: str | Path | None = None,
+    nwb_session=None,
+    inputs: Iterable[str | Path | None] = (),
 ) -> TracesPlan:
     """Refuse, before any work, the outputs and options :func:`extract_traces` cannot use
-    (one-line errors): existing outputs without ``overwrite``, nothing to resume, an NWB
-    file that cannot be written, a dask address that is not one, dask not installed."""
-    from .nwb import check_nwb_output
+    (one-line errors): existing outputs without ``overwrite``, an output that is one of the
+    run's ``inputs`` (the recording, white image, grid, optics, dark frame, metadata
+    files: whatever ``overwrite`` says), nothing to resume, an NWB file that cannot be
+    written, session metadata without an NWB file or that does not read, a dask address
+    that is not one, dask not installed.
 
+    ``nwb_session`` is a :class:`~lfmloc.traces.nwb.SessionMetadata`, a dict of its
+    fields or the path of a JSON or YAML file of them
+    (:func:`~lfmloc.traces.nwb.read_session_metadata`)."""
+    from .nwb import check_nwb_output, read_session_metadata, session_metadata
+
+    inputs = [q for q in inputs if q is not None and str(q) != ""]
     if resume and overwrite:
         raise LfmlocError(
             "--resume continues the run in --out and --force starts it again; give one of the two"
         )
     if out_dir is None and (resume or dask is not None or nwb is not None):
         raise InputError("resume, dask and nwb write into out_dir: give out_dir")
+    if nwb_session is not None and nwb is None:
+        raise InputError(
+            "--nwb-metadata describes the session of the --nwb file: give --nwb FILE too, "
+            "or leave --nwb-metadata out"
+        )
+    session_file = isinstance(nwb_session, str | Path)
+    if session_file:
+        inputs.append(nwb_session)
     spec = parse_dask(dask) if dask is not None else None
     if spec is not None:
         require_distributed()
@@ -412,15 +443,16 @@ def check_traces_run(
             raise LfmlocError(f"--out {out} is a file; give a directory for the outputs")
         names = {n: out / n for n in OUTPUTS + ("spikes.csv",) * (settings.spikes is not None)}
         prev = previous_run(out, names) if resume else None
-        lio.check_outputs(names.values(), overwrite or resume)
+        lio.check_outputs(names.values(), overwrite or resume, inputs=inputs)
         # a resumed run may rewrite the NWB file it was started with (written at the end)
         again = prev is not None and nwb is not None and prev.get("nwb") == str(Path(nwb).resolve())
-        nwb = check_nwb_output(nwb, overwrite or again)
+        nwb = check_nwb_output(nwb, overwrite or again, inputs=inputs)
         if nwb is not None and nwb.resolve() in {q.resolve() for q in names.values()}:
             raise LfmlocError(
                 f"--nwb {nwb} is one of the run's other outputs; give it its own name"
             )
-    return TracesPlan(names, prev, nwb, again, spec)
+    session = read_session_metadata(nwb_session) if session_file else session_metadata(nwb_session)
+    return TracesPlan(names, prev, nwb, again, spec, session)
 
 
 def extract_traces(
@@ -435,6 +467,8 @@ def extract_traces(
     overwrite: bool = False,
     dask: str | None = None,
     nwb: str | Path | None = None,
+    nwb_session=None,
+    inputs: Iterable[str | Path | None] = (),
     progress: bool = False,
     log: Callable[[str], None] | None = None,
     warn: Callable[[str], None] | None = None,
@@ -468,12 +502,20 @@ def extract_traces(
         recording read from a file).
     nwb : path, optional
         Also write a Neurodata Without Borders file (needs ``out_dir``).
+    nwb_session : SessionMetadata, dict or path, optional
+        The NWB file's session metadata (description, experimenters, institution, lab,
+        keywords, subject: :mod:`lfmloc.traces.nwb`), or the JSON or YAML file of them;
+        read and checked before the work starts (needs ``nwb``).
+    inputs : iterable of paths, optional
+        The run's other input files (white image, optics TOML, dark frame ...): no output
+        may be one of them, nor the recording or its grid.json.
     progress : bool
         Progress bars, and lines announcing one-time computations.
     log : callable, optional
         Called with each line of news (cells found, resuming, dask workers).
     warn : callable, optional
-        Called with a line for each frame that failed (its row is NaN).
+        Called with a line for each frame that failed (its row is NaN), and, before the
+        work starts, when the recording is shorter than the baseline's window.
     on_ready : callable, optional
         Called with a summary (``frames``, ``shape``, ``resumed_at``) once everything has
         been checked, before the work starts.
@@ -501,8 +543,18 @@ def extract_traces(
     log = log or (lambda line: None)
     warn = warn or (lambda line: None)
     # ---- everything is checked before the work starts
+    given = list(inputs)
+    if isinstance(recording, OpenedData):
+        given += [recording.path, recording.grid_source]
     plan = check_traces_run(
-        settings, out_dir=out_dir, resume=resume, overwrite=overwrite, dask=dask, nwb=nwb
+        settings,
+        out_dir=out_dir,
+        resume=resume,
+        overwrite=overwrite,
+        dask=dask,
+        nwb=nwb,
+        nwb_session=nwb_session,
+        inputs=given,
     )
     spec, names, prev, nwb, again = plan.dask, plan.files, plan.previous, plan.nwb, plan.again
     out = None if out_dir is None else Path(out_dir)
@@ -556,6 +608,16 @@ def extract_traces(
         client = connect(spec, ctx) if spec is not None else None
         if client is not None:
             log(f"dask: {dask}, {n_workers(client)} worker(s) now")
+        duration_s = n_frames / settings.frame_rate_hz
+        if duration_s < settings.baseline_window_s:
+            warn(
+                f"the recording ({n_frames} frames, {duration_s:.3g} s at "
+                f"{settings.frame_rate_hz:g} Hz) is shorter than the dF/F baseline's window "
+                f"({settings.baseline_window_s:g} s): each cell's baseline is then its "
+                f"percentile {settings.baseline_percentile:g} over the whole recording, not a "
+                f"running one; give --baseline-window-s below {duration_s:.3g} for a running "
+                "baseline"
+            )
         if prev is None:
             cells, footprints, mean, sidecar, timings = _localize_cells(
                 frames, sized, grid, camera, settings, stack, data, progress, log
@@ -590,6 +652,18 @@ def extract_traces(
         timings["footprints_s"] = timings.get("footprints_s", 0.0) + time.perf_counter() - t
         if prev is None:
             cells["on_sensor"] = np.array([f.photons for f in footprints])
+            bounds = radius_bounds_um(
+                settings.localize.radius_um, settings.localize.radius_range_rel
+            )
+            flag = edge_cells(cells["on_sensor"], cells["model_radius_um"], bounds)
+            cells["edge"] = flag.astype(np.int64)
+            if flag.any():
+                log(
+                    f"{int(flag.sum())} of {n_cells} cells lie at the sensor's edge (less than "
+                    f"{ON_SENSOR_MIN:g} of the light on it, or {ON_SENSOR_MIN_AT_BOUND:g} with "
+                    "the radius at a bound of its range): kept in the tables, flagged in "
+                    "cells.csv's edge column, left out of traces.png"
+                )
             sidecar["settings"]["background_components"] = demixer.n_background
             if out is not None:
                 lio.write_table(names["cells.csv"], cells, overwrite=overwrite)
@@ -721,10 +795,11 @@ def extract_traces(
 
         half_x = shape[1] * sized.pixel_size_specimen_um / 2
         half_y = shape[0] * sized.pixel_size_specimen_um / 2
+        shown = figure_cells(cells)
         traces_figure(
-            cells,
-            binned.traces(),
-            binned.dff(),
+            {k: np.asarray(v)[shown] for k, v in cells.items()},
+            binned.traces()[:, shown],
+            binned.dff()[:, shown],
             settings.frame_rate_hz / binned.k,
             names["traces.png"],
             summary=mean,
@@ -732,7 +807,17 @@ def extract_traces(
         )
         if settings.spikes is not None or nwb is not None:
             whole_table_outputs(
-                settings, names, cols, n_frames, out, sidecar, cells, nwb, stack, overwrite or again
+                settings,
+                names,
+                cols,
+                n_frames,
+                out,
+                sidecar,
+                cells,
+                nwb,
+                stack,
+                overwrite or again,
+                session=plan.session,
             )
     timings["total_s"] = time.perf_counter() - t_start
     sidecar.update(complete=True)
