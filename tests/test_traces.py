@@ -117,6 +117,8 @@ def test_cells_are_found_and_traces_follow_the_truth(recording, serial_bad):
     cells, nearest, dist = _match(recording, out)
     assert np.all(dist < 2.0)  # every simulated cell found, within 2 um in 3D
     assert len(set(nearest)) == 4
+    # the cells lie within 10 um of the axis on a sensor 66 um wide: all their light is on it
+    assert np.all(cells["on_sensor"][nearest] > 0.9) and not np.any(cells["edge"][nearest])
     truth = lio.read_table(recording / "truth_traces.csv")
     traces = lio.read_table(out / "traces.csv")
     dff = lio.read_table(out / "dff.csv")
@@ -169,7 +171,22 @@ def test_cells_are_found_and_traces_follow_the_truth(recording, serial_bad):
         assert col in cells and np.all(np.isfinite(cells[col]))
 
 
-def test_a_folder_of_frames_with_the_other_summary_and_solver(recording, tmp_path):
+def test_a_folder_of_frames_with_the_other_summary_and_solver(
+    recording, tmp_path, capsys, monkeypatch
+):
+    import lfmloc.figures
+    from lfmloc.traces import run as traces_run
+
+    drawn = {}
+    draw = lfmloc.figures.traces_figure
+
+    def spy(cells, traces, dff, *a, **k):
+        drawn.update(ids=cells["id"].tolist(), columns=(traces.shape[1], dff.shape[1]))
+        return draw(cells, traces, dff, *a, **k)
+
+    monkeypatch.setattr(lfmloc.figures, "traces_figure", spy)
+    # the first cell taken for one at the sensor's edge (the rule: tests/test_traces_edge.py)
+    monkeypatch.setattr(traces_run, "edge_cells", lambda on, r, b: np.arange(len(on)) == 0)
     out = tmp_path / "tr"
     assert (
         _traces(
@@ -187,6 +204,16 @@ def test_a_folder_of_frames_with_the_other_summary_and_solver(recording, tmp_pat
         assert np.corrcoef(truth[f"cell_{i}"], got)[0, 1] >= 0.9
     s = lio.read_json(out / "traces.json")["settings"]
     assert (s["summary"], s["solver"], s["chunk_frames"]) == ("std", "fista", 7)
+    # the edge cell is in the tables, flagged, and left out of the figure
+    assert cells["edge"].tolist() == [1] + [0] * (len(cells["id"]) - 1)
+    assert len(traces) == 1 + len(cells["id"])
+    assert drawn["ids"] == cells["id"][1:].astype(int).tolist()
+    assert drawn["columns"] == (len(cells["id"]) - 1,) * 2
+    # 50 frames at 20 Hz against the 30 s window: one warning line, saying what to change
+    err = capsys.readouterr().err.strip().splitlines()
+    [line] = [e for e in err if e.startswith("warning:") and "baseline" in e]
+    assert "2.5 s" in line and "(30 s)" in line and "whole recording" in line
+    assert "--baseline-window-s below 2.5" in line
 
 
 def test_outputs_are_checked_before_work(recording, tmp_path, capsys):

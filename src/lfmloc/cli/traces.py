@@ -17,7 +17,11 @@
    memory-mapped files in a temporary folder in DIR).
 
 Writes into DIR: ``cells.csv`` (``id``, positions, standard errors,
-brightness in photons per frame), ``mean.tif`` (the recording's mean, photons
+brightness in photons per frame, ``on_sensor``: the fraction of the cell's light
+on the sensor, ``edge``: 1 for a cell less than half on the sensor, or less than
+three quarters with its radius at a bound of its range, whose trace cannot be
+demixed reliably: :mod:`lfmloc.traces.edge`; such cells stay in the tables and
+are left out of ``traces.png``), ``mean.tif`` (the recording's mean, photons
 per pixel per frame: the demixer's noise weights), ``traces.csv`` (``frame``,
 then ``cell_<id>`` = detected photons; rows written in frame order as chunks
 of frames finish), ``dff.csv`` (same layout, written as the baseline's window
@@ -27,6 +31,13 @@ optics, grid, camera, versions, timings, failed frames, frames done) and
 frame's inferred spike in photons, :mod:`lfmloc.traces.spikes`). A frame that
 cannot be read or used (unreadable, another size, blank, saturated) gets a NaN
 row and an entry in ``traces.json``; it does not stop the run.
+With ``--nwb FILE`` the cells, traces and dF/F (and spikes) also go into a
+Neurodata Without Borders file, its session described by ``--nwb-metadata``
+(a JSON or YAML file: :func:`lfmloc.traces.nwb.read_session_metadata`). No
+output may be one of the inputs (the recording, ``--white``, ``--grid``,
+``--optics``, ``--dark``, ``--nwb-metadata``), ``--force`` or not. A recording
+shorter than ``--baseline-window-s`` gets a warning: its baseline is then one
+percentile of the whole recording.
 
 ``--dask local:N`` demixes the chunks on N worker processes of this machine,
 ``--dask tcp://HOST:PORT`` on the workers of a running dask scheduler (a
