@@ -10,6 +10,8 @@ module each:
 * :mod:`~lfmloc.traces.demix` - each cell's footprint from the forward model at
   its fitted position, a smooth background basis, and per frame the
   non-negative least-squares weights of all of them (the Gram matrix built once);
+* :mod:`~lfmloc.traces.edge` - which cells lie too far off the sensor's edge for their
+  traces to be demixed reliably (flagged in cells.csv, left out of the figure);
 * :mod:`~lfmloc.traces.dff` - ΔF/F against a running low percentile;
 * :mod:`~lfmloc.traces.spikes` - spikes by deconvolution under an AR(1) model of the
   indicator (OASIS's pooling of adjacent violators; ``--spikes``);

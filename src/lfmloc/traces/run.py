@@ -26,6 +26,7 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -55,6 +56,9 @@ from .outputs import (
 from .resume import check_same_run, previous_run, resume_tables, resumed_cells
 from .summary import SUMMARIES
 from .table import trace_columns, trace_rows
+
+if TYPE_CHECKING:
+    from .nwb import SessionMetadata
 
 __all__ = [
     "TracesSettings",
@@ -390,7 +394,7 @@ class TracesPlan:
     nwb: Path | None
     again: bool
     dask: tuple[str, int | str] | None
-    session: object = None
+    session: SessionMetadata | None = None
 
 
 def check_traces_run(
@@ -401,7 +405,7 @@ def check_traces_run(
     overwrite: bool = False,
     dask: str | None = None,
     nwb: str | Path | None = None,
-    nwb_session=None,
+    nwb_session: SessionMetadata | dict | str | Path | None = None,
     inputs: Iterable[str | Path | None] = (),
 ) -> TracesPlan:
     """Refuse, before any work, the outputs and options :func:`extract_traces` cannot use
@@ -467,7 +471,7 @@ def extract_traces(
     overwrite: bool = False,
     dask: str | None = None,
     nwb: str | Path | None = None,
-    nwb_session=None,
+    nwb_session: SessionMetadata | dict | str | Path | None = None,
     inputs: Iterable[str | Path | None] = (),
     progress: bool = False,
     log: Callable[[str], None] | None = None,
