@@ -117,6 +117,8 @@ def test_cells_are_found_and_traces_follow_the_truth(recording, serial_bad):
     cells, nearest, dist = _match(recording, out)
     assert np.all(dist < 2.0)  # every simulated cell found, within 2 um in 3D
     assert len(set(nearest)) == 4
+    # the cells lie within 10 um of the axis on a sensor 66 um wide: all their light is on it
+    assert np.all(cells["on_sensor"][nearest] > 0.9) and not np.any(cells["edge"][nearest])
     truth = lio.read_table(recording / "truth_traces.csv")
     traces = lio.read_table(out / "traces.csv")
     dff = lio.read_table(out / "dff.csv")
@@ -169,7 +171,22 @@ def test_cells_are_found_and_traces_follow_the_truth(recording, serial_bad):
         assert col in cells and np.all(np.isfinite(cells[col]))
 
 
-def test_a_folder_of_frames_with_the_other_summary_and_solver(recording, tmp_path):
+def test_a_folder_of_frames_with_the_other_summary_and_solver(
+    recording, tmp_path, capsys, monkeypatch
+):
+    import lfmloc.figures
+    from lfmloc.traces import run as traces_run
+
+    drawn = {}
+    draw = lfmloc.figures.traces_figure
+
+    def spy(cells, traces, dff, *a, **k):
+        drawn.update(ids=cells["id"].tolist(), columns=(traces.shape[1], dff.shape[1]))
+        return draw(cells, traces, dff, *a, **k)
+
+    monkeypatch.setattr(lfmloc.figures, "traces_figure", spy)
+    # the first cell taken for one at the sensor's edge (the rule: tests/test_traces_edge.py)
+    monkeypatch.setattr(traces_run, "edge_cells", lambda on, r, b: np.arange(len(on)) == 0)
     out = tmp_path / "tr"
     assert (
         _traces(
@@ -187,6 +204,16 @@ def test_a_folder_of_frames_with_the_other_summary_and_solver(recording, tmp_pat
         assert np.corrcoef(truth[f"cell_{i}"], got)[0, 1] >= 0.9
     s = lio.read_json(out / "traces.json")["settings"]
     assert (s["summary"], s["solver"], s["chunk_frames"]) == ("std", "fista", 7)
+    # the edge cell is in the tables, flagged, and left out of the figure
+    assert cells["edge"].tolist() == [1] + [0] * (len(cells["id"]) - 1)
+    assert len(traces) == 1 + len(cells["id"])
+    assert drawn["ids"] == cells["id"][1:].astype(int).tolist()
+    assert drawn["columns"] == (len(cells["id"]) - 1,) * 2
+    # 50 frames at 20 Hz against the 30 s window: one warning line, saying what to change
+    err = capsys.readouterr().err.strip().splitlines()
+    [line] = [e for e in err if e.startswith("warning:") and "baseline" in e]
+    assert "2.5 s" in line and "(30 s)" in line and "whole recording" in line
+    assert "--baseline-window-s below 2.5" in line
 
 
 def test_outputs_are_checked_before_work(recording, tmp_path, capsys):
@@ -236,6 +263,72 @@ def test_outputs_are_checked_before_work(recording, tmp_path, capsys):
     assert "does not exist" in one_line()
 
 
+def test_no_output_overwrites_an_input_even_with_force(recording, tmp_path, capsys):
+    import shutil
+
+    pytest.importorskip("pynwb")
+    raw, grid = recording / "raw.tif", recording / "grid.json"
+    meta = {"session_description": "s", "subject": {"subject_id": "fish-1"}}
+
+    def refused(out, stack, *extra, grid_flag=("--grid", str(grid))):
+        before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+        code = main(
+            ["traces", str(stack), *grid_flag, "--offset-adu", "100", "--out", str(out)]
+            + ["--force", "--quiet", *extra]
+        )
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and err[0].startswith("lfmloc: error:"), err
+        assert "input" in err[0]
+        after = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+        assert after == before  # every input byte-identical, nothing written
+
+    def copy(src, dst):
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
+        return dst
+
+    # the recording is DIR/mean.tif
+    refused(tmp_path / "a", copy(raw, tmp_path / "a" / "mean.tif"))
+    # --nwb names the recording
+    stack = copy(raw, tmp_path / "b" / "rec.tif")
+    refused(tmp_path / "b" / "out", stack, "--nwb", str(stack))
+    # --white is DIR/traces.png, --grid is DIR/traces.json
+    white = copy(raw, tmp_path / "c" / "traces.png")
+    refused(tmp_path / "c", raw, grid_flag=("--white", str(white)))
+    refused(
+        tmp_path / "d", raw, grid_flag=("--grid", str(copy(grid, tmp_path / "d" / "traces.json")))
+    )
+    # --optics and --dark
+    toml = tmp_path / "e" / "cells.csv"
+    toml.parent.mkdir()
+    toml.write_text("preset = 'song2020'\n")
+    refused(tmp_path / "e", raw, "--optics", str(toml))
+    refused(tmp_path / "f", raw, "--dark", str(copy(raw, tmp_path / "f" / "mean.tif")))
+    # the NWB metadata is DIR/traces.json, or the --nwb file itself
+    m = tmp_path / "g" / "traces.json"
+    m.parent.mkdir()
+    m.write_text(json.dumps(meta))
+    refused(tmp_path / "g", raw, "--nwb", str(tmp_path / "g.nwb"), "--nwb-metadata", str(m))
+    m = tmp_path / "h.json"
+    m.write_text(json.dumps(meta))
+    refused(tmp_path / "h", raw, "--nwb", str(m), "--nwb-metadata", str(m))
+
+
+def test_nwb_metadata_is_refused_without_nwb_and_read_before_work(recording, tmp_path, capsys):
+    pytest.importorskip("pynwb")
+    m = tmp_path / "m.json"
+    m.write_text(json.dumps({"session_description": "s"}))
+    assert _traces(recording, tmp_path / "a", "raw.tif", "--nwb-metadata", str(m)) == 2
+    assert "give --nwb FILE" in _one_line(capsys) and not (tmp_path / "a").exists()
+    m.write_text(json.dumps({"session_description": "s", "subjekt": {}}))
+    nwb = ("--nwb", str(tmp_path / "x.nwb"))
+    assert _traces(recording, tmp_path / "b", "raw.tif", *nwb, "--nwb-metadata", str(m)) == 2
+    assert "subjekt" in _one_line(capsys) and not (tmp_path / "b").exists()
+    missing = str(tmp_path / "missing.yaml")
+    assert _traces(recording, tmp_path / "c", "raw.tif", *nwb, "--nwb-metadata", missing) == 2
+    assert "missing.yaml" in _one_line(capsys) and not (tmp_path / "c").exists()
+
+
 def _as_ome_zarr(rec, path):
     """raw.tif as an OME-Zarr image (NGFF 0.5, axes t, c, y, x; a frame per chunk)."""
     zarr = pytest.importorskip("zarr")
@@ -278,7 +371,17 @@ def test_an_ome_zarr_recording_with_a_missing_chunk_and_its_nwb_file(recording, 
     path = _as_ome_zarr(recording, tmp_path / "raw.ome.zarr")
     (path / "0" / "c" / str(BAD_BLANK) / "0" / "0" / "0").unlink()  # Zarr reads it as 0
     out, nwb = tmp_path / "tr", tmp_path / "cells.nwb"
-    assert _traces(recording, out, path, "--nwb", str(nwb)) == 0
+    meta = tmp_path / "session.json"
+    session = {
+        "session_description": "spontaneous activity of four simulated cells",
+        "experimenter": ["Doe, Jane"],
+        "institution": "Example Institute",
+        "lab": "Light-field lab",
+        "keywords": ["light-field microscopy"],
+        "subject": {"subject_id": "sim-1", "species": "Danio rerio", "sex": "U", "age": "P6D"},
+    }
+    meta.write_text(json.dumps(session))
+    assert _traces(recording, out, path, "--nwb", str(nwb), "--nwb-metadata", str(meta)) == 0
     cells, nearest, dist = _match(recording, out)
     assert np.all(dist < 2.0) and len(set(nearest)) == 4
     side = lio.read_json(out / "traces.json")
@@ -301,7 +404,23 @@ def test_an_ome_zarr_recording_with_a_missing_chunk_and_its_nwb_file(recording, 
         assert series.unit == "photons" and np.all(np.isnan(series.data[BAD_BLANK]))
         assert json.loads(f.notes)["failed_frames"][0]["frame"] == BAD_BLANK
         assert f.imaging_planes["light_field_volume"].optical_channel[0].emission_lambda == 520
+        assert f.session_description == session["session_description"]
+        assert list(f.experimenter) == session["experimenter"] and f.lab == session["lab"]
+        assert f.institution == session["institution"]
+        assert list(f.keywords[:]) == session["keywords"]
+        for k, v in session["subject"].items():
+            assert getattr(f.subject, k) == v, k
     assert pynwb.validate(path=str(nwb)) == []
+    try:
+        import nwbinspector
+    except ImportError:
+        return
+    critical = [
+        m
+        for m in nwbinspector.inspect_nwbfile(nwbfile_path=str(nwb))
+        if m.importance == nwbinspector.Importance.CRITICAL
+    ]
+    assert critical == [], critical
 
 
 def test_nwb_output_is_checked_before_work(recording, tmp_path, capsys, monkeypatch):
@@ -402,7 +521,7 @@ def test_dask_scheduler_address_with_threaded_workers(recording, serial_bad, tmp
 
 
 def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeypatch):
-    from lfmloc.traces import run as traces_run
+    from lfmloc.traces import cluster
 
     out = tmp_path / "d"
     for address, words in (
@@ -412,13 +531,65 @@ def test_dask_refusals_come_before_the_work(recording, tmp_path, capsys, monkeyp
     ):
         assert _traces(recording, out, "raw.tif", "--dask", address) == 2
         assert words in _one_line(capsys)
-    monkeypatch.setattr(traces_run, "CONNECT_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 0.5)
     assert _traces(recording, out, "raw.tif", "--dask", "tcp://127.0.0.1:9") == 2
     assert "no dask scheduler answered" in _one_line(capsys)
     monkeypatch.setitem(sys.modules, "distributed", None)  # as if it were not installed
     assert _traces(recording, out, "raw.tif", "--dask", "local:2") == 2
     assert "pip install 'lfmloc[dask]'" in _one_line(capsys)
     assert not out.exists()  # every refusal before the localization wrote anything
+
+
+def test_a_server_that_accepts_and_never_answers_is_refused_in_time(
+    recording, tmp_path, capsys, monkeypatch
+):
+    import socket
+    import threading
+    import time
+
+    pytest.importorskip("distributed")
+    from lfmloc.traces import cluster
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(8)
+    held = []  # the connections accepted, never answered
+
+    def accept() -> None:
+        while True:
+            try:
+                held.append(server.accept()[0])
+            except OSError:
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    monkeypatch.setattr(cluster, "CONNECT_TIMEOUT_S", 2.0)
+    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    out = tmp_path / "d"
+    t0 = time.perf_counter()
+    try:
+        assert _traces(recording, out, "raw.tif", "--dask", address) == 2
+    finally:
+        server.close()
+        for c in held:
+            c.close()
+    assert time.perf_counter() - t0 < 30
+    line = _one_line(capsys)
+    assert address in line and "no dask scheduler answered within 2 s" in line
+    assert "start one" in line and not out.exists()
+
+
+def test_the_dask_refusal_shows_only_what_is_about_the_connection():
+    from lfmloc.traces.cluster import _connection_detail
+
+    refused = ConnectionRefusedError(111, "Connection refused")
+    assert "Connection refused" in _connection_detail(refused)
+    # a timeout repeats the message; what a server that is not a scheduler sends back fails
+    # in ways that say nothing about the connection
+    assert _connection_detail(OSError("Timed out trying to connect to tcp://h:1 after 2 s")) == ""
+    assert _connection_detail(TimeoutError()) == ""
+    assert _connection_detail(MemoryError("Unable to allocate 3.07 EiB for an array")) == ""
+    assert _connection_detail(ValueError("bad frame header")) == ""
 
 
 def test_the_core_imports_without_dask():
@@ -600,7 +771,7 @@ def test_dff_is_written_as_chunks_finish_and_resumes_bit_for_bit(recording, tmp_
 
 
 def test_the_figure_bins_a_long_recording():
-    from lfmloc.traces.run import Binned
+    from lfmloc.traces.outputs import Binned
 
     rng = np.random.default_rng(1)
     x = rng.normal(100, 10, (1000, 3))

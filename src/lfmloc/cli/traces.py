@@ -12,12 +12,16 @@
    as the chunks finish (:class:`~lfmloc.traces.dff.RunningDff`, the whole-array
    result bit for bit) and written with a lag of half the baseline's window: the
    run holds a chunk of frames, the window's traces and the figure's bins
-   (:class:`Binned`), not the recording's traces (``--spikes`` and ``--nwb``,
+   (:class:`~lfmloc.traces.outputs.Binned`), not the recording's traces (``--spikes`` and ``--nwb``,
    which need every frame of every cell, read the tables at the end into
    memory-mapped files in a temporary folder in DIR).
 
 Writes into DIR: ``cells.csv`` (``id``, positions, standard errors,
-brightness in photons per frame), ``mean.tif`` (the recording's mean, photons
+brightness in photons per frame, ``on_sensor``: the fraction of the cell's light
+on the sensor, ``edge``: 1 for a cell less than half on the sensor, or less than
+three quarters with its radius at a bound of its range, whose trace cannot be
+demixed reliably: :mod:`lfmloc.traces.edge`; such cells stay in the tables and
+are left out of ``traces.png``), ``mean.tif`` (the recording's mean, photons
 per pixel per frame: the demixer's noise weights), ``traces.csv`` (``frame``,
 then ``cell_<id>`` = detected photons; rows written in frame order as chunks
 of frames finish), ``dff.csv`` (same layout, written as the baseline's window
@@ -27,6 +31,13 @@ optics, grid, camera, versions, timings, failed frames, frames done) and
 frame's inferred spike in photons, :mod:`lfmloc.traces.spikes`). A frame that
 cannot be read or used (unreadable, another size, blank, saturated) gets a NaN
 row and an entry in ``traces.json``; it does not stop the run.
+With ``--nwb FILE`` the cells, traces and dF/F (and spikes) also go into a
+Neurodata Without Borders file, its session described by ``--nwb-metadata``
+(a JSON or YAML file: :func:`lfmloc.traces.nwb.read_session_metadata`). No
+output may be one of the inputs (the recording, ``--white``, ``--grid``,
+``--optics``, ``--dark``, ``--nwb-metadata``), ``--force`` or not. A recording
+shorter than ``--baseline-window-s`` gets a warning: its baseline is then one
+percentile of the whole recording.
 
 ``--dask local:N`` demixes the chunks on N worker processes of this machine,
 ``--dask tcp://HOST:PORT`` on the workers of a running dask scheduler (a
@@ -64,7 +75,7 @@ def add(sub) -> None:
         "stack",
         metavar="STACK",
         help="the recording: a TIFF stack (multi-page, ImageJ, OME-TIFF), a folder "
-        "of single-frame TIFFs, or a .npy",
+        "of single-frame TIFFs, a .npy, or an OME-Zarr image (.ome.zarr)",
     )
     p.add_argument("--white", default=None, help="white image to calibrate the grid from")
     p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
@@ -159,6 +170,13 @@ def add(sub) -> None:
         "--spikes) as a Neurodata Without Borders file (pip install "
         "'lfmloc[nwb]'; layout: lfmloc.traces.nwb)",
     )
+    p.add_argument(
+        "--nwb-metadata",
+        metavar="FILE",
+        default=None,
+        help="the session's metadata for --nwb (JSON or YAML: session_description, "
+        "experimenter, institution, lab, keywords, subject: {subject_id, species, sex, age})",
+    )
     g = p.add_argument_group("runs")
     g.add_argument(
         "--dask",
@@ -219,7 +237,13 @@ def run(args: argparse.Namespace) -> int:
     # ---- everything is checked before the work starts
     settings = traces_settings(args)
     where = dict(
-        out_dir=args.out, resume=args.resume, overwrite=args.force, dask=args.dask, nwb=args.nwb
+        out_dir=args.out,
+        resume=args.resume,
+        overwrite=args.force,
+        dask=args.dask,
+        nwb=args.nwb,
+        nwb_session=args.nwb_metadata,
+        inputs=[args.stack, args.white, args.grid, args.optics, args.dark],
     )
     check_traces_run(settings, **where)
     scope = c.load_optics(args)

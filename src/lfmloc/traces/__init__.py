@@ -10,6 +10,8 @@ module each:
 * :mod:`~lfmloc.traces.demix` - each cell's footprint from the forward model at
   its fitted position, a smooth background basis, and per frame the
   non-negative least-squares weights of all of them (the Gram matrix built once);
+* :mod:`~lfmloc.traces.edge` - which cells lie too far off the sensor's edge for their
+  traces to be demixed reliably (flagged in cells.csv, left out of the figure);
 * :mod:`~lfmloc.traces.dff` - ΔF/F against a running low percentile;
 * :mod:`~lfmloc.traces.spikes` - spikes by deconvolution under an AR(1) model of the
   indicator (OASIS's pooling of adjacent violators; ``--spikes``);
@@ -17,7 +19,10 @@ module each:
   file (``--nwb``; the optional ``pynwb``, imported only there);
 * :mod:`~lfmloc.traces.table` - the tables' ``frame``, ``cell_<id>`` columns;
 * :mod:`~lfmloc.traces.run` - :func:`extract_traces`: all of the above for one
-  recording, in memory or written as the chunks finish (resumable, on dask).
+  recording, in memory or written as the chunks finish; what it writes
+  (:mod:`~lfmloc.traces.outputs`), how an interrupted run goes on
+  (:mod:`~lfmloc.traces.resume`) and the chunks on a dask cluster
+  (:mod:`~lfmloc.traces.cluster`) in modules of their own.
 
 A recording (an array here; :func:`lfmloc.data.open_data` opens a file, and
 ``out_dir`` writes the tables as ``lfmloc traces`` does, a chunk at a time):
