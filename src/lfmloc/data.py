@@ -3,7 +3,11 @@
 :func:`open_data` opens a recording (or a frame) lazily and checks it against
 the lenslet grid (a ``grid.json`` or a white image to calibrate one from), the
 depths of the settings and the camera; it returns an :class:`OpenedData`, whose
-:meth:`~OpenedData.record` is what the sidecars store about the data.
+:meth:`~OpenedData.record` is what the sidecars store about the data. With a
+white image the optics are the effective ones
+(:func:`lfmloc.decode.effective.effective_optics`): the white image's
+micro-images fix the lenslet focal length (or, pinned, the NA) before the depths
+are checked and the models are built.
 :func:`camera_from` builds the camera from what is known about it and says
 where each value came from. The messages name the command line's flags
 (``--grid``, ``--offset-adu``), which the library's keyword arguments mirror.
@@ -29,6 +33,7 @@ __all__ = [
     "check_grid_pitch",
     "load_grid",
     "calibrated_grid",
+    "white_effective_optics",
     "OpenedData",
     "open_data",
 ]
@@ -174,6 +179,11 @@ def load_grid(path: str | Path, shape: tuple[int, int], optics: Microscope, what
 
 def calibrated_grid(white_path: str | Path, shape: tuple[int, int], optics: Microscope):
     """The grid from a white image of the same size ``(rows, cols)`` px."""
+    return _white_and_grid(white_path, shape, optics)[1]
+
+
+def _white_and_grid(white_path: str | Path, shape: tuple[int, int], optics: Microscope):
+    """The white image (ADU) and the grid calibrated on it."""
     from .decode.calibrate import calibrate_grid
 
     white, _ = lio.read_image(white_path)
@@ -186,7 +196,40 @@ def calibrated_grid(white_path: str | Path, shape: tuple[int, int], optics: Micr
         warnings.simplefilter("ignore")
         grid, _ = calibrate_grid(white, optics.replace(sensor_shape_px=tuple(shape)))
     check_grid_pitch(grid, optics, str(white_path))
-    return grid
+    return white, grid
+
+
+def white_effective_optics(white: np.ndarray, grid, optics: Microscope, *, fixed: bool = False):
+    """The effective optics of a white image (:func:`lfmloc.decode.effective.effective_optics`),
+    measured on as many tiles as hold enough whole micro-images (4, 2 or 1 per side).
+
+    Parameters
+    ----------
+    white : ndarray, shape (rows, cols)
+        The white image (ADU), of ``optics.sensor_shape_px``.
+    grid : LensletGrid
+        Its grid.
+    optics : Microscope
+        The optics as given; their :attr:`~lfmloc.optics.Microscope.pinned` parameters stay.
+    fixed : bool
+        Pin every parameter: the fill is measured and compared, the optics stay as given.
+
+    Returns
+    -------
+    EffectiveOptics or None
+        None when no tiling of the frame holds 9 whole micro-images (a frame of a few
+        lenslets): the optics stay as given.
+    """
+    from .decode.effective import ADJUSTABLE, FILL_TILES, effective_optics
+
+    pin = ADJUSTABLE if fixed else None
+    for tiles in sorted({FILL_TILES, 2, 1}, reverse=True):
+        try:
+            return effective_optics(white, grid, optics, pin=pin, tiles=tiles)
+        except InputError as exc:
+            if "whole micro-images" not in str(exc):
+                raise
+    return None
 
 
 # ----------------------------------------------------------------------------- the data
@@ -208,6 +251,9 @@ class OpenedData:
         Where each camera value came from (:class:`CameraChoice`).
     path : str
         The recording's path as given.
+    effective : EffectiveOptics or None
+        What the white image said about the optics (``optics`` are its
+        :attr:`~lfmloc.decode.effective.EffectiveOptics.optics`); None with a grid.json.
     """
 
     frames: lio.FrameSource
@@ -217,6 +263,7 @@ class OpenedData:
     camera: Camera
     camera_source: dict
     path: str = ""
+    effective: object = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -225,13 +272,16 @@ class OpenedData:
 
     def record(self) -> dict:
         """The sidecar's record of what the data were read with: grid, optics, camera."""
-        return {
+        rec = {
             "grid_source": self.grid_source,
             "grid": self.grid.to_dict(),
             "optics": self.optics.to_dict(),
             "camera": self.camera.to_dict(),
             "camera_source": self.camera_source,
         }
+        if self.effective is not None:
+            rec["effective_optics"] = self.effective.to_dict()
+        return rec
 
     def close(self) -> None:
         self.frames.close()
@@ -251,6 +301,7 @@ def open_data(
     grid: str | Path | None = None,
     white: str | Path | None = None,
     camera: CameraChoice | dict | None = None,
+    fixed_optics: bool = False,
 ) -> OpenedData:
     """Open the frames of ``path`` lazily and check them, before any work, against the
     lenslet grid (``grid``, a grid.json, or ``white``, a white image to calibrate one from:
@@ -267,6 +318,10 @@ def open_data(
     camera : CameraChoice or dict, optional
         The camera, or the keyword arguments of :func:`camera_from` (the frames' data
         type is added); default: the simulator's camera, assumed.
+    fixed_optics : bool
+        With ``white``: keep the optics as given (the fill is still measured and recorded);
+        default False: the effective optics of the white image (:func:`white_effective_optics`;
+        the optics' ``pinned`` parameters stay).
 
     Returns
     -------
@@ -281,14 +336,22 @@ def open_data(
         shape = tuple(frames.info.shape)
         sized = optics.replace(sensor_shape_px=shape)
         reach = max(abs(settings.depth_min_um), abs(settings.depth_max_um)) + settings.max_radius_um
-        check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
+        effective = None
         if grid is not None:
+            check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
             lattice, grid_source = load_grid(grid, shape, optics), str(grid)
         else:
-            lattice, grid_source = calibrated_grid(white, shape, optics), str(white)
+            image, lattice = _white_and_grid(white, shape, optics)
+            grid_source = str(white)
+            effective = white_effective_optics(image, lattice, sized, fixed=fixed_optics)
+            if effective is not None:
+                sized = effective.optics
+            check_depths_in_model(sized, [reach], "--depths-um (with the cells' radius)")
         if not isinstance(camera, CameraChoice):
             camera = camera_from(frames.info.dtype, **(camera or {}))
     except BaseException:
         frames.close()
         raise
-    return OpenedData(frames, sized, lattice, grid_source, camera.camera, camera.source, str(path))
+    return OpenedData(
+        frames, sized, lattice, grid_source, camera.camera, camera.source, str(path), effective
+    )

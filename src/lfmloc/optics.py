@@ -39,6 +39,7 @@ from .errors import OpticsError
 __all__ = [
     "Microscope",
     "PRESETS",
+    "PINNABLE",
     "levoy_depth_of_field_um",
     "sparrow_limit_um",
     "FNumberMismatchWarning",
@@ -65,8 +66,12 @@ MAX_NATIVE_PLANE_OFFSET_UM = 1000.0
 #: its optics are nominal: see :attr:`Microscope.depth_offset_sig_um`.
 DEPTH_OFFSET_SIG_UM = 0.2
 DEPTH_SCALE_SIG_REL = 0.015
+#: The parameters a description may pin against :func:`lfmloc.decode.effective.effective_optics`
+#: (the two that set the micro-images' fill), in the order that function prefers to change them.
+PINNABLE = ("lenslet_focal_length_um", "numerical_aperture")
 #: Fields that old TOML files may lack, with the value they then take.
 OPTIONAL_FIELDS = {
+    "pinned": (),
     "zernike_rad": (),
     "native_plane_offset_um": 0.0,
     "depth_offset_sig_um": DEPTH_OFFSET_SIG_UM,
@@ -243,6 +248,12 @@ class Microscope:
         depth); fit it with ``lfmloc fit-psf``, or state what is known here.
         Set both to 0 for the fit's own (statistical) standard errors alone.
         The depth patterns do not depend on them.
+    pinned : tuple of str
+        Parameters of :data:`PINNABLE` known to be right, which the white image's fill
+        must not change (:func:`lfmloc.decode.effective.effective_optics`); default
+        ``()``: the lenslet focal length is the one adjusted. TOML:
+        ``pinned = ["lenslet_focal_length_um"]`` (then the NA is adjusted). The patterns
+        do not depend on it (it is no part of the model cache's key).
 
     Raises
     ------
@@ -277,6 +288,7 @@ class Microscope:
     native_plane_offset_um: float = 0.0
     depth_offset_sig_um: float = DEPTH_OFFSET_SIG_UM
     depth_scale_sig_rel: float = DEPTH_SCALE_SIG_REL
+    pinned: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         for name, r in FIELD_RANGES.items():
@@ -367,6 +379,7 @@ class Microscope:
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not 0 <= v <= hi:
                 raise OpticsError(f"{name} must be a number from 0 to {hi:g}, got {v!r}")
             object.__setattr__(self, name, float(v))
+        object.__setattr__(self, "pinned", _check_pinned(self.pinned))
 
     def depth_sigma_um(self, z_um: np.ndarray, z_sig_fit_um: np.ndarray) -> np.ndarray:
         """A depth's standard error with the instrument's shared depth error added (um).
@@ -452,6 +465,7 @@ class Microscope:
         d = dataclasses.asdict(self)
         d["sensor_shape_px"] = list(self.sensor_shape_px)
         d["zernike_rad"] = [[j, c] for j, c in self.zernike_rad]
+        d["pinned"] = list(self.pinned)
         return d
 
     def to_toml(self) -> str:
@@ -463,6 +477,9 @@ class Microscope:
             elif key == "zernike_rad":
                 terms = ", ".join(f"[{int(j)}, {float(c)!r}]" for j, c in value)
                 lines.append(f"{key} = [{terms}]")
+            elif key == "pinned":
+                names = ", ".join(f'"{v}"' for v in value)
+                lines.append(f"{key} = [{names}]")
             elif isinstance(value, list):
                 lines.append(f"{key} = [{', '.join(str(int(v)) for v in value)}]")
             else:
@@ -703,6 +720,24 @@ class Microscope:
         if self.native_plane_offset_um:
             rows.append(("true native plane (nominal z)", f"{self.native_plane_offset_um:g}", "um"))
         return rows
+
+
+def _check_pinned(names: Any) -> tuple[str, ...]:
+    """Validate and normalise ``pinned``: names of :data:`PINNABLE`, in its order."""
+    if isinstance(names, str):
+        names = (names,)
+    usage = f'pin some of {", ".join(map(repr, PINNABLE))}, e.g. pinned = ["{PINNABLE[0]}"]'
+    try:
+        given = tuple(names)
+    except TypeError:
+        raise OpticsError(f"pinned = {names!r} is not a list of names; {usage}") from None
+    bad = [n for n in given if n not in PINNABLE]
+    if bad:
+        raise OpticsError(
+            f"pinned = {list(given)!r}: {', '.join(map(repr, bad))} cannot be pinned (only the "
+            f"parameters the white image's fill sets can); {usage}"
+        )
+    return tuple(n for n in PINNABLE if n in given)
 
 
 def _check_zernike(terms: Any) -> tuple[tuple[int, float], ...]:

@@ -251,7 +251,14 @@ def warn(message: str) -> None:
 
 
 def open_data(args: argparse.Namespace, path: str, scope: Microscope, settings) -> OpenedData:
-    """:func:`lfmloc.data.open_data` with the flags ``--grid``, ``--white`` and the camera's."""
+    """:func:`lfmloc.data.open_data` with the flags ``--grid``, ``--white``, ``--fixed-optics``
+    and the camera's."""
     return data.open_data(
-        path, scope, settings, grid=args.grid, white=args.white, camera=camera_options(args)
+        path,
+        scope,
+        settings,
+        grid=args.grid,
+        white=args.white,
+        camera=camera_options(args),
+        fixed_optics=bool(getattr(args, "fixed_optics", False)),
     )

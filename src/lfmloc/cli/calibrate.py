@@ -20,6 +20,13 @@ def add(sub) -> None:
     )
     c.add_optics(p)
     p.add_argument("--out", required=True, help="grid.json to write")
+    p.add_argument(
+        "--write-optics",
+        metavar="FILE.toml",
+        default=None,
+        help="also write the effective optics (the lenslet focal length, or the NA where the "
+        "optics pin it, that the white image's micro-images show) for --optics",
+    )
     p.add_argument("--force", action="store_true", help="overwrite an existing output")
     p.set_defaults(func=run)
 
@@ -30,7 +37,11 @@ def run(args: argparse.Namespace) -> int:
     scope = c.load_optics(args)
     if (args.white is None) == (args.from_data is None):
         raise LfmlocError("give either a white image or --from-data RAW.tif (one of the two)")
-    out = lio.check_writable(args.out, args.force)
+    inputs = [args.white, args.from_data, getattr(args, "optics", None)]
+    if args.write_optics is not None and args.white is None:
+        raise LfmlocError("--write-optics needs a white image (the micro-images' fill)")
+    outputs = [args.out] + ([args.write_optics] if args.write_optics else [])
+    out = lio.check_outputs(outputs, args.force, inputs=inputs)[0]
     print(c.optics_line(args, scope))
     source = args.white or args.from_data
     if args.white is not None:
@@ -45,16 +56,20 @@ def run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         grid, report = calibrate_grid(image, sized, from_data=args.white is None)
-        micro = None
+        micro = effective = None
         if args.white is not None:  # the pupil's image: what the optics predict, and what is
+            from ..data import white_effective_optics
             from ..decode.microimage import check_fill, measure_micro_images
 
             micro = measure_micro_images(image, grid, sized)
             check_fill(micro.fill, sized, str(source))
+            effective = white_effective_optics(image, grid, sized)
     d = grid.to_dict()
     d["source"] = str(source)
     if micro is not None:
         d["micro_images"] = micro.to_dict()
+        if effective is not None:
+            d["effective_optics"] = effective.to_dict()
     d["from_data"] = args.white is None
     d["fit"] = {
         "lenslets_fitted": report.n_lenslets_fitted,
@@ -70,7 +85,18 @@ def run(args: argparse.Namespace) -> int:
     )
     if micro is not None:
         print(micro.summary())
+        if effective is not None:
+            print(effective.summary)
     for w in caught:
         c.warn(str(w.message))
     print(f"wrote {out}")
+    if args.write_optics:
+        if effective is None:
+            raise LfmlocError(
+                "--write-optics: the white image holds too few whole micro-images to measure "
+                "their fill; give a larger white image"
+            )
+        text = effective.optics.to_toml()
+        lio.write_bytes(args.write_optics, text.encode(), overwrite=True)
+        print(f"wrote {args.write_optics} ({effective.summary.split('; ')[-1]})")
     return 0

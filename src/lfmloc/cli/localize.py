@@ -34,6 +34,12 @@ def add(sub) -> None:
     p.add_argument("--white", default=None, help="white image to calibrate the grid from")
     p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
     c.add_optics(p)
+    p.add_argument(
+        "--fixed-optics",
+        action="store_true",
+        help="with --white: keep the optics as given (default: the white image's micro-images "
+        "fix the lenslet focal length, or the NA where the optics pin it)",
+    )
     g = p.add_argument_group("model and pipeline")
     g.add_argument(
         "--kind", choices=("ball", "point", "ray"), default="ball", help="atoms of the dictionary"
@@ -227,6 +233,8 @@ def run(args: argparse.Namespace) -> int:
             if found.gaps_median_adu is not None:
                 camera_source["gaps_median_adu"] = found.gaps_median_adu
     print(c.optics_line(args, scope))
+    if data.effective is not None:
+        print(data.effective.summary)
     for line in mismatch:
         c.warn(line)
     for line in c.camera_lines(camera, camera_source):

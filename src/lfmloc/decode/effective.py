@@ -36,7 +36,7 @@ from scipy import ndimage
 from scipy.optimize import brentq
 
 from ..errors import InputError, OpticsError
-from ..optics import Microscope
+from ..optics import PINNABLE, Microscope
 from .grid import LensletGrid
 from .microimage import measure_micro_images
 
@@ -52,7 +52,7 @@ __all__ = [
 #: The optics parameters :func:`effective_optics` may change, in the order it prefers them:
 #: the lenslet focal length (the lenslet-to-sensor distance is set by hand) before the NA
 #: (engraved on the objective).
-ADJUSTABLE = ("lenslet_focal_length_um", "numerical_aperture")
+ADJUSTABLE = PINNABLE
 
 #: Tiles per side over which the fill is measured separately; their spread is the
 #: measurement's uncertainty.
@@ -174,7 +174,7 @@ def _fmt(name: str, value: float) -> str:
 
 def _check_pins(pin: Collection[str] | None, optics: Microscope) -> tuple[str, ...]:
     if pin is None:
-        pin = getattr(optics, "pinned", ())  # the optics' own pins, where Microscope has the field
+        pin = optics.pinned
     if isinstance(pin, str):
         pin = (pin,)
     pins = tuple(pin)
@@ -297,7 +297,7 @@ def effective_optics(
         The nominal optics, sized to the white image.
     pin : collection of str, optional
         Parameters of :data:`ADJUSTABLE` that must not change (default: the optics'
-        ``pinned`` field where they have one, else none). With the lenslet focal length
+        :attr:`~lfmloc.optics.Microscope.pinned`). With the lenslet focal length
         pinned the NA changes; with both pinned nothing changes.
     tiles : int
         Tiles per side; the fill is measured on each, and their spread is its uncertainty.
