@@ -33,7 +33,17 @@ def bench(tmp_path_factory, session_cache):
     (d / "true.toml").write_text(true.to_toml())
     (d / "pinned.toml").write_text(nominal.replace(pinned=("lenslet_focal_length_um",)).to_toml())
     args = ["simulate", "--optics", str(d / "true.toml"), "--out", str(d / "sim")]
-    args += ["--sensor-px", "384", "--n-cells", "0", "--n-beads", "3", "--depth-range-um", "-8", "8"]
+    args += [
+        "--sensor-px",
+        "384",
+        "--n-cells",
+        "0",
+        "--n-beads",
+        "3",
+        "--depth-range-um",
+        "-8",
+        "8",
+    ]
     args += ["--min-separation-um", "25", "--seed", "5", "--rotation-deg", "0.4", "--quiet"]
     assert main(args) == 0
     return {"dir": d, "nominal": nominal, "true": true, "sim": d / "sim"}

@@ -20,6 +20,11 @@ from .. import io as lio
 from ..errors import InputError, LfmlocError
 from . import _common as c
 
+#: Significant fits on the depth range's edge that make ``localize`` warn: at least this many
+#: and this fraction of the cells reported (a few are fits that wandered off a crowded spot).
+EDGE_WARN_MIN = 3
+EDGE_WARN_REL = 0.05
+
 
 def add(sub) -> None:
     p = c.subcommand(
@@ -73,7 +78,12 @@ def add(sub) -> None:
         help="also a detection threshold relative to the strongest response "
         "(the paper's; default none: thresholds follow the noise)",
     )
-    from ..localize.settings import DETECT_SIGMA_FIT, DETECT_SIGMA_NO_FIT, Settings
+    from ..localize.settings import (
+        DETECT_SIGMA_FIT,
+        DETECT_SIGMA_NO_FIT,
+        POINT_DEFAULTS,
+        Settings,
+    )
 
     d = Settings()
     g.add_argument(
@@ -94,8 +104,9 @@ def add(sub) -> None:
         "--detect-rounds",
         type=c.positive_int,
         default=None,
-        help="detection rounds on the residual of the cells found; more find more "
-        f"in dense bead fields (default {d.detect_rounds})",
+        help="detection rounds on the residual of the cells found, ending early when a round "
+        f"adds little; more find more in dense bead fields (default {d.detect_rounds}; up to "
+        f"{POINT_DEFAULTS['detect_rounds']} with --kind point)",
     )
     g.add_argument(
         "--min-snr",
@@ -108,14 +119,14 @@ def add(sub) -> None:
         type=c.fraction,
         default=None,
         help="acceptance: the fraction of the light around a cell its model explains "
-        f"(default {d.min_explained:g})",
+        f"(default {d.min_explained:g}; {POINT_DEFAULTS['min_explained']:g} with --kind point)",
     )
     g.add_argument(
         "--min-blob-delta",
         type=float,
         default=None,
         help="acceptance: how much better a cell explains its window than a diffuse "
-        "blob, in chi-square units; 0 suits beads (default: not applied)",
+        "blob, in chi-square units (default: not applied; 0 with --kind point)",
     )
     g.add_argument(
         "--paper",
@@ -366,6 +377,17 @@ def run(args: argparse.Namespace) -> int:
                 f"no cells to model{where}: a smooth background alone correlates "
                 f"{cc['cells_and_background']:.3f} with the frame"
             )
+    edge = first.csc_info.get("at_depth_edge", 0) if first is not None else 0
+    if edge >= max(EDGE_WARN_MIN, EDGE_WARN_REL * len(first)):
+        from ..forward import max_depth_um
+
+        c.warn(
+            f"{edge} significant fits{' of the first frame' if n_frames > 1 else ''} ended on "
+            f"the edge of the depth range ({settings.depth_min_um:g} or "
+            f"{settings.depth_max_um:g} um) and are not reported: sources lie beyond it; give "
+            f"a wider --depths-um (the model of these optics covers |z| <= "
+            f"{max_depth_um(sized):.0f} um)"
+        )
     if "split_aperture" in sidecar:
         sa = sidecar["split_aperture"]
         print(

@@ -18,11 +18,11 @@ A fit is kept when
   to imitate a blob of scattered light. Measured with ``detect_sigma`` 3:
   over 30 noise seeds of the small scattering frame of tests/test_localize.py
   every false fit had radius 8 um (the upper end), ``score`` 22-95 and
-  ``blob_delta`` below 280 (three of them above 0, which the earlier rule,
-  ``blob_delta > 0``, let through); on the headline's scattering frames one
+  ``blob_delta`` below 280 (three of them above 0, which ``blob_delta > 0``
+  alone lets through); on the headline's scattering frames one
   had ``blob_delta`` 387. The cells that grew to the upper end in
-  bench_mismatch.py (radius 8-12 um against the range's 8) and passed the
-  earlier rule had ``blob_delta`` 1040 to 70000;
+  bench_mismatch.py (radius 8-12 um against the range's 8) and passed
+  ``blob_delta > 0`` had ``blob_delta`` 1040 to 70000;
 * it did not end on the edge of the depth range (within a quarter of a
   depth step of ``depth_min_um`` or ``depth_max_um``): the fit's bound holds
   a cell outside the range, or a blob, whose depth is not known;
@@ -38,16 +38,28 @@ from scipy.spatial import cKDTree
 from .fit import CellFit
 from .settings import Settings
 
-__all__ = ["accept", "BIG_RADIUS_MARGIN_UM"]
+__all__ = ["accept", "count_at_depth_edge", "BIG_RADIUS_MARGIN_UM"]
 
 #: A fitted radius within this much (um) of the range's upper end counts as grown to it
 #: (see the module docstring).
 BIG_RADIUS_MARGIN_UM = 0.5
 
 
+def _inside(f: CellFit, settings: Settings) -> bool:
+    """Whether a fit ended inside the depth range (not on its edge)."""
+    edge = 0.25 * settings.depth_step_um
+    return settings.depth_min_um + edge < f.z_um < settings.depth_max_um - edge
+
+
+def count_at_depth_edge(fits: list[CellFit], settings: Settings) -> int:
+    """How many significant fits (brightness at least ``min_snr`` standard errors) ended on
+    the edge of the depth range: sources beyond it, which a wider range would report."""
+    significant = [f for f in fits if f.snr >= settings.min_snr and f.brightness > 0]
+    return sum(1 for f in significant if not _inside(f, settings))
+
+
 def accept(fits: list[CellFit], settings: Settings) -> list[CellFit]:
     """The fits that are cells, brightest first (see the module docstring)."""
-    edge = 0.25 * settings.depth_step_um
     nodes = settings.radius_nodes_um
     grown = nodes[-1] - BIG_RADIUS_MARGIN_UM if settings.fits_radius else np.inf
     good = [
@@ -58,7 +70,7 @@ def accept(fits: list[CellFit], settings: Settings) -> list[CellFit]:
         and f.explained >= settings.min_explained
         and (settings.min_blob_delta is None or f.blob_delta > settings.min_blob_delta)
         and (f.radius_um <= grown or f.blob_delta >= settings.min_snr**2)
-        and settings.depth_min_um + edge < f.z_um < settings.depth_max_um - edge
+        and _inside(f, settings)
     ]
     good.sort(key=lambda f: -f.brightness)
     if not good:

@@ -37,14 +37,14 @@ from ..decode.grid import LensletGrid, sensor_px_to_specimen
 from ..decode.lightfield import LightField, rectify
 from ..errors import InputError
 from ..parallel import one_blas_thread
-from .accept import accept
+from .accept import accept, count_at_depth_edge
 from .detect import Candidates, code_epis, detect, epi_noise, epi_signals
 from .dictionary import Dictionary
 from .explain import FrameModel, frame_model, split_aperture
 from .fit import CellFit
 from .models import Models
 from .refine import lenslet_index_to_um, refine
-from .settings import Settings
+from .settings import Settings, round_adds_enough
 
 __all__ = [
     "Localization",
@@ -371,11 +371,8 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
     fits = None
     if settings.refine:
         read = camera.read_variance_photons
-        fits = (
-            accept(refine(lf, cands, models, settings, read, progress), settings)
-            if len(cands)
-            else []
-        )
+        refined = refine(lf, cands, models, settings, read, progress) if len(cands) else []
+        fits = accept(refined, settings) if len(cands) else []
         for _ in range(1, settings.detect_rounds):
             if not fits:
                 break
@@ -395,10 +392,15 @@ def _localize_lightfield(lf, models, camera, settings, progress, keep, split) ->
                     for f in ("row_lenslet", "col_lenslet", "z_um", "score_rel", "brightness")
                 )
             )
-            more = accept(refine(lf, both, models, settings, read, progress), settings)
+            again = refine(lf, both, models, settings, read, progress)
+            more = accept(again, settings)
             if len(more) <= len(fits):  # the round found nothing more: keep what was found
                 break
-            fits = more
+            enough = round_adds_enough(len(fits), len(more))
+            fits, refined = more, again
+            if not enough:  # the next round would add less still
+                break
+        info["at_depth_edge"] = count_at_depth_edge(refined, settings)
         xl = np.array([f.x_lenslet_um for f in fits])
         yl = np.array([f.y_lenslet_um for f in fits])
         x, y = _lenslet_um_to_sensor(lf, xl, yl)

@@ -13,6 +13,10 @@ from . import dictionary
 __all__ = [
     "Settings",
     "paper_settings",
+    "CELL_DEFAULTS",
+    "POINT_DEFAULTS",
+    "ROUND_MIN_GAIN_REL",
+    "round_adds_enough",
     "settings_from_options",
     "PURIFY",
     "EPIS",
@@ -57,6 +61,45 @@ MAX_DEPTHS = 2500
 DETECT_SIGMA_FIT = 4.0
 #: ... and without it (``refine`` False: the detection is the result).
 DETECT_SIGMA_NO_FIT = 10.0
+#: What the ``"auto"`` settings resolve to for cells (balls, ``radius_um > 0``) ...
+#: (depth range in um, detection rounds, acceptance).
+CELL_DEFAULTS = {
+    "depth_min_um": -60.0,
+    "depth_max_um": 60.0,
+    "detect_rounds": 1,
+    "min_explained": 0.75,
+    "min_blob_delta": None,
+}
+#: ... and for points (beads: ``kind="point"`` or ``radius_um == 0``). Beads are often far
+#: from the native plane (about half of the HyLFM bead field lies beyond +-40 um: see
+#: docs/benchmarks/real-data.md) and points are cheap atoms, so their range is twice the
+#: cells'. A bead field is crowded: the neighbours' light shares every bead's window, so a
+#: bead explains less of it than an isolated cell (0.64 / 0.83 / 0.95, 5th / 50th / 95th
+#: percentile on HyLFM), and a point never looks like a diffuse blob, so it must beat one
+#: (``min_blob_delta`` 0). Beads hidden by brighter neighbours are found in later rounds.
+POINT_DEFAULTS = {
+    "depth_min_um": -120.0,
+    "depth_max_um": 120.0,
+    "detect_rounds": 5,
+    "min_explained": 0.6,
+    "min_blob_delta": 0.0,
+}
+#: A detection round that adds fewer cells than this fraction of those found before it ends
+#: the rounds: each round codes and fits the whole frame again (about the first round's
+#: time), and the cells it would still find are the dimmest, the least certain.
+ROUND_MIN_GAIN_REL = 0.05
+
+
+def round_adds_enough(n_before: int, n_after: int) -> bool:
+    """Whether a detection round that took the cells from ``n_before`` to ``n_after`` added
+    enough for another round: at least one cell and :data:`ROUND_MIN_GAIN_REL` of
+    ``n_before``.
+
+    >>> round_adds_enough(100, 105), round_adds_enough(100, 104), round_adds_enough(3, 4)
+    (True, False, True)
+    """
+    gain = n_after - n_before
+    return gain >= 1 and gain >= ROUND_MIN_GAIN_REL * n_before
 
 
 @dataclass(frozen=True)
@@ -79,8 +122,9 @@ class Settings:
         ray atoms).
     depth_min_um, depth_max_um, depth_step_um : float
         Depth grid of the atoms and of the fit's source lattice (um, ``z >
-        0`` deeper). Default -60 to 60 um every 1 um, the paper's range; the
-        fit is continuous in depth, so the step is not the precision.
+        0`` deeper). Default ``"auto"``: -60 to 60 um, the paper's range, for
+        cells; -120 to 120 um for points (:data:`POINT_DEFAULTS`); every 1 um.
+        The fit is continuous in depth, so the step is not the precision.
     purify : {"highpass", "svd", "rpca", "svd+highpass", "none"}
         Background removal before the coding (:mod:`lfmloc.decode.purify`).
         Default ``"highpass"``: the paper's rank-1 SVD also removes cells
@@ -112,8 +156,11 @@ class Settings:
         paper's configuration, 0.25). Default None.
     detect_rounds : int
         Detection rounds, each coding the residual of the cells accepted so
-        far. Default 1: more find more in dense bead fields, and fit the
-        background's structure on scattering frames.
+        far; the rounds end early when one adds fewer than
+        :data:`ROUND_MIN_GAIN_REL` of the cells found before it. Default
+        ``"auto"``: 1 for cells (more fit the background's structure on
+        scattering frames), up to 5 for points (more find the beads that
+        brighter neighbours hide in dense bead fields).
     refine : bool
         Fit every candidate's (x, y, z) continuously with the forward model
         (default); False reports the positions on the lenslet and depth grids.
@@ -125,11 +172,14 @@ class Settings:
         errors (the ``score`` column). Default 25: keeps cells, drops blobs.
     min_explained : float
         ... and when it explains at least this fraction of the light around
-        it (:mod:`lfmloc.localize.accept`). Default 0.75: blobs gave 0.5-0.66.
+        it (:mod:`lfmloc.localize.accept`). Default ``"auto"``: 0.75 for
+        cells (blobs gave 0.5-0.66), 0.6 for points (crowded bead fields,
+        where points must also beat a blob).
     min_blob_delta : float or None
         ... and, if given, when it beats a diffuse blob by this chi-square
-        margin (:attr:`lfmloc.localize.fit.CellFit.blob_delta`). Default None:
-        cells larger than r* look like blobs; 0 suits beads.
+        margin (:attr:`lfmloc.localize.fit.CellFit.blob_delta`). Default
+        ``"auto"``: None for cells (cells larger than r* look like blobs), 0
+        for points.
     small_radius_um : float, None or "auto"
         A significant fit the r* ball explains poorly is tried again as a
         ball of this radius (um), below ``radius_um``: small cells are found.
@@ -151,8 +201,8 @@ class Settings:
 
     kind: str = "ball"
     radius_um: float = 5.0
-    depth_min_um: float = -60.0
-    depth_max_um: float = 60.0
+    depth_min_um: float | str = "auto"
+    depth_max_um: float | str = "auto"
     depth_step_um: float = 1.0
     purify: str = "highpass"
     purify_rank: int = 1
@@ -164,18 +214,28 @@ class Settings:
     csc_max_iter: int = 300
     detect_sigma: float | None = None
     threshold: float | None = None
-    detect_rounds: int = 1
+    detect_rounds: int | str = "auto"
     refine: bool = True
     refine_passes: int = 2
     min_snr: float = 25.0
-    min_explained: float = 0.75
-    min_blob_delta: float | None = None
+    min_explained: float | str = "auto"
+    min_blob_delta: float | str | None = "auto"
     small_radius_um: float | str | None = "auto"
     radius_range_rel: tuple[float, float] | None = (0.4, 1.6)
     radius_step_rel: float = 0.6
     merge_um: float = 6.0
 
     def __post_init__(self) -> None:
+        try:
+            points = self.kind == "point" or float(self.radius_um) == 0
+        except (TypeError, ValueError):
+            points = False  # refused below
+        for name, value in (POINT_DEFAULTS if points else CELL_DEFAULTS).items():
+            given = getattr(self, name)
+            if isinstance(given, str):
+                if given != "auto":
+                    raise InputError(f"{name} = {given!r} must be a number or 'auto'")
+                object.__setattr__(self, name, value)
         if isinstance(self.small_radius_um, str):
             if self.small_radius_um != "auto":
                 raise InputError(
