@@ -152,3 +152,25 @@ def test_pins_are_written_read_checked_and_no_part_of_the_model_key():
         with pytest.raises(OpticsError, match="pinned") as exc:
             scope.replace(pinned=bad)
         assert "\n" not in str(exc.value)
+
+
+def test_beads_beyond_the_depth_range_are_named_in_a_warning(bench, monkeypatch, capsys):
+    """A range that stops short of the deepest bead leaves its fit on the edge: localize does
+    not report it and warns naming --depths-um."""
+    from lfmloc.cli import localize as localize_cli
+
+    monkeypatch.setattr(localize_cli, "EDGE_WARN_MIN", 1)
+    truth = lio.read_table(bench["sim"] / "truth.csv")
+    deepest = float(np.max(np.abs(truth["z_um"])))
+    reach = float(np.floor(deepest - 2.0))
+    assert reach >= 2.0  # the fixture's beads reach beyond a range of a few um
+    out = bench["dir"] / "narrow" / "beads.csv"
+    args = ["localize", str(bench["sim"] / "raw.tif"), "--white", str(bench["sim"] / "white.tif")]
+    args += ["--optics", str(bench["dir"] / "true.toml"), "--kind", "point", "--fixed-optics"]
+    args += ["--depths-um", str(-reach), str(reach), "1", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    side = json.loads(out.with_suffix(".json").read_text())
+    assert side["solver"]["at_depth_edge"] >= 1
+    assert "ended on the edge of the depth range" in err and "--depths-um" in err
+    assert len(lio.read_table(out)["z_um"]) < len(truth["z_um"])
