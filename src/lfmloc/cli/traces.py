@@ -80,6 +80,12 @@ def add(sub) -> None:
     p.add_argument("--white", default=None, help="white image to calibrate the grid from")
     p.add_argument("--grid", default=None, help="grid.json (from lfmloc calibrate)")
     c.add_optics(p)
+    p.add_argument(
+        "--fixed-optics",
+        action="store_true",
+        help="with --white: keep the optics as given (default: the white image's micro-images "
+        "fix the lenslet focal length, or the NA where the optics pin it)",
+    )
     g = p.add_argument_group("positions")
     g.add_argument(
         "--radius-um",
@@ -251,6 +257,8 @@ def run(args: argparse.Namespace) -> int:
 
     def ready(plan: dict) -> None:
         print(c.optics_line(args, scope))
+        if opened.effective is not None:
+            print(opened.effective.summary)
         for line in c.camera_lines(opened.camera, opened.camera_source):
             print(line)
         shape = plan["shape"]
