@@ -26,6 +26,7 @@ __all__ = [
     "PITCH_TOLERANCE",
     "CameraChoice",
     "camera_from",
+    "check_dark_shape",
     "check_grid_pitch",
     "load_grid",
     "calibrated_grid",
@@ -74,6 +75,7 @@ def camera_from(
     gain_e_per_adu: float | None = None,
     read_noise_e: float | None = None,
     saturation_adu: int | None = None,
+    shape: tuple[int, int] | None = None,
 ) -> CameraChoice:
     """The camera from what is known about it; what is not given (None) is the simulator's
     camera, listed as assumed.
@@ -86,10 +88,13 @@ def camera_from(
     offset_adu, gain_e_per_adu, read_noise_e : float, optional
         Offset (ADU), photo-electrons per ADU, read noise (electrons rms).
     dark : path, optional
-        A dark frame or stack (instead of ``offset_adu``): its median is the offset and,
-        unless ``read_noise_e`` is given, its spread the read noise
-        (:func:`lfmloc.camera.dark_statistics`).
+        A dark frame or stack (instead of ``offset_adu``): the median over its pixels of
+        each pixel's mean is the offset and, unless ``read_noise_e`` is given, its spread
+        the read noise (:func:`lfmloc.camera.dark_statistics`).
     saturation_adu : int, optional
+    shape : (int, int), optional
+        The data's frame size ``(rows, cols)`` px: a dark frame of another size is refused
+        (one line naming both) before it is read.
 
     Examples
     --------
@@ -103,6 +108,8 @@ def camera_from(
     if dark is not None:
         if offset is not None:
             raise LfmlocError("give either --dark or --offset-adu, not both")
+        if shape is not None:
+            check_dark_shape(dark, shape)
         stats = dark_statistics(dark)
         offset = stats.offset_adu
         source["offset_adu"] = f"dark frame {dark} (median of {stats.n_frames} frame(s))"
@@ -136,6 +143,17 @@ def camera_from(
         max_adu=max_adu,
     )
     return CameraChoice(cam, source)
+
+
+def check_dark_shape(dark: str | Path, shape: tuple[int, int]) -> None:
+    """Refuse a dark frame whose frames are not the data's ``(rows, cols)`` px (a one-line
+    :class:`InputError` naming both sizes)."""
+    got = tuple(lio.image_info(dark).shape)
+    if got != tuple(shape):
+        raise InputError(
+            f"the dark frame {dark} is {got[0]} x {got[1]} px but the data {shape[0]} x "
+            f"{shape[1]}; record the dark frame with the same camera settings (size, binning)"
+        )
 
 
 # ----------------------------------------------------------------------------- the grid
@@ -287,7 +305,7 @@ def open_data(
         else:
             lattice, grid_source = calibrated_grid(white, shape, optics), str(white)
         if not isinstance(camera, CameraChoice):
-            camera = camera_from(frames.info.dtype, **(camera or {}))
+            camera = camera_from(frames.info.dtype, shape=shape, **(camera or {}))
     except BaseException:
         frames.close()
         raise

@@ -27,10 +27,13 @@ class Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionH
     """``--help`` shows every default, and descriptions keep their line breaks.
 
     A flag whose default is None (its help says what applies instead, often a
-    setting's default) gets no ``(default: None)``."""
+    setting's default) gets no ``(default: None)``, and an on/off switch (``--force``)
+    no ``(default: False)``: off unless given."""
 
     def _get_help_string(self, action: argparse.Action) -> str | None:
-        if action.default is None:
+        if action.default is None or isinstance(
+            action, argparse._StoreTrueAction | argparse._StoreFalseAction
+        ):
             return action.help
         return super()._get_help_string(action)
 
@@ -114,6 +117,7 @@ def optics_line(args: argparse.Namespace, scope: Microscope) -> str:
 
 # ----------------------------------------------------------------------------- the camera
 def add_camera(p: argparse.ArgumentParser) -> None:
+    d = Camera()
     g = p.add_argument_group(
         "camera",
         "how ADU become photons; without these the simulator's camera is assumed (and said so)",
@@ -122,13 +126,15 @@ def add_camera(p: argparse.ArgumentParser) -> None:
         "--offset-adu",
         type=nonnegative_float,
         default=None,
-        help="camera offset (ADU); 0 for offset-corrected frames",
+        help="camera offset (ADU); 0 for offset-corrected frames (default: the simulator's "
+        f"{d.offset_adu:g} ADU, with a warning)",
     )
     g.add_argument(
         "--dark",
         metavar="DARK.tif",
         default=None,
-        help="a dark frame (or stack): its mean is the offset, its spread the read noise",
+        help="a dark frame (or stack) of the data's size, instead of --offset-adu: the median "
+        "over the pixels of each pixel's mean is the offset, the spread the read noise",
     )
     g.add_argument(
         "--gain-e-per-adu",
@@ -136,10 +142,15 @@ def add_camera(p: argparse.ArgumentParser) -> None:
         dest="gain_e_per_adu",
         type=positive_float,
         default=None,
-        help="photo-electrons per ADU (--gain: old spelling)",
+        help="photo-electrons per ADU (--gain: old spelling; default: the simulator's "
+        f"{d.gain_e_per_adu:g}, with a warning)",
     )
     g.add_argument(
-        "--read-noise-e", type=nonnegative_float, default=None, help="read noise (electrons rms)"
+        "--read-noise-e",
+        type=nonnegative_float,
+        default=None,
+        help="read noise (electrons rms; default: from --dark, else the simulator's "
+        f"{d.read_noise_e:g}, with a warning)",
     )
     g.add_argument(
         "--saturation-adu",
@@ -157,19 +168,47 @@ def camera_options(args: argparse.Namespace) -> dict:
     }
 
 
-def load_camera(args: argparse.Namespace, dtype: np.dtype | None = None) -> tuple[Camera, dict]:
-    """The camera from the flags (and a dark frame), and a record of where each value came
-    from, for the sidecar; what is assumed is listed under ``"assumed"``."""
-    choice = camera_from(dtype, **camera_options(args))
+def load_camera(
+    args: argparse.Namespace,
+    dtype: np.dtype | None = None,
+    shape: tuple[int, int] | None = None,
+) -> tuple[Camera, dict]:
+    """The camera from the flags (and a dark frame, refused unless its frames are ``shape``
+    ``(rows, cols)`` px), and a record of where each value came from, for the sidecar; what
+    is assumed is listed under ``"assumed"``."""
+    choice = camera_from(dtype, shape=shape, **camera_options(args))
     return choice.camera, choice.source
 
 
 def camera_lines(cam: Camera, source: dict) -> list[str]:
+    """The camera in one line, and a ``warning:`` line when values were assumed
+    (:meth:`lfmloc.data.CameraChoice.lines`); print them with :func:`say`."""
     return CameraChoice(cam, source).lines()
 
 
+def say(lines: str | list[str]) -> None:
+    """Print lines of a command's report: a ``warning:`` line on standard error, the
+    others on standard output."""
+    for line in [lines] if isinstance(lines, str) else lines:
+        print(line, file=sys.stderr if line.startswith("warning:") else sys.stdout)
+
+
 # ----------------------------------------------------------------------------- depths
-def add_depths(p: argparse.ArgumentParser, default=(-60.0, 60.0, 1.0), what="of the atoms"):
+def _settings_depths() -> tuple[float, float, float]:
+    """The depth grid ``(low, high, step)`` um of :class:`lfmloc.localize.Settings`."""
+    from ..localize.settings import Settings
+
+    s = Settings()
+    return (s.depth_min_um, s.depth_max_um, s.depth_step_um)
+
+
+def add_depths(p: argparse.ArgumentParser, default="settings", what="of the atoms"):
+    """``--depths-um LOW HIGH STEP``; ``default``: the grid shown as the flag's default
+    (``"settings"``: :class:`lfmloc.localize.Settings`'), or None for a flag left None
+    whose help names the Settings' grid."""
+    if isinstance(default, str):
+        default = _settings_depths()
+    shown = " ".join(f"{v:g}" for v in _settings_depths())
     p.add_argument(
         "--depths-um",
         "--depths",
@@ -179,7 +218,7 @@ def add_depths(p: argparse.ArgumentParser, default=(-60.0, 60.0, 1.0), what="of 
         default=None if default is None else list(default),
         metavar=("LOW", "HIGH", "STEP"),
         help=f"depth grid {what} (um, > 0 deeper; --depths: old spelling)"
-        + ("" if default is not None else "; default -60 60 1"),
+        + ("" if default is not None else f"; default {shown}"),
     )
 
 
@@ -237,6 +276,41 @@ def check_depth_grid(depths: list[float]) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- outputs
+#: The flags (argparse ``dest``) that name what a command reads.
+INPUT_FLAGS = (
+    "raw",
+    "stack",
+    "white",
+    "from_data",
+    "grid",
+    "optics",
+    "dark",
+    "dictionary",
+    "cells",
+    "estimate",
+    "truth",
+)
+
+
+def inputs_of(args: argparse.Namespace) -> list[str]:
+    """The files and folders a command reads (its :data:`INPUT_FLAGS` that are given): what
+    none of its outputs may be, whatever ``--force`` says (:func:`lfmloc.io.check_outputs`)."""
+    return [str(v) for k in INPUT_FLAGS if (v := getattr(args, k, None)) not in (None, "")]
+
+
+def check_outputs(
+    args: argparse.Namespace, paths, extra_inputs=(), *, overwrite: bool | None = None
+) -> list[Path]:
+    """:func:`lfmloc.io.check_outputs` of ``paths`` with ``--force`` (or ``overwrite``) and
+    the command's inputs (:func:`inputs_of`, and ``extra_inputs``): an output that is an
+    input is refused whatever ``--force`` says."""
+    from .. import io as lio
+
+    force = getattr(args, "force", False) if overwrite is None else overwrite or args.force
+    inputs = inputs_of(args) + [str(p) for p in extra_inputs]
+    return lio.check_outputs(paths, force, inputs=inputs)
+
+
 def report_names(directory: str | Path, names: tuple[str, ...]) -> list[Path]:
     d = Path(directory)
     if d.exists() and not d.is_dir():

@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     scope = c.load_optics(args)
     if (args.white is None) == (args.from_data is None):
         raise LfmlocError("give either a white image or --from-data RAW.tif (one of the two)")
-    out = lio.check_writable(args.out, args.force)
+    (out,) = c.check_outputs(args, [args.out])
     print(c.optics_line(args, scope))
     source = args.white or args.from_data
     if args.white is not None:

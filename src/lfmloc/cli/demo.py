@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -30,16 +31,30 @@ def add(sub) -> None:
     p.set_defaults(func=run)
 
 
+def demo_settings(low_um: float, high_um: float):
+    """The :class:`~lfmloc.localize.Settings` of ``lfmloc localize`` by default, so that the
+    demo's models serve the commands that follow it; a depth range is widened only where
+    the simulated depths ``low_um..high_um`` (and 10 um beyond them) leave it."""
+    from ..localize import Settings
+
+    d = Settings()
+    return replace(
+        d,
+        depth_min_um=min(d.depth_min_um, float(np.floor(low_um)) - 10.0),
+        depth_max_um=max(d.depth_max_um, float(np.ceil(high_um)) + 10.0),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     from ..camera import Camera
     from ..decode.calibrate import calibrate_grid
     from ..decode.grid import LensletGrid
-    from ..localize import Settings, localize, prepare
+    from ..localize import localize, prepare
     from ..localize.evaluate import evaluate
 
     scope = c.load_optics(args)
     out = Path(args.out)
-    lio.check_outputs([out / "cells.csv", out / "views.png"], args.force)
+    c.check_outputs(args, [out / "cells.csv", out / "views.png"])
     print(
         f"lfmloc demo: {args.n_cells} cells at {args.depth_range[0]:g}..{args.depth_range[1]:g} "
         f"um, scattering {'on' if args.scattering else 'off'}, seed {args.seed}"
@@ -65,11 +80,7 @@ def run(args: argparse.Namespace) -> int:
     )
     camera = Camera(offset_adu=0.0) if args.no_noise else Camera()
     print(f"camera: the simulator's, known here ({camera.describe()})")
-    lo, hi = args.depth_range
-    settings = Settings(  # the atoms reach 10 um beyond the simulated depths
-        depth_min_um=float(np.floor(lo)) - 10.0,
-        depth_max_um=float(np.ceil(hi)) + 10.0,
-    )
+    settings = demo_settings(*args.depth_range)
     t0 = time.perf_counter()
     models = prepare(sized, settings, progress=not args.quiet, log=print)
     t_models = time.perf_counter() - t0

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import time
 
-from .. import io as lio
 from ..errors import LfmlocError
 from . import _common as c
 
@@ -35,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     if not str(args.out).endswith(".npz"):
         raise LfmlocError(f"--out {args.out}: the dictionary is written as .npz; name it *.npz")
     outs = [args.out] + ([args.png] if args.png else [])
-    lio.check_outputs(outs, args.force)
+    c.check_outputs(args, outs)
     if len(depths) > MAX_DEPTHS:
         raise LfmlocError(f"{len(depths)} depths is more than {MAX_DEPTHS}; use a larger step")
     reach = float(max(abs(depths[0]), abs(depths[-1])))

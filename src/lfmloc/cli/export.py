@@ -58,11 +58,9 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.to == "decode":
         require_h5py()
-    lio.check_writable(out, args.force)
+    c.check_outputs(args, [out])
     if not out.parent.is_dir():
         raise LfmlocError(f"--out {out}: the folder {out.parent} does not exist; create it first")
-    if src.exists() and out.exists() and src.resolve() == out.resolve():
-        raise LfmlocError(f"--out {out} is the input table; give the export another name")
     table = lio.read_table(src)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

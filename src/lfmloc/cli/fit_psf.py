@@ -90,11 +90,7 @@ def run(args: argparse.Namespace) -> int:
     side = out.with_suffix(".json")
     if args.max_beads < 3:
         raise LfmlocError(f"--max-beads {args.max_beads}: the fit needs at least 3 beads")
-    inputs = {Path(p).resolve() for p in (args.raw, args.grid, getattr(args, "optics", None)) if p}
-    for o in (out, side):
-        if o.resolve() in inputs:
-            raise LfmlocError(f"--out {out} would overwrite the input {o}; choose another name")
-    lio.check_outputs([out, side], args.force)
+    c.check_outputs(args, [out, side])
     frames = lio.FrameSource(args.raw)
     if len(frames) != 1:
         raise LfmlocError(f"{args.raw} holds {len(frames)} frames; give one frame of beads")
@@ -104,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     lo, hi, step = args.depths
     forward.check_depths_in_model(sized, [max(abs(lo), abs(hi))], "--depths-um")
     grid = c.load_grid(args.grid, shape, scope)
-    camera, camera_source = c.load_camera(args, frames.info.dtype)
+    camera, camera_source = c.load_camera(args, frames.info.dtype, shape)
     settings = Settings(
         kind="point",
         radius_um=0.0,
@@ -117,8 +113,7 @@ def run(args: argparse.Namespace) -> int:
     raw = frames[0]
     check_structure(rectify(check_frame(raw, camera), sized, grid))  # before the models
     print(c.optics_line(args, scope))
-    for line in c.camera_lines(camera, camera_source):
-        print(line)
+    c.say(c.camera_lines(camera, camera_source))
     t0 = time.perf_counter()
     models = prepare(sized, settings, progress=not args.quiet, log=print)
     res = localize(

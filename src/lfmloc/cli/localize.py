@@ -1,14 +1,18 @@
 """``lfmloc localize``: the cells of a raw frame, or of every frame of a stack.
 
 Results are written as frames finish (``cells.csv``, one row per cell, with
-a ``frame`` column for a stack), so an interrupted run keeps what it did; a
-frame that cannot be read or localized is recorded in the sidecar
-(``cells.json``), named in a warning, and skipped.
+a ``frame`` column for a stack), and the sidecar (``cells.json``) says how far
+the run got, so an interrupted run keeps what it did and the same command with
+``--resume`` continues it from the first frame not done; a frame that cannot
+be read or localized is recorded in the sidecar, named in a warning, and
+skipped.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -132,6 +136,13 @@ def add(sub) -> None:
         "disagreement (split_*_um columns) is a truth-free error estimate",
     )
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run of a stack: the same command with --resume keeps "
+        "the rows of the frames cells.json records as done and localizes the rest "
+        "(refused when the data or settings differ)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -180,6 +191,86 @@ def settings_from(args: argparse.Namespace):
     )
 
 
+#: The sidecar is rewritten after a frame when this long (s) has passed since it last was
+#: (and at the end, and on an interruption): it says how far the run got without slowing
+#: small frames.
+SIDECAR_INTERVAL_S = 1.0
+
+#: The sidecar's entries that a resumed run must share with the run it continues.
+RUN_IDENTITY = (
+    "raw",
+    "frames",
+    "grid_source",
+    "grid",
+    "optics",
+    "camera",
+    "camera_source",
+    "settings",
+    "columns",
+    "dictionary_file",
+)
+_PATHS = ("raw", "grid_source", "dictionary_file")
+
+
+def _same_path(a, b) -> bool:
+    if a == b:
+        return True
+    try:
+        return a is not None and b is not None and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def identity_differences(previous: dict, current: dict) -> list[str]:
+    """The :data:`RUN_IDENTITY` entries (and settings, by name) in which two sidecars
+    differ, e.g. ``["settings.lam_sigma (10 before, 12 now)", "grid"]``."""
+
+    def norm(v):
+        return json.loads(lio.dumps(v))
+
+    out = []
+    for key in RUN_IDENTITY:
+        a, b = previous.get(key), norm(current.get(key))
+        if key in _PATHS:
+            if not _same_path(a, b):
+                out.append(f"{key} ({a} before, {b} now)")
+        elif key == "settings" and isinstance(a, dict) and isinstance(b, dict):
+            for name in sorted(set(a) | set(b)):
+                if a.get(name) != b.get(name):
+                    out.append(f"settings.{name} ({a.get(name)} before, {b.get(name)} now)")
+        elif a != b:
+            out.append(key if isinstance(b, dict | list) else f"{key} ({a} before, {b} now)")
+    return out
+
+
+def previous_run(side: Path, out: Path) -> dict:
+    """The sidecar of the run ``--resume`` continues (one-line refusals when there is none)."""
+    if not side.is_file() or not out.is_file():
+        raise InputError(
+            f"--resume: no {out} and {side} of an earlier run to continue; run without --resume"
+        )
+    previous = lio.read_json(side)
+    if previous.get("command") != "localize" or "next_frame" not in previous:
+        raise InputError(
+            f"--resume: {side} does not record how far a run of lfmloc localize got; "
+            "run again without --resume (--force)"
+        )
+    return previous
+
+
+class _FramesFrom:
+    """The frames of a source from ``start`` on (``len`` and ``[i]``), for a resumed run."""
+
+    def __init__(self, frames, start: int):
+        self.frames, self.start = frames, start
+
+    def __len__(self) -> int:
+        return len(self.frames) - self.start
+
+    def __getitem__(self, i: int):
+        return self.frames[self.start + i]
+
+
 def run(args: argparse.Namespace) -> int:
     from ..figures import REPORT_FIGURES, report_figures
 
@@ -208,9 +299,20 @@ def run(args: argparse.Namespace) -> int:
     outputs = [out, side]
     if args.report:
         outputs += c.report_names(args.report, report_files)
-    lio.check_outputs(outputs, args.force)
+    resume = bool(getattr(args, "resume", False))
+    if resume and args.force:
+        raise LfmlocError(
+            "--resume continues the run in --out and --force starts it again: give one"
+        )
+    if resume and args.report:
+        raise LfmlocError(
+            "--resume with --report: the report draws the first frame, localized by the earlier "
+            "run; resume without --report"
+        )
+    c.check_outputs(args, outputs, overwrite=resume)
     if out.suffix.lower() != ".csv":
         raise LfmlocError(f"--out {out}: cells are written as CSV; name the file *.csv")
+    previous = previous_run(side, out) if resume else None
     data = c.open_data(args, args.raw, scope, settings)
     frames, sized, grid, camera = data.frames, data.optics, data.grid, data.camera
     camera_source = data.camera_source
@@ -229,8 +331,7 @@ def run(args: argparse.Namespace) -> int:
     print(c.optics_line(args, scope))
     for line in mismatch:
         c.warn(line)
-    for line in c.camera_lines(camera, camera_source):
-        print(line)
+    c.say(c.camera_lines(camera, camera_source))
     if "frame_darkest_0.1%_adu" in camera_source:
         gaps = camera_source.get("gaps_median_adu")
         c.warn(
@@ -244,9 +345,6 @@ def run(args: argparse.Namespace) -> int:
             )
             + f", against the assumed offset of {camera.offset_adu:g} ADU"
         )
-    t0 = time.perf_counter()
-    models = prepare(sized, settings, progress=not args.quiet, dictionary=dic, log=print)
-    t_models = time.perf_counter() - t0
     n_frames = len(frames)
     split = bool(args.split_aperture or args.report) and settings.refine
     cols = (
@@ -273,19 +371,51 @@ def run(args: argparse.Namespace) -> int:
         "frames": n_frames,
         "complete": False,
         "frames_done": 0,
+        "next_frame": 0,
+        "rows": 0,
         "failed_frames": [],
         **data.record(),
         "settings": settings.to_dict(),
-        "dictionary": {**models.summary(), "file": args.dictionary},
-        "dictionary_s": round(t_models, 3),
+        "columns": cols,
+        "dictionary_file": args.dictionary,
     }
-    lio.write_json(side, sidecar, overwrite=args.force)
+    start = 0
+    if previous is not None:  # the same run, continued: checked before the models
+        if n_frames == 1:
+            raise LfmlocError(f"--resume: {args.raw} holds one frame; run it without --resume")
+        differ = identity_differences(previous, sidecar)
+        if differ:
+            raise LfmlocError(
+                f"--resume: {side} was written for other data or settings: "
+                + "; ".join(differ[:4])
+                + ("; ..." if len(differ) > 4 else "")
+                + "; give the same command, or start again with --force"
+            )
+        if previous.get("complete"):
+            print(f"nothing to resume: {side} records all {n_frames} frames as done")
+            return 0
+        start = int(previous["next_frame"])
+        lio.TableWriter.resume(out, cols, int(previous["rows"]), sink=lambda rows: None)[0].close()
+        sidecar.update(
+            frames_done=int(previous["frames_done"]),
+            next_frame=start,
+            rows=int(previous["rows"]),
+            failed_frames=[f for f in previous["failed_frames"] if f["frame"] < start],
+            resumed_at_frame=start,
+        )
+    t0 = time.perf_counter()
+    models = prepare(sized, settings, progress=not args.quiet, dictionary=dic, log=print)
+    t_models = time.perf_counter() - t0
+    sidecar.update(
+        dictionary={**models.summary(), "file": args.dictionary}, dictionary_s=round(t_models, 3)
+    )
+    lio.write_json(side, sidecar, overwrite=True)
     first, first_index = None, -1
     timings = []
     correlations: list[dict] = []
-    n_cells = 0
+    n_cells = sidecar["rows"]
     results = localize_stack(
-        frames,
+        _FramesFrom(frames, start) if start else frames,
         models,
         grid,
         camera,
@@ -294,10 +424,16 @@ def run(args: argparse.Namespace) -> int:
         split=split,
         skip_failed=n_frames > 1,
     )
-    with lio.TableWriter(out, cols, overwrite=True) as table:
+    if start:
+        table = lio.TableWriter.resume(out, cols, sidecar["rows"], sink=lambda rows: None)[0]
+    else:
+        table = lio.TableWriter(out, cols, overwrite=True)
+    last_write = time.perf_counter()
+    with table:
         try:
             for r in results:
-                f, res = r.index, r.localization
+                f, res = r.index + start, r.localization
+                sidecar["next_frame"] = f + 1
                 if res is None:
                     sidecar["failed_frames"].append({"frame": f, "error": r.error})
                     c.warn(f"frame {f} skipped: {r.error}")
@@ -313,8 +449,14 @@ def run(args: argparse.Namespace) -> int:
                 table.append(rows)
                 n_cells += len(res)
                 sidecar["frames_done"] += 1
-                if f % 20 == 19:
-                    lio.write_json(side, sidecar, overwrite=True)
+                sidecar["rows"] = table.rows
+                if time.perf_counter() - last_write >= SIDECAR_INTERVAL_S:
+                    lio.write_json(side, sidecar, overwrite=True)  # the rows are on disk
+                    last_write = time.perf_counter()
+        except KeyboardInterrupt:  # what is done is recorded for --resume
+            sidecar["rows"] = table.rows
+            lio.write_json(side, sidecar, overwrite=True)
+            raise
         except InputError:  # a refused frame (of one) leaves nothing behind
             table.close()
             out.unlink(missing_ok=True)

@@ -6,7 +6,6 @@ import argparse
 import warnings
 from pathlib import Path
 
-from .. import io as lio
 from . import _common as c
 
 
@@ -27,9 +26,9 @@ def add(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    scope = c.load_optics(args)
     if args.write:
-        lio.check_writable(args.write, args.force)
+        c.check_outputs(args, [args.write])
+    scope = c.load_optics(args)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         scope.check_f_number()

@@ -92,7 +92,8 @@ def run(args: argparse.Namespace) -> int:
     from ..forward.render import render_cells
 
     scope = c.load_optics(args)
-    out = lio.check_writable(args.out, args.force)
+    # the table, the grid, the optics and the simulation.json that may size the sensor
+    (out,) = c.check_outputs(args, [args.out], [Path(args.grid).with_name("simulation.json")])
     shape, what = sensor_shape(args, scope)
     grid = c.load_grid(args.grid, shape, scope, what)
     table = lio.read_table(args.cells, required=("x_um", "y_um", "z_um", "brightness"))

@@ -277,7 +277,7 @@ def simulate_to_dir(args: argparse.Namespace, scope: Microscope) -> dict[str, Pa
     n_frames = getattr(args, "frames", 1)
     recording = n_frames > 1
     names = output_names(out, recording)
-    lio.check_outputs(names.values(), args.force)
+    c.check_outputs(args, names.values())
     activity = None
     if recording:
         from ..errors import InputError

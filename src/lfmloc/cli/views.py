@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     from ..figures import views_figure, views_light_field
 
     scope = c.load_optics(args)
-    out = lio.check_writable(args.out, args.force)
+    (out,) = c.check_outputs(args, [args.out])
     info = lio.image_info(args.raw)
     if args.frame >= info.n_frames:
         raise LfmlocError(
