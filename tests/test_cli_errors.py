@@ -300,7 +300,7 @@ def test_fit_psf_never_overwrites_its_inputs(simulated, tmp_path, capsys):
         )
         == 2
     )
-    assert "overwrite the input" in _one_error_line(capsys)
+    assert f"{grid} is also an input" in _one_error_line(capsys)
     assert grid.read_bytes() == before
 
 

@@ -260,7 +260,7 @@ def test_bad_inputs_and_outputs_are_one_line_errors_before_any_work(tmp_path, ca
     assert not (tmp_path / "no").exists()
     before = src.read_bytes()
     assert _export(src, "thunderstorm", src, "--force") == 2
-    assert "is the input" in _one_error_line(capsys)
+    assert f"{src} is also an input" in _one_error_line(capsys)
     assert src.read_bytes() == before
 
 
