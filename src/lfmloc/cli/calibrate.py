@@ -37,11 +37,10 @@ def run(args: argparse.Namespace) -> int:
     scope = c.load_optics(args)
     if (args.white is None) == (args.from_data is None):
         raise LfmlocError("give either a white image or --from-data RAW.tif (one of the two)")
-    inputs = [args.white, args.from_data, getattr(args, "optics", None)]
     if args.write_optics is not None and args.white is None:
         raise LfmlocError("--write-optics needs a white image (the micro-images' fill)")
     outputs = [args.out] + ([args.write_optics] if args.write_optics else [])
-    out = lio.check_outputs(outputs, args.force, inputs=inputs)[0]
+    out = c.check_outputs(args, outputs)[0]
     print(c.optics_line(args, scope))
     source = args.white or args.from_data
     if args.white is not None:

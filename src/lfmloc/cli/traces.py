@@ -259,8 +259,7 @@ def run(args: argparse.Namespace) -> int:
         print(c.optics_line(args, scope))
         if opened.effective is not None:
             print(opened.effective.summary)
-        for line in c.camera_lines(opened.camera, opened.camera_source):
-            print(line)
+        c.say(c.camera_lines(opened.camera, opened.camera_source))
         shape = plan["shape"]
         print(f"recording: {args.stack}, {plan['frames']} frames of {shape[0]} x {shape[1]} px")
 
