@@ -220,6 +220,8 @@ NO_DEFAULT = {
     "--dark",
     "--to",
     "--nwb",
+    "--nwb-metadata",
+    "--write-optics",
     "--dask",
     "--frame",
 }
