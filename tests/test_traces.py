@@ -462,7 +462,11 @@ def test_demixing_solvers_agree_and_stay_non_negative():
 
 # ----------------------------------------------------------------------------- dask, --resume
 def _one_line(capsys) -> str:
-    err = capsys.readouterr().err.strip().splitlines()
+    """The one error line on standard error (``warning:`` lines, e.g. the assumed camera's,
+    may come before it)."""
+    err = [
+        ln for ln in capsys.readouterr().err.strip().splitlines() if not ln.startswith("warning:")
+    ]
     assert len(err) == 1 and err[0].startswith("lfmloc: error:"), err
     return err[0]
 
