@@ -157,9 +157,9 @@ def test_pins_are_written_read_checked_and_no_part_of_the_model_key():
 def test_beads_beyond_the_depth_range_are_named_in_a_warning(bench, monkeypatch, capsys):
     """A range that stops short of the deepest bead leaves its fit on the edge: localize does
     not report it and warns naming --depths-um."""
-    from lfmloc.cli import localize as localize_cli
+    from lfmloc.localize import files as localize_files
 
-    monkeypatch.setattr(localize_cli, "EDGE_WARN_MIN", 1)
+    monkeypatch.setattr(localize_files, "EDGE_WARN_MIN", 1)
     truth = lio.read_table(bench["sim"] / "truth.csv")
     deepest = float(np.max(np.abs(truth["z_um"])))
     reach = float(np.floor(deepest - 2.0))

@@ -9,8 +9,8 @@ import tifffile
 
 import lfmloc.localize
 from lfmloc import io as lio
-from lfmloc.cli import localize as localize_cli
 from lfmloc.cli import main
+from lfmloc.localize import files as localize_files
 
 
 @pytest.fixture
@@ -65,7 +65,7 @@ def test_a_stopped_run_resumes_to_the_uninterrupted_table(stack, tmp_path, monke
 
     # a run killed after two frames (no chance to tidy up): the sidecar says how far it got
     cells = tmp_path / "cells.csv"
-    monkeypatch.setattr(localize_cli, "SIDECAR_INTERVAL_S", 0.0)
+    monkeypatch.setattr(localize_files, "SIDECAR_INTERVAL_S", 0.0)
     monkeypatch.setattr(lfmloc.localize, "localize_stack", _stopping_after(2, RuntimeError("kill")))
     with pytest.raises(RuntimeError, match="kill"):
         main(_argv(stack, cells))

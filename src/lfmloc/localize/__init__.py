@@ -13,7 +13,9 @@ The flow, one module each:
 * :mod:`~lfmloc.localize.refine` - fitting all candidates of a frame;
 * :mod:`~lfmloc.localize.accept` - which fits are cells;
 * :mod:`~lfmloc.localize.pipeline` - :func:`localize`, per frame;
-* :mod:`~lfmloc.localize.evaluate` - matching against a ground truth.
+* :mod:`~lfmloc.localize.evaluate` - matching against a ground truth;
+* :mod:`~lfmloc.localize.files` - :func:`localize_to_files`: a run that writes
+  ``cells.csv``, its sidecar and a report.
 
 A frame: the models are built once per instrument and settings (cached on
 disk), then each frame is localized against them.
@@ -47,6 +49,7 @@ skipped.
 """
 
 from .detect import Candidates
+from .files import LocalizeRunResult, localize_to_files
 from .fit import CellFit
 from .models import Models, prepare
 from .pipeline import FrameResult, Localization, localize, localize_lightfield, localize_stack
@@ -61,6 +64,8 @@ __all__ = [
     "localize",
     "localize_lightfield",
     "localize_stack",
+    "localize_to_files",
+    "LocalizeRunResult",
     "FrameResult",
     "Localization",
     "Candidates",
