@@ -16,6 +16,10 @@ the baseline's window and the figure's bins, not the recording's traces), an
 interrupted run continues with ``resume=True``, and ``dask`` demixes the chunks
 on a dask cluster. Without it the traces are returned in memory (for small
 recordings and viewers).
+
+This module is a little over 800 lines because :func:`extract_traces` reads as the run's
+steps in order; what each step calls lives in its own module (:mod:`~lfmloc.traces.cluster`,
+:mod:`~lfmloc.traces.resume`, :mod:`~lfmloc.traces.outputs`, :mod:`~lfmloc.traces.edge`).
 """
 
 from __future__ import annotations
