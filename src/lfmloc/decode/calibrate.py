@@ -92,6 +92,25 @@ def _flat_field(image: np.ndarray, pitch: float) -> np.ndarray:
     return img / np.maximum(smooth, floor)
 
 
+def _oriented_lattice(flat: np.ndarray, pitch0: float, blob: bool = False):
+    """The lattice's two steps from :func:`_spectral_lattice`, oriented so that ``u`` is
+    the +row step (k) and ``v`` the +col step (l), and the peak's contrast; refused when no
+    lenslet pattern shows."""
+    u, v, contrast = _spectral_lattice(flat, pitch0, blob=blob)
+    if contrast < 20.0:
+        raise InputError(
+            f"no lenslet pattern found (spectral peak only {contrast:.1f}x the background "
+            "at the expected pitch); is this a light-field image of this microscope?"
+        )
+    if abs(u[0]) < abs(u[1]):
+        u, v = v, u
+    if u[0] < 0:
+        u = -u
+    if v[1] < 0:
+        v = -v
+    return u, v, contrast
+
+
 def _spectral_lattice(
     flat: np.ndarray, pitch: float, blob: bool = False
 ) -> tuple[np.ndarray, np.ndarray, float]:
@@ -336,18 +355,7 @@ def _calibrate_sparse(clipped: np.ndarray, pitch0: float) -> tuple[LensletGrid, 
     smooth = ndimage.uniform_filter(clipped, size=int(round(3 * pitch0)) | 1)
     floor = max(0.1 * float(np.percentile(smooth, 99)), 1e-12)
     flat = clipped / np.maximum(smooth, floor)  # every lit region weighs alike, the dark ones 0
-    u, v, contrast = _spectral_lattice(flat, pitch0, blob=True)
-    if contrast < 20.0:
-        raise InputError(
-            f"no lenslet pattern found (spectral peak only {contrast:.1f}x the background "
-            "at the expected pitch); is this a light-field image of this microscope?"
-        )
-    if abs(u[0]) < abs(u[1]):
-        u, v = v, u
-    if u[0] < 0:
-        u = -u
-    if v[1] < 0:
-        v = -v
+    u, v, contrast = _oriented_lattice(flat, pitch0, blob=True)
     # orientation only: the spots' period depends on the cells' depths, not the pitch
     r1, r2 = math.atan2(u[1], u[0]), math.atan2(-v[0], v[1])
     rot = math.atan2(math.sin(r1) + math.sin(r2), math.cos(r1) + math.cos(r2))
@@ -501,19 +509,7 @@ def _calibrate_lattice(
 ) -> tuple[LensletGrid, CalibrationReport]:
     """Steps 1 to 3 of the module docstring, and the templates for data."""
     flat = _flat_field(img, pitch0)
-    u, v, contrast = _spectral_lattice(flat, pitch0)
-    if contrast < 20.0:
-        raise InputError(
-            f"no lenslet pattern found (spectral peak only {contrast:.1f}x the background "
-            "at the expected pitch); is this a light-field image of this microscope?"
-        )
-    # orient: u ~ +row step (k), v ~ +col step (l)
-    if abs(u[0]) < abs(u[1]):
-        u, v = v, u
-    if u[0] < 0:
-        u = -u
-    if v[1] < 0:
-        v = -v
+    u, v, contrast = _oriented_lattice(flat, pitch0)
     rows, cols = img.shape
     centre = np.array([(rows - 1) / 2.0, (cols - 1) / 2.0])
     # seed: the micro-image centre nearest the sensor centre (a maximum of the
