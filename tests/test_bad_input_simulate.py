@@ -6,7 +6,7 @@ import re
 import pytest
 
 from lfmloc.cli import build_parser, main
-from lfmloc.cli import simulate as sim_cli
+from lfmloc.forward import dataset as sim_cli
 
 
 def test_a_recording_larger_than_the_disk_is_refused_before_anything_is_made(tmp_path, capsys):
